@@ -1,0 +1,92 @@
+"""Batched weighted minimum mean-squared error (WMMSE) power allocation (Shi et al., 2011).
+
+Single-antenna interference channel: maximize sum_k w_k log2(1 + SINR_k) over 0 <= p_k <= p_max by
+block-coordinate descent on the equivalent weighted-MSE problem, in amplitudes v_k = sqrt(p_k):
+
+    u_k  = sqrt(g_kk) v_k / (sum_j g_jk v_j^2 + sigma^2)          receiver
+    mu_k = 1 / (1 - u_k sqrt(g_kk) v_k)                            MSE weight
+    v_k  = clip(w_k mu_k u_k sqrt(g_kk) / sum_j w_j mu_j u_j^2 g_kj, 0, sqrt(p_max))
+
+Each pass cannot lower the weighted sum-rate. Every leading index of the inputs is an independent
+problem; problems stop individually once converged, so a result never depends on the batch.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from hodt.errors import UserError
+
+
+def weighted_sum_rate(gain: torch.Tensor, power: torch.Tensor, weights: torch.Tensor, noise) -> torch.Tensor:
+    """sum_k w_k log2(1 + SINR_k) for gain[..., j, k] (tx j -> rx k), power and weights [..., k]."""
+    received = torch.einsum("...jk,...j->...k", gain, power)
+    signal = torch.diagonal(gain, dim1=-2, dim2=-1) * power
+    return (weights * torch.log2(1.0 + signal / (received - signal + noise))).sum(dim=-1)
+
+
+def wmmse(
+    gain: torch.Tensor,
+    weights: torch.Tensor,
+    p_max,
+    noise,
+    max_iters: int = 100,
+    tol: float = 1e-6,
+    return_history: bool = False,
+):
+    """Continuous WMMSE powers [..., k] in watts.
+
+    gain: [..., j, k] power gain from transmitter j to receiver k. weights: [..., k] >= 0.
+    p_max: scalar or [..., k]. noise: scalar or [..., k] (W). Starts from full power; a problem
+    stops when its weighted sum-rate changes by less than ``tol`` (relative), and ``tol=0`` runs
+    exactly ``max_iters`` iterations. With ``return_history`` also returns the weighted sum-rate
+    after every iteration, shape [max_iters + 1, ...].
+    """
+    if gain.shape[-1] != gain.shape[-2] or gain.shape[:-1] != weights.shape:
+        raise UserError(
+            f"wmmse: gain must be [..., K, K] and weights [..., K], got "
+            f"{tuple(gain.shape)} and {tuple(weights.shape)}"
+        )
+    if max_iters < 0 or tol < 0:
+        raise UserError("wmmse: max_iters and tol must be >= 0")
+    p_max = torch.as_tensor(p_max, dtype=gain.dtype, device=gain.device).expand_as(weights)
+    noise = torch.as_tensor(noise, dtype=gain.dtype, device=gain.device)
+    tiny = torch.finfo(gain.dtype).tiny
+    direct = torch.diagonal(gain, dim1=-2, dim2=-1).sqrt()  # sqrt(g_kk)
+    v_max = p_max.sqrt()
+    v = v_max.clone()
+    history = []
+    rate = None
+    active = torch.ones(weights.shape[:-1], dtype=torch.bool, device=gain.device)
+    for iteration in range(max_iters + 1):
+        # received[..., k] = sum_j g_jk v_j^2 + sigma^2, shared by the rate and the update
+        received = (v * v).unsqueeze(-2).matmul(gain).squeeze(-2) + noise
+        signal = (direct * v) ** 2
+        new_rate = (weights * torch.log2(received / (received - signal))).sum(dim=-1)
+        if rate is not None:
+            # a frozen problem kept its powers; stop it once the rate moves by less than tol
+            converged = (new_rate - rate).abs() < tol * rate.abs().clamp(min=tiny)
+            active = active & ~converged
+        rate = new_rate
+        if return_history:
+            history.append(rate)
+        if iteration == max_iters or (tol > 0 and not active.any()):
+            break
+        u = direct * v / received
+        mu = 1.0 / (1.0 - u * direct * v).clamp(min=tiny)
+        numerator = weights * mu * u * direct
+        denominator = gain.matmul((weights * mu * u * u).unsqueeze(-1)).squeeze(-1)
+        update = torch.where(numerator > 0, numerator / denominator.clamp(min=tiny), 0.0)
+        v = torch.where(active.unsqueeze(-1), torch.minimum(update, v_max), v)
+    if return_history and len(history) < max_iters + 1:  # converged: the value stays
+        history.extend([rate] * (max_iters + 1 - len(history)))
+    power = v * v
+    return (power, torch.stack(history)) if return_history else power
+
+
+def quantize_power(power: torch.Tensor, levels: torch.Tensor) -> torch.Tensor:
+    """Nearest discrete level in dB (action index); below half the smallest non-zero level -> 0."""
+    nonzero = levels[1:]
+    distance = (torch.log(power.clamp(min=1e-300))[..., None] - torch.log(nonzero)).abs()
+    index = distance.argmin(dim=-1) + 1
+    return torch.where(power < nonzero[0] / 2, torch.zeros_like(index), index)

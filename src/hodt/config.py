@@ -1,0 +1,191 @@
+"""The typed configuration tree.
+
+Every field carries the paper's value as its default (Table I of the paper, or the choice recorded
+in DESIGN.md where the paper is silent), a one-line doc and its allowed range. Presets are data:
+dictionaries of dotted overrides applied on top of the defaults. Invalid values fail at load time
+with a message naming the field and its allowed range.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+from hodt.errors import UserError
+
+
+def param(default, doc: str, *, low=None, high=None, low_open=False, choices=None):
+    """A config field with a doc string and an allowed range (checked by ``validate``)."""
+    meta = {"doc": doc, "low": low, "high": high, "low_open": low_open, "choices": choices}
+    return field(default=default, metadata=meta)
+
+
+@dataclass(frozen=True)
+class TrafficConfig:
+    """Poisson packet traffic and the slot structure (shared by both scenarios)."""
+
+    arrival_rate_pps: float = param(25.0, "Poisson arrival rate per link (packets/s)", low=0.0)
+    packet_bits: float = param(500e3, "packet size M (bits)", low=0.0, low_open=True)
+    bandwidth_hz: float = param(10e6, "bandwidth W (Hz)", low=0.0, low_open=True)
+    slot_ms: float = param(20.0, "slot duration T (ms)", low=0.0, low_open=True)
+    slots: int = param(1000, "episode length (slots)", low=1)
+
+    @property
+    def slot_s(self) -> float:
+        return self.slot_ms / 1e3
+
+
+@dataclass(frozen=True)
+class PowerConfig:
+    """Joint scheduling and power allocation on a hexagonal cellular layout (paper Sec. III-A)."""
+
+    rings: int = param(2, "hexagonal rings around the centre cell (2 -> 19 cells)", low=0, high=8)
+    cell_radius_m: float = param(500.0, "hexagon circumradius R (m)", low=0.0, low_open=True)
+    min_distance_m: float = param(35.0, "minimum AP-user distance (m)", low=1.0)
+    pathloss_intercept_db: float = param(128.1, "path loss at 1 km (dB)")
+    pathloss_slope_db: float = param(37.6, "path loss per decade of distance (dB)", low=0.0)
+    noise_dbm: float = param(-114.0, "receiver noise power sigma^2 (dBm)")
+    doppler_hz: float = param(10.0, "maximum Doppler frequency f_d (Hz)", low=0.0)
+    power_levels: int = param(7, "discrete actions: 0 plus (levels-1) powers", low=2)
+    min_power_dbm: float = param(0.0, "smallest non-zero transmit power (dBm)")
+    max_power_dbm: float = param(23.0, "largest transmit power (dBm)")
+    neighbor_threshold_db: float = param(-8.0, "relative path loss a_j->i / a_i->i for a neighbor (dB)")
+    max_neighbors: int = param(6, "neighbors per agent, strongest first", low=0)
+    traffic: TrafficConfig = field(default_factory=TrafficConfig)
+
+    @property
+    def num_links(self) -> int:
+        return 1 + 3 * self.rings * (self.rings + 1)
+
+
+@dataclass(frozen=True)
+class BaselineConfig:
+    """Parameters of the classical baselines (paper Sec. IV-A)."""
+
+    wmmse_max_iters: int = param(100, "WMMSE iterations at most", low=1)
+    wmmse_tol: float = param(1e-6, "WMMSE stops when the weighted sum-rate changes less (relative)", low=0.0)
+    itlinq_m_db: float = param(25.0, "ITLinQ constant M (dB): INR <= M * SNR^eta", low=0.0)
+    itlinq_eta: float = param(0.5, "ITLinQ exponent eta", low=0.0, high=1.0)
+
+
+@dataclass(frozen=True)
+class EvaluationConfig:
+    """The common held-out evaluation episode(s), scored identically for every method."""
+
+    # Seed 4 is the first seed whose episode is typical of the population: its full-power mean
+    # delay lies within 25% of the mean over 64 episodes (docs/evaluation-episode.md). Seed 0's
+    # episode is a light one (full power 25.8 ms against a population mean of 77 ms).
+    seed: int = param(4, "evaluation seed; its streams are disjoint from every training seed", low=0)
+    episodes: int = param(1, "evaluation episodes (batched)", low=1)
+
+
+@dataclass(frozen=True)
+class Config:
+    """Root of the configuration tree."""
+
+    power: PowerConfig = field(default_factory=PowerConfig)
+    baselines: BaselineConfig = field(default_factory=BaselineConfig)
+    evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {},
+    "quick": {"power.traffic.slots": 200},
+}
+
+
+def _check(path: str, value, meta) -> None:
+    if isinstance(value, float) and not math.isfinite(value):
+        raise UserError(f"config {path}={value} must be a finite number")
+    low, high, choices = meta.get("low"), meta.get("high"), meta.get("choices")
+    if choices is not None and value not in choices:
+        raise UserError(f"config {path}={value!r} must be one of {', '.join(map(str, choices))}")
+    if low is not None and (value < low or (meta.get("low_open") and value == low)):
+        sign = ">" if meta.get("low_open") else ">="
+        raise UserError(f"config {path}={value} must be {sign} {low}")
+    if high is not None and value > high:
+        raise UserError(f"config {path}={value} must be <= {high}")
+
+
+def validate(node, prefix: str = "") -> None:
+    """Check every field of a config tree against its declared range."""
+    for f in dataclasses.fields(node):
+        value = getattr(node, f.name)
+        path = f"{prefix}{f.name}"
+        if dataclasses.is_dataclass(value):
+            validate(value, path + ".")
+        else:
+            _check(path, value, f.metadata)
+    if isinstance(node, PowerConfig) and node.max_power_dbm < node.min_power_dbm:
+        raise UserError(
+            f"config {prefix}max_power_dbm={node.max_power_dbm} must be >= "
+            f"{prefix}min_power_dbm={node.min_power_dbm}"
+        )
+
+
+def _coerce(path: str, target_type, raw):
+    if not isinstance(raw, str):
+        value = raw
+    elif target_type is bool:
+        if raw.lower() not in ("true", "false"):
+            raise UserError(f"config {path} expects true or false, got {raw!r}")
+        return raw.lower() == "true"
+    else:
+        value = raw
+    try:
+        if target_type is int:
+            as_float = float(value)
+            if as_float != int(as_float):
+                raise ValueError
+            return int(as_float)
+        if target_type is float:
+            return float(value)
+    except (TypeError, ValueError):
+        raise UserError(f"config {path} expects a {target_type.__name__}, got {raw!r}") from None
+    return value
+
+
+def override(node, path: str, raw, _prefix: str = ""):
+    """A copy of ``node`` with the dotted field ``path`` set to ``raw`` (a string or a value)."""
+    head, _, rest = path.partition(".")
+    names = {f.name: f for f in dataclasses.fields(node)}
+    if head not in names:
+        where = _prefix.rstrip(".") or "config"
+        raise UserError(f"unknown config field {_prefix}{head!r}; {where} has {', '.join(sorted(names))}")
+    current = getattr(node, head)
+    if rest:
+        if not dataclasses.is_dataclass(current):
+            raise UserError(f"config field {_prefix}{head} has no sub-field {rest!r}")
+        return dataclasses.replace(node, **{head: override(current, rest, raw, f"{_prefix}{head}.")})
+    if dataclasses.is_dataclass(current):
+        raise UserError(f"config field {_prefix}{head} is a section; set one of its fields")
+    field_type = type(names[head].default)
+    return dataclasses.replace(node, **{head: _coerce(_prefix + head, field_type, raw)})
+
+
+def load(preset: str = "paper", overrides: dict[str, Any] | None = None) -> Config:
+    """The default tree, with a preset and then explicit overrides applied, validated."""
+    if preset not in PRESETS:
+        raise UserError(f"unknown preset {preset!r}; expected one of {', '.join(PRESETS)}")
+    config = Config()
+    for path, value in {**PRESETS[preset], **(overrides or {})}.items():
+        config = override(config, path, value)
+    validate(config)
+    return config
+
+
+def parse_assignments(items: list[str]) -> dict[str, str]:
+    """``["a.b=1", ...]`` -> ``{"a.b": "1"}`` for the CLI's ``--set``."""
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise UserError(f"--set expects FIELD=VALUE (e.g. power.traffic.slots=200), got {item!r}")
+        out[key.strip()] = value.strip()
+    return out
+
+
+def to_dict(node) -> dict:
+    return dataclasses.asdict(node)

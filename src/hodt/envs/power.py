@@ -1,0 +1,208 @@
+"""Joint scheduling and power allocation on a hexagonal cellular layout (paper Sec. III-A).
+
+K = 1 + 3 r (r + 1) pointy-top hexagonal cells (r rings around the centre), one AP and one user
+per cell; every AP transmits to its own user on a shared channel. Gains are
+``gain[e, j, k] = alpha_{j->k} |beta_{j->k}|^2``, transmitter j to receiver k, with path loss
+alpha fixed per episode and Rayleigh fading beta following the Gauss-Markov process
+``beta_t = rho beta_{t-1} + sqrt(1 - rho^2) e_t``, ``rho = J0(2 pi f_d T)``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from hodt.config import PowerConfig
+from hodt.envs.base import BatchedEnv, Observation, gather_neighbors, neighbor_table
+from hodt.envs.seeding import ChunkedDraws, generators
+
+# Slots of fading innovations drawn per generator call (fixed: realizations never depend on E).
+FADING_CHUNK = 50
+OWN_FEATURES = (
+    "direct_gain",
+    "previous_power_w",
+    "backlog_bits",
+    "previous_interference_plus_noise_w",
+    "previous_spectral_efficiency",
+)
+
+
+def dbm_to_watt(dbm):
+    return 10.0 ** ((dbm - 30.0) / 10.0)
+
+
+def hex_centers(rings: int, cell_radius: float) -> torch.Tensor:
+    """AP positions (K, 2) of a pointy-top hexagonal grid: centre first, then ring by ring."""
+    cells = []
+    for q in range(-rings, rings + 1):
+        for r in range(-rings, rings + 1):
+            ring = max(abs(q), abs(r), abs(q + r))
+            if ring <= rings:
+                x = math.sqrt(3.0) * cell_radius * (q + r / 2.0)
+                y = 1.5 * cell_radius * r
+                cells.append((ring, math.atan2(y, x) % (2 * math.pi), x, y))
+    cells.sort(key=lambda c: (c[0], round(c[1], 9)))
+    return torch.tensor([(c[2], c[3]) for c in cells], dtype=torch.float64)
+
+
+def inside_hexagon(offset: torch.Tensor, cell_radius: float) -> torch.Tensor:
+    """Whether offsets (..., 2) from a cell centre lie in the pointy-top hexagon of circumradius R."""
+    x, y = offset[..., 0].abs(), offset[..., 1].abs()
+    return (x <= math.sqrt(3.0) / 2.0 * cell_radius) & (y <= cell_radius - x / math.sqrt(3.0))
+
+
+def drop_users(config: PowerConfig, generator: torch.Generator) -> torch.Tensor:
+    """User offsets (K, 2) from their APs, uniform in the cell and at least min_distance_m away."""
+    K, R = config.num_links, config.cell_radius_m
+    offsets = torch.zeros(K, 2, dtype=torch.float64)
+    missing = torch.ones(K, dtype=torch.bool)
+    half_width = math.sqrt(3.0) / 2.0 * R
+    scale = torch.tensor([half_width, R], dtype=torch.float64)
+    while missing.any():  # rejection sampling; one pass suffices with overwhelming probability
+        candidates = (torch.rand(K, 64, 2, generator=generator, dtype=torch.float64) * 2 - 1) * scale
+        ok = inside_hexagon(candidates, R) & (candidates.norm(dim=-1) >= config.min_distance_m)
+        first = ok.float().argmax(dim=1)
+        found = ok.any(dim=1) & missing
+        offsets[found] = candidates[found, first[found]]
+        missing &= ~found
+    return offsets
+
+
+def path_loss_gain(config: PowerConfig, distance_m: torch.Tensor) -> torch.Tensor:
+    """Linear large-scale gain alpha of 128.1 + 37.6 log10(d / km) dB."""
+    loss_db = config.pathloss_intercept_db + config.pathloss_slope_db * torch.log10(distance_m / 1e3)
+    return 10.0 ** (-loss_db / 10.0)
+
+
+def fading_correlation(config: PowerConfig) -> float:
+    """rho = J0(2 pi f_d T)."""
+    argument = torch.tensor(2 * math.pi * config.doppler_hz * config.traffic.slot_s, dtype=torch.float64)
+    return float(torch.special.bessel_j0(argument))
+
+
+def power_levels_w(config: PowerConfig) -> torch.Tensor:
+    """The action set: 0 and (levels - 1) powers equally spaced in dB from min to max (W)."""
+    steps = config.power_levels - 2
+    if steps == 0:
+        nonzero = torch.tensor([config.max_power_dbm], dtype=torch.float64)
+    else:
+        fraction = torch.arange(steps + 1, dtype=torch.float64) / steps
+        nonzero = config.min_power_dbm + (config.max_power_dbm - config.min_power_dbm) * fraction
+    return torch.cat([torch.zeros(1, dtype=torch.float64), dbm_to_watt(nonzero)])
+
+
+def fading_innovations(
+    config: PowerConfig, purpose: str, seed: int, episodes: list[int], device: torch.device
+) -> ChunkedDraws:
+    """CN(0, 1) draws (E, K, K, 2) [real, imaginary] per slot; the first draw is beta_{-1}."""
+    K = config.num_links
+
+    def draw(generator, chunk):
+        return torch.randn(chunk, K, K, 2, generator=generator, dtype=torch.float64) * math.sqrt(0.5)
+
+    return ChunkedDraws(generators(purpose, seed, episodes, "fading"), draw, FADING_CHUNK, device)
+
+
+@dataclass
+class PowerState:
+    """Global information handed explicitly to genie baselines (never to local policies)."""
+
+    gain: torch.Tensor  # (E, K, K) this slot, transmitter j -> receiver k
+    previous_gain: torch.Tensor  # (E, K, K) last slot's
+    backlog: torch.Tensor  # (E, K) bits after arrivals
+    noise_w: float
+    power_levels_w: torch.Tensor  # (A,)
+
+
+class PowerEnv(BatchedEnv):
+    """Batched joint scheduling + power allocation: actions index ``power_levels_w``."""
+
+    def __init__(
+        self,
+        config: PowerConfig,
+        purpose: str = "evaluation",
+        seed: int = 0,
+        episodes: list[int] | range = (0,),
+        device: torch.device | str = "cpu",
+    ):
+        super().__init__(config.traffic, config.num_links, purpose, seed, list(episodes), device)
+        self.config = config
+        self.num_actions = config.power_levels
+        self.noise_w = float(dbm_to_watt(torch.tensor(config.noise_dbm, dtype=torch.float64)))
+        self.rho = fading_correlation(config)
+        self.levels = power_levels_w(config).to(self.device)
+        self.ap_xy = hex_centers(config.rings, config.cell_radius_m)  # (K, 2)
+
+    def _reset_channel(self) -> None:
+        c, device = self.config, self.device
+        layout = generators(self.purpose, self.seed, self.episode_ids, "layout")
+        offsets = torch.stack([drop_users(c, g) for g in layout])  # (E, K, 2)
+        self.user_xy = self.ap_xy + offsets
+        # distance[e, j, k]: AP j to user k
+        distance = (self.ap_xy[None, :, None, :] - self.user_xy[:, None, :, :]).norm(dim=-1)
+        self.distance = distance.to(device)
+        self.path_gain = path_loss_gain(c, self.distance)  # alpha (E, K, K)
+        direct = torch.diagonal(self.path_gain, dim1=1, dim2=2)  # (E, K)
+        relative = self.path_gain / direct[:, None, :]  # [e, j, i] = alpha_{j->i} / alpha_{i->i}
+        threshold = 10.0 ** (c.neighbor_threshold_db / 10.0)
+        eye = torch.eye(self.num_agents, dtype=torch.bool, device=device)
+        coupled = (relative > threshold).transpose(1, 2)  # [e, i, j]: j interferes with i
+        adjacent = (coupled | coupled.transpose(1, 2)) & ~eye
+        strength = torch.maximum(relative, relative.transpose(1, 2))
+        index, mask = neighbor_table(adjacent, strength, c.max_neighbors)
+        # Keep only mutual choices, so the relation stays symmetric after the cap.
+        chosen = torch.zeros_like(adjacent)
+        rows = torch.where(mask, index, 0)
+        chosen.scatter_(2, rows, mask)
+        index, mask = neighbor_table(chosen & chosen.transpose(1, 2), strength, c.max_neighbors)
+        self.neighbor_index, self.neighbor_mask = index, mask
+        self._fading = fading_innovations(c, self.purpose, self.seed, self.episode_ids, device)
+        self._beta = self._fading.next()  # beta_{-1}
+        self.previous_gain = self._gain()
+        self._advance_fading()
+        self.gain = self._gain()
+        E, K = self.num_episodes, self.num_agents
+        self.previous_power = torch.zeros(E, K, dtype=torch.float64, device=device)
+        self.previous_interference = torch.full((E, K), self.noise_w, dtype=torch.float64, device=device)
+        self.previous_se = torch.zeros(E, K, dtype=torch.float64, device=device)
+
+    def _gain(self) -> torch.Tensor:
+        return self.path_gain * (self._beta * self._beta).sum(dim=-1)
+
+    def _advance_fading(self) -> None:
+        self._beta = self.rho * self._beta + math.sqrt(1.0 - self.rho**2) * self._fading.next()
+
+    def _advance_channel(self) -> None:
+        self.previous_gain = self.gain
+        self._advance_fading()
+        self.gain = self._gain()
+
+    def powers(self, actions: torch.Tensor, active: torch.Tensor) -> torch.Tensor:
+        return self.levels[actions] * active
+
+    def _transmit(self, actions, active):
+        power = self.powers(actions, active)  # (E, K)
+        received = torch.einsum("ejk,ej->ek", self.gain, power)
+        signal = torch.diagonal(self.gain, dim1=1, dim2=2) * power
+        interference = received - signal + self.noise_w
+        se = torch.log2(1.0 + signal / interference)
+        self.previous_power, self.previous_interference, self.previous_se = power, interference, se
+        return se
+
+    def _observe(self) -> Observation:
+        own = torch.stack(
+            [
+                torch.diagonal(self.gain, dim1=1, dim2=2),
+                self.previous_power,
+                self.backlog,
+                self.previous_interference,
+                self.previous_se,
+            ],
+            dim=-1,
+        )  # (E, K, 5)
+        return Observation(own, gather_neighbors(own, self.neighbor_index), self.neighbor_mask, self.slot)
+
+    def global_state(self) -> PowerState:
+        return PowerState(self.gain, self.previous_gain, self.backlog, self.noise_w, self.levels)

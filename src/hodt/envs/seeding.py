@@ -1,0 +1,71 @@
+"""Seeds for the independent random streams of every episode.
+
+Every episode draws its layout, fading, arrivals and mobility from its own generator, derived from
+``(purpose, seed, episode, stream)`` with NumPy's ``SeedSequence``. The purpose is part of the
+derivation key, so evaluation, dataset and exploration episodes can never share a realization,
+whatever integer seeds the user picks: disjointness holds by construction, not by convention.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from hodt.errors import UserError
+
+PURPOSES = ("evaluation", "dataset", "exploration", "policy")
+STREAMS = ("layout", "fading", "arrivals", "mobility", "actions")
+
+
+def stream_seed(purpose: str, seed: int, episode: int, stream: str) -> int:
+    """A 63-bit seed for one random stream of one episode."""
+    if purpose not in PURPOSES:
+        raise UserError(f"unknown seed purpose {purpose!r}; expected one of {', '.join(PURPOSES)}")
+    if stream not in STREAMS:
+        raise UserError(f"unknown random stream {stream!r}; expected one of {', '.join(STREAMS)}")
+    if seed < 0 or episode < 0:
+        raise UserError(f"seeds and episode indices must be >= 0, got seed={seed}, episode={episode}")
+    sequence = np.random.SeedSequence(
+        entropy=seed, spawn_key=(PURPOSES.index(purpose), episode, STREAMS.index(stream))
+    )
+    return int(sequence.generate_state(1, dtype=np.uint64)[0] >> np.uint64(1))
+
+
+def generators(purpose: str, seed: int, episodes: range | list[int], stream: str) -> list:
+    """One CPU ``torch.Generator`` per episode for ``stream``.
+
+    Generators live on the CPU so that an episode's realization is bit-identical on every device.
+    """
+    out = []
+    for episode in episodes:
+        generator = torch.Generator(device="cpu")
+        generator.manual_seed(stream_seed(purpose, seed, episode, stream))
+        out.append(generator)
+    return out
+
+
+class ChunkedDraws:
+    """Per-episode random draws served slot by slot, generated a fixed chunk of slots at a time.
+
+    Drawing each episode's slots in chunks (one generator call per episode per ``chunk`` slots)
+    keeps the per-slot cost independent of the number of episodes, while every episode's sequence
+    depends only on its own seed: the same episode gives the same numbers alone or in any batch.
+    """
+
+    def __init__(self, gens: list, draw, chunk: int, device: torch.device):
+        self._gens = gens
+        self._draw = draw  # draw(generator, chunk) -> tensor (chunk, ...)
+        self._chunk = chunk
+        self._device = device
+        self._buffer: torch.Tensor | None = None
+        self._position = chunk
+
+    def next(self) -> torch.Tensor:
+        """The next slot's draw, stacked over episodes: (E, ...)."""
+        if self._position == self._chunk:
+            stacked = torch.stack([self._draw(g, self._chunk) for g in self._gens], dim=1)
+            self._buffer = stacked.to(self._device)  # (chunk, E, ...)
+            self._position = 0
+        value = self._buffer[self._position]
+        self._position += 1
+        return value

@@ -1,0 +1,127 @@
+"""Poisson packet traffic, FIFO bit queues and exact per-packet delays (both scenarios).
+
+Timing model (DESIGN.md): slot ``t`` spans ``[t T, (t+1) T)``. Packets of ``M`` bits arrive at the
+start of their arrival slot. In slot ``t`` a link serves its backlog at the constant rate
+``C_t W`` bits/s until the slot ends or the queue empties, and a packet leaves at the instant its
+last bit is served, so delays have sub-slot resolution.
+
+State is kept as cumulative counts per link in float64: arrived bits ``A_t = N_t M`` (``N_t`` the
+cumulative packet count, exact) and served bits ``S_t = min(A_t, S_{t-1} + C_t W T)``. Because a
+queue that empties sets ``S_t`` to the exact value ``A_t``, packet ``n`` leaves in the first slot
+with ``S_t >= n M`` with no rounding ambiguity, and delays follow after the episode from two sorted
+searches per link, with no loop over packets:
+
+    arrival slot    a_n = min{t : N_t >= n}
+    departure slot  c_n = min{t : S_t >= n M}
+    delay           (c_n - a_n) T + (n M - S_{c_n - 1}) / (C_{c_n} W)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from hodt.config import TrafficConfig
+from hodt.envs.seeding import ChunkedDraws, generators
+
+# Slots of arrivals drawn per generator call; fixed so that realizations never depend on batching.
+ARRIVAL_CHUNK = 100
+
+
+def poisson_arrivals(
+    traffic: TrafficConfig, num_links: int, purpose: str, seed: int, episodes: list[int], device: torch.device
+) -> ChunkedDraws:
+    """Per-slot packet arrival counts zeta (E, K), one seeded stream per episode."""
+    mean = torch.full(
+        (ARRIVAL_CHUNK, num_links), traffic.arrival_rate_pps * traffic.slot_s, dtype=torch.float64
+    )
+
+    def draw(generator, _chunk):
+        return torch.poisson(mean, generator=generator)
+
+    return ChunkedDraws(generators(purpose, seed, episodes, "arrivals"), draw, ARRIVAL_CHUNK, device)
+
+
+@dataclass
+class PacketDelays:
+    """Delays of delivered packets, flattened over episodes and links."""
+
+    delay_s: torch.Tensor  # (P,) seconds
+    episode: torch.Tensor  # (P,) episode index within the batch
+    link: torch.Tensor  # (P,) link index
+    arrival_slot: torch.Tensor  # (P,)
+    undelivered: torch.Tensor  # (E,) packets still queued (fully or partly) at the end
+
+
+class BitQueues:
+    """Batched FIFO queues in bits for E episodes x K links, with a record for delay accounting."""
+
+    def __init__(self, traffic: TrafficConfig, episodes: int, links: int, device: torch.device):
+        self.traffic = traffic
+        self.packet_bits = traffic.packet_bits
+        self.slot_bits_per_se = traffic.bandwidth_hz * traffic.slot_s  # bits per (bit/s/Hz) per slot
+        shape = (episodes, links)
+        self.arrived_packets = torch.zeros(shape, dtype=torch.float64, device=device)
+        self.served_bits = torch.zeros(shape, dtype=torch.float64, device=device)
+        slots = traffic.slots
+        # Per-slot record (T, E, K): cumulative packets, cumulative served bits, service rate.
+        self._cum_packets = torch.zeros((slots, *shape), dtype=torch.float64, device=device)
+        self._cum_served = torch.zeros((slots, *shape), dtype=torch.float64, device=device)
+        self._rate = torch.zeros((slots, *shape), dtype=torch.float64, device=device)
+        self.slot = 0
+
+    @property
+    def backlog(self) -> torch.Tensor:
+        """Queued bits (E, K): after arrivals within a slot, end-of-slot q_t after ``serve``."""
+        return self.arrived_packets * self.packet_bits - self.served_bits
+
+    def arrive(self, packets: torch.Tensor) -> None:
+        """Add zeta_t packets (E, K) at the start of the current slot."""
+        self.arrived_packets += packets
+
+    def serve(self, spectral_efficiency: torch.Tensor) -> torch.Tensor:
+        """Serve the current slot at C_t (E, K) bit/s/Hz; returns bits served (E, K)."""
+        arrived_bits = self.arrived_packets * self.packet_bits
+        before = self.served_bits
+        self.served_bits = torch.minimum(arrived_bits, before + spectral_efficiency * self.slot_bits_per_se)
+        t = self.slot
+        self._cum_packets[t] = self.arrived_packets
+        self._cum_served[t] = self.served_bits
+        self._rate[t] = spectral_efficiency * self.traffic.bandwidth_hz
+        self.slot += 1
+        return self.served_bits - before
+
+    def delays(self) -> PacketDelays:
+        """Exact delays of every packet delivered in the slots served so far."""
+        slots = self.slot
+        E, K = self.arrived_packets.shape
+        device = self.arrived_packets.device
+        cum_packets = self._cum_packets[:slots].permute(1, 2, 0).reshape(E * K, slots)
+        cum_served = self._cum_served[:slots].permute(1, 2, 0).reshape(E * K, slots)
+        rate = self._rate[:slots].permute(1, 2, 0).reshape(E * K, slots)
+        delivered = torch.floor(cum_served[:, -1] / self.packet_bits)  # exact: see module doc
+        total = cum_packets[:, -1]
+        max_packets = int(delivered.max().item()) if delivered.numel() else 0
+        undelivered = (total - delivered).reshape(E, K).sum(dim=1)
+        if max_packets == 0:
+            empty = torch.zeros(0, device=device)
+            return PacketDelays(empty, empty.long(), empty.long(), empty.long(), undelivered)
+        n = torch.arange(1, max_packets + 1, dtype=torch.float64, device=device)
+        n = n.expand(E * K, max_packets).contiguous()  # packet numbers per link
+        valid = n <= delivered[:, None]
+        arrival = torch.searchsorted(cum_packets.contiguous(), n, side="left")
+        target_bits = n * self.packet_bits
+        departure = torch.searchsorted(cum_served.contiguous(), target_bits, side="left")
+        departure = departure.clamp(max=slots - 1)
+        served_before = torch.where(
+            departure > 0,
+            torch.gather(cum_served, 1, (departure - 1).clamp(min=0)),
+            torch.zeros_like(target_bits),
+        )
+        departure_rate = torch.gather(rate, 1, departure)
+        within = (target_bits - served_before) / departure_rate.clamp(min=1e-300)
+        delay = (departure - arrival).to(torch.float64) * self.traffic.slot_s + within
+        rows = torch.arange(E * K, device=device)[:, None].expand_as(n)
+        delay, rows, arrival = delay[valid], rows[valid], arrival[valid]
+        return PacketDelays(delay, rows // K, rows % K, arrival, undelivered)

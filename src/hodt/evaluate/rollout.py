@@ -1,0 +1,57 @@
+"""Roll a policy through a batched simulator and summarize packet delays."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+
+from hodt.baselines.policy import act
+from hodt.envs.traffic import PacketDelays
+
+
+@dataclass
+class EpisodeResult:
+    delays: PacketDelays
+    returns: torch.Tensor  # (E, K) sum of r_k over the episode
+    actions: torch.Tensor  # (T, E, K)
+
+
+def rollout(env, policy, on_slot: Callable[[int], None] | None = None) -> EpisodeResult:
+    """Run ``policy`` for one full episode of every environment in the batch."""
+    observation = env.reset()
+    returns = torch.zeros(env.num_episodes, env.num_agents, dtype=torch.float64, device=env.device)
+    actions = []
+    done = False
+    while not done:
+        action = act(policy, env, observation)
+        step = env.step(action)
+        returns += step.reward
+        actions.append(action)
+        observation, done = step.observation, step.done
+        if on_slot is not None:
+            on_slot(env.slot)
+    return EpisodeResult(env.delays(), returns, torch.stack(actions))
+
+
+def delay_stats(delays: PacketDelays) -> dict:
+    """Mean, 90th and 99th percentile delay (ms) over all delivered packets, pooled."""
+    ms = delays.delay_s.double() * 1e3
+    if ms.numel() == 0:
+        nan = float("nan")
+        return {
+            "mean_ms": nan,
+            "p90_ms": nan,
+            "p99_ms": nan,
+            "delivered": 0,
+            "undelivered": int(delays.undelivered.sum()),
+        }
+    quantiles = torch.quantile(ms.cpu(), torch.tensor([0.9, 0.99], dtype=torch.float64))
+    return {
+        "mean_ms": float(ms.mean()),
+        "p90_ms": float(quantiles[0]),
+        "p99_ms": float(quantiles[1]),
+        "delivered": int(ms.numel()),
+        "undelivered": int(delays.undelivered.sum()),
+    }

@@ -1,0 +1,36 @@
+"""The registry of scenarios: how to build each simulator and its baselines by name."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from hodt.baselines.power import POWER_METHODS, make_power_policy
+from hodt.config import Config
+from hodt.envs.power import PowerEnv
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    make_env: Callable  # (config, purpose, seed, episodes, device) -> BatchedEnv
+    methods: tuple[str, ...]
+    make_policy: Callable  # (name, env, config, seed) -> policy
+    complementary_delay_plot: bool  # CCDF on log axes (power) or CDF (beam), as in the paper
+    slots_field: str  # dotted config path of the episode length
+
+
+def _power_env(config: Config, purpose: str, seed: int, episodes, device):
+    return PowerEnv(config.power, purpose, seed, episodes, device)
+
+
+SCENARIOS = {
+    "power": Scenario(
+        name="power",
+        make_env=_power_env,
+        methods=POWER_METHODS,
+        make_policy=lambda name, env, config, seed: make_power_policy(name, env, config.baselines, seed),
+        complementary_delay_plot=True,
+        slots_field="power.traffic.slots",
+    ),
+}

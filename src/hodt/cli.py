@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import sys
-from enum import Enum
+from enum import StrEnum
 from pathlib import Path
 from typing import Annotated
 
@@ -23,7 +23,7 @@ app = typer.Typer(
 )
 
 
-class ScenarioName(str, Enum):
+class ScenarioName(StrEnum):
     power = "power"
 
 
@@ -99,7 +99,8 @@ def main(argv: list[str] | None = None) -> int:
         print("hodt: aborted", file=sys.stderr)
         return 130
     except typer.TyperException as error:  # bad flag or value, as reported by the parser
-        message = " ".join(getattr(error, "format_message", lambda: str(error))().split())
+        format_message = getattr(error, "format_message", None)
+        message = " ".join((format_message() if format_message else str(error)).split())
         if message:  # an empty message is the help page shown for a bare `hodt`
             print(f"hodt: error: {message}", file=sys.stderr)
         return 2

@@ -25,6 +25,7 @@ app = typer.Typer(
 
 class ScenarioName(StrEnum):
     power = "power"
+    beam = "beam"
 
 
 def resolve_device(name: str) -> torch.device:

@@ -60,6 +60,37 @@ class PowerConfig:
         return 1 + 3 * self.rings * (self.rings + 1)
 
 
+def _beam_traffic() -> TrafficConfig:
+    return TrafficConfig(arrival_rate_pps=10.0)
+
+
+@dataclass(frozen=True)
+class BeamConfig:
+    """Coordinated beamforming in a ring of inward-facing sectors (paper Sec. III-B, IV-B)."""
+
+    aps: int = param(6, "APs on the ring (at the vertices of a regular polygon)", low=3, high=12)
+    inter_site_distance_m: float = param(200.0, "distance between adjacent APs (m)", low=1.0)
+    cell_radius_m: float = param(160.0, "cell radius R (m)", low=1.0)
+    sector_width_deg: float = param(120.0, "sector width (deg)", low=1.0, high=360.0)
+    beams: int = param(8, "beams B in the codebook; the action set adds silence", low=1)
+    beam_width_deg: float = param(15.0, "3 dB width of each beam (deg)", low=0.1)
+    sidelobe_floor_db: float = param(30.0, "side-lobe floor below the beam peak (dB)", low=0.0)
+    pathloss_exponent: float = param(2.0, "path-loss exponent", low=0.0)
+    edge_snr_db: float = param(10.0, "SNR at distance R that calibrates the noise (dB)")
+    snr_reference: str = param("omni", "what edge_snr_db refers to: omni antenna or beam peak",
+                               choices=("omni", "beam_peak"))
+    users: str = param("edge_band", "user placement: narrow cell-edge band, or the whole cell",
+                       choices=("edge_band", "cell"))
+    band_half_width_deg: float = param(3.0, "edge band: half-width around boresight (deg)", low=0.0)
+    band_inner_fraction: float = param(0.9, "edge band: inner radius as a fraction of R", low=0.0,
+                                       high=1.0)
+    min_distance_m: float = param(10.0, "whole-cell placement: minimum AP-user distance (m)", low=0.0)
+    step_deg: float = param(1.0, "random walk: angular step std (deg per slot)", low=0.0)
+    step_m: float = param(1.0, "random walk: radial step std (m per slot)", low=0.0)
+    reward_offset_bits: float = param(0.0, "per-agent utility offset u_0 in u_k = u_0 - q_k (bits)")
+    traffic: TrafficConfig = field(default_factory=_beam_traffic)
+
+
 @dataclass(frozen=True)
 class BaselineConfig:
     """Parameters of the classical baselines (paper Sec. IV-A)."""
@@ -68,6 +99,7 @@ class BaselineConfig:
     wmmse_tol: float = param(1e-6, "WMMSE stops when the weighted sum-rate changes less (relative)", low=0.0)
     itlinq_m_db: float = param(25.0, "ITLinQ constant M (dB): INR <= M * SNR^eta", low=0.0)
     itlinq_eta: float = param(0.5, "ITLinQ exponent eta", low=0.0, high=1.0)
+    descent_max_sweeps: int = param(50, "coordinate descent: Gauss-Seidel sweeps at most", low=1)
 
 
 @dataclass(frozen=True)
@@ -86,13 +118,14 @@ class Config:
     """Root of the configuration tree."""
 
     power: PowerConfig = field(default_factory=PowerConfig)
+    beam: BeamConfig = field(default_factory=BeamConfig)
     baselines: BaselineConfig = field(default_factory=BaselineConfig)
     evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
 
 
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
-    "quick": {"power.traffic.slots": 200},
+    "quick": {"power.traffic.slots": 200, "beam.traffic.slots": 200},
 }
 
 
@@ -161,7 +194,8 @@ def override(node, path: str, raw, _prefix: str = ""):
         return dataclasses.replace(node, **{head: override(current, rest, raw, f"{_prefix}{head}.")})
     if dataclasses.is_dataclass(current):
         raise UserError(f"config field {_prefix}{head} is a section; set one of its fields")
-    field_type = type(names[head].default)
+    default = names[head].default
+    field_type = type(default) if default is not dataclasses.MISSING else str
     return dataclasses.replace(node, **{head: _coerce(_prefix + head, field_type, raw)})
 
 

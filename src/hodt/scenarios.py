@@ -5,8 +5,10 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from hodt.baselines.beam import BEAM_METHODS, make_beam_policy
 from hodt.baselines.power import POWER_METHODS, make_power_policy
 from hodt.config import Config
+from hodt.envs.beam import BeamEnv
 from hodt.envs.power import PowerEnv
 
 
@@ -18,10 +20,15 @@ class Scenario:
     make_policy: Callable  # (name, env, config, seed) -> policy
     complementary_delay_plot: bool  # CCDF on log axes (power) or CDF (beam), as in the paper
     slots_field: str  # dotted config path of the episode length
+    section: str  # the config section of the scenario
 
 
 def _power_env(config: Config, purpose: str, seed: int, episodes, device):
     return PowerEnv(config.power, purpose, seed, episodes, device)
+
+
+def _beam_env(config: Config, purpose: str, seed: int, episodes, device):
+    return BeamEnv(config.beam, purpose, seed, episodes, device)
 
 
 SCENARIOS = {
@@ -32,5 +39,15 @@ SCENARIOS = {
         make_policy=lambda name, env, config, seed: make_power_policy(name, env, config.baselines, seed),
         complementary_delay_plot=True,
         slots_field="power.traffic.slots",
+        section="power",
+    ),
+    "beam": Scenario(
+        name="beam",
+        make_env=_beam_env,
+        methods=BEAM_METHODS,
+        make_policy=lambda name, env, config, seed: make_beam_policy(name, env, config.baselines, seed),
+        complementary_delay_plot=False,
+        slots_field="beam.traffic.slots",
+        section="beam",
     ),
 }

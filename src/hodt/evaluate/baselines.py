@@ -11,67 +11,65 @@ from rich.table import Table
 
 from hodt.config import Config
 from hodt.evaluate.rollout import delay_stats, rollout
-from hodt.report.figures import delay_distribution
+from hodt.report.figures import beam_deployment, delay_distribution
 from hodt.scenarios import Scenario
 
 
-def run_baselines(
-    config: Config, scenario: Scenario, methods: list[str], device, out: Path, console: Console
-) -> dict:
+def _optimality(policy) -> dict:
+    """How often coordinate descent reached the exhaustive optimum (the Exhaustive policy counts)."""
+    return {
+        "slots": policy.slots,
+        "optimal_slots": policy.optimal_slots,
+        "share": policy.optimal_slots / max(policy.slots, 1),
+        "contested_slots": policy.contested,
+        "contested_share": policy.contested_optimal / max(policy.contested, 1),
+    }
+
+
+def run_baselines(config: Config, scenario: Scenario, methods: list[str], device, out: Path,
+                  console: Console) -> dict:
     seed, episodes = config.evaluation.seed, config.evaluation.episodes
-    results, delays_ms = {}, {}
-    progress = Progress(
-        TextColumn("{task.description:<14}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-        console=console,
-        transient=False,
-    )
+    summary = {"scenario": scenario.name, "seed": seed, "episodes": episodes,
+               "slots": getattr(config, scenario.section).traffic.slots, "methods": {}}
+    delays_ms = {}
+    progress = Progress(TextColumn("{task.description:<18}"), BarColumn(), MofNCompleteColumn(),
+                        TimeElapsedColumn(), console=console)
     with progress:
         for name in methods:
             env = scenario.make_env(config, "evaluation", seed, range(episodes), device)
             policy = scenario.make_policy(name, env, config, seed)
             task = progress.add_task(name, total=env.traffic.slots)
             result = rollout(env, policy, on_slot=lambda slot, t=task: progress.update(t, completed=slot))
-            results[name] = delay_stats(result.delays)
+            summary["methods"][name] = delay_stats(result.delays)
             delays_ms[name] = (result.delays.delay_s * 1e3).cpu().numpy()
-    slots = config.power.traffic.slots if scenario.name == "power" else config.beam.traffic.slots
-    summary = {
-        "scenario": scenario.name,
-        "seed": seed,
-        "episodes": episodes,
-        "slots": slots,
-        "methods": results,
-    }
+            if hasattr(policy, "optimal_slots"):
+                summary["coordinate_descent_optimality"] = _optimality(policy)
     out.mkdir(parents=True, exist_ok=True)
     tmp = out / "baselines.json.tmp"
     tmp.write_text(json.dumps(summary, indent=2) + "\n")
     tmp.replace(out / "baselines.json")
-    kind = "CCDF" if scenario.complementary_delay_plot else "CDF"
-    delay_distribution(
-        delays_ms,
-        out / f"delay_{kind.lower()}.png",
-        complementary=scenario.complementary_delay_plot,
-        title=f"{scenario.name}: packet delay {kind} (seed {seed}, {episodes} episode(s))",
-    )
+    kind = "ccdf" if scenario.complementary_delay_plot else "cdf"
+    title = f"{scenario.name}: packet delay {kind.upper()} (seed {seed}, {episodes} episode(s))"
+    delay_distribution(delays_ms, out / f"delay_{kind}.png",
+                       complementary=scenario.complementary_delay_plot, title=title)
+    if scenario.name == "beam":
+        beam_deployment(config.beam, seed, out / "deployment.png")
     return summary
 
 
 def print_table(summary: dict, console: Console) -> None:
-    table = Table(
-        title=f"{summary['scenario']}: packet delay (ms), evaluation seed {summary['seed']}, "
-        f"{summary['episodes']} episode(s) x {summary['slots']} slots"
-    )
+    table = Table(title=f"{summary['scenario']}: packet delay (ms), evaluation seed {summary['seed']}, "
+                        f"{summary['episodes']} episode(s) x {summary['slots']} slots")
     for column in ("method", "mean", "90th pct.", "99th pct.", "delivered", "undelivered"):
         table.add_column(column, justify="left" if column == "method" else "right")
     for name, row in summary["methods"].items():
-        table.add_row(
-            name,
-            f"{row['mean_ms']:.1f}",
-            f"{row['p90_ms']:.1f}",
-            f"{row['p99_ms']:.1f}",
-            str(row["delivered"]),
-            str(row["undelivered"]),
-        )
+        table.add_row(name, f"{row['mean_ms']:.1f}", f"{row['p90_ms']:.1f}", f"{row['p99_ms']:.1f}",
+                      str(row["delivered"]), str(row["undelivered"]))
     console.print(table)
+    optimality = summary.get("coordinate_descent_optimality")
+    if optimality:
+        console.print("coordinate descent reached the exhaustive optimum in "
+                      f"{optimality['optimal_slots']} of "
+                      f"{optimality['slots']} slots ({100 * optimality['share']:.1f}%), and in "
+                      f"{100 * optimality['contested_share']:.1f}% of the {optimality['contested_slots']} "
+                      "slots where at least two APs had traffic")

@@ -44,3 +44,45 @@ def delay_distribution(
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
     _save(fig, path)
+
+
+def beam_deployment(config, seed: int, path: Path) -> None:
+    """The ring: APs, sectors, the beam codebook of one AP, the user region and a sample drop."""
+    import math
+
+    from hodt.envs.beam import BeamEnv, beam_centers_deg, placement_bounds
+
+    env = BeamEnv(config, "evaluation", seed, [0])
+    env.reset()
+    fig, ax = plt.subplots(figsize=(6.4, 6.4))
+    (angle_low, angle_high), (dist_low, dist_high) = placement_bounds(config)
+    half = config.sector_width_deg / 2
+    for k in range(config.aps):
+        x, y = env.ap_xy[k].tolist()
+        boresight = math.degrees(float(env.boresight[k]))
+        sector = np.radians(np.linspace(boresight - half, boresight + half, 60))
+        r = config.cell_radius_m
+        ax.fill(np.r_[x, x + r * np.cos(sector), x], np.r_[y, y + r * np.sin(sector), y],
+                alpha=0.08, color=f"C{k}")
+        band = np.radians(np.linspace(boresight + angle_low, boresight + angle_high, 20))
+        ax.fill(np.r_[x + dist_low * np.cos(band), x + dist_high * np.cos(band[::-1])],
+                np.r_[y + dist_low * np.sin(band), y + dist_high * np.sin(band[::-1])],
+                color=f"C{k}", alpha=0.5)
+        ax.plot(x, y, "^", color=f"C{k}", markersize=10)
+        ax.annotate(f"AP {k}", (x, y), textcoords="offset points", xytext=(6, 6), fontsize=8)
+        ux, uy = env.user_xy[0, k].tolist()
+        ax.plot(ux, uy, "o", color=f"C{k}", markersize=4)
+    x, y = env.ap_xy[0].tolist()
+    boresight = math.degrees(float(env.boresight[0]))
+    for center in beam_centers_deg(config).tolist():  # AP 0's codebook, 3 dB edges
+        for edge in (center - config.beam_width_deg / 2, center + config.beam_width_deg / 2):
+            a = math.radians(boresight + edge)
+            ax.plot([x, x + config.cell_radius_m * math.cos(a)], [y, y + config.cell_radius_m * math.sin(a)],
+                    color="0.4", lw=0.5)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_title(f"beam ring: {config.aps} APs, {config.sector_width_deg:.0f} deg sectors, "
+                 f"{config.beams} beams (AP 0 shown), users: {config.users}")
+    ax.grid(True, alpha=0.3)
+    _save(fig, path)

@@ -24,15 +24,18 @@ def delay_distribution(
 ) -> None:
     """CCDF (log-log, the tail) or CDF (linear) of per-packet delays, one curve per method."""
     fig, ax = plt.subplots(figsize=(6.4, 4.4))
-    for name, values in delays_ms.items():
+    styles = ("-", "--", "-.", ":")  # curves that coincide (e.g. ITLinQ and full power) stay visible
+    for index, (name, values) in enumerate(delays_ms.items()):
         values = np.sort(np.asarray(values, dtype=float))
         if values.size == 0:
             continue
         rank = np.arange(1, values.size + 1) / values.size
         if complementary:
-            ax.step(values, 1.0 - rank + 1.0 / values.size, where="post", label=name)
+            y = 1.0 - rank + 1.0 / values.size
         else:
-            ax.step(values, rank, where="post", label=name)
+            y = rank
+        ax.step(values, y, where="post", label=name, linestyle=styles[index % len(styles)],
+                linewidth=1.6 if index < len(styles) else 1.0)
     ax.set_xlabel("packet delay (ms)")
     if complementary:
         ax.set_xscale("log")

@@ -151,6 +151,18 @@ def validate(node, prefix: str = "") -> None:
             validate(value, path + ".")
         else:
             _check(path, value, f.metadata)
+    if isinstance(node, BeamConfig):
+        tiled = node.beams * node.beam_width_deg
+        if abs(tiled - node.sector_width_deg) > 1e-9 * node.sector_width_deg:
+            raise UserError(
+                f"config {prefix}beams x {prefix}beam_width_deg = {tiled:g} deg must tile "
+                f"{prefix}sector_width_deg = {node.sector_width_deg:g} deg; change them together"
+            )
+        if node.band_half_width_deg > node.sector_width_deg / 2:
+            raise UserError(
+                f"config {prefix}band_half_width_deg={node.band_half_width_deg} must be <= half of "
+                f"{prefix}sector_width_deg ({node.sector_width_deg / 2:g}): users stay in their sector"
+            )
     if isinstance(node, PowerConfig) and node.max_power_dbm < node.min_power_dbm:
         raise UserError(
             f"config {prefix}max_power_dbm={node.max_power_dbm} must be >= "

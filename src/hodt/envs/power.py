@@ -153,9 +153,11 @@ class PowerEnv(BatchedEnv):
         strength = torch.maximum(relative, relative.transpose(1, 2))
         index, mask = neighbor_table(adjacent, strength, c.max_neighbors)
         # Keep only mutual choices, so the relation stays symmetric after the cap.
-        chosen = torch.zeros_like(adjacent)
-        rows = torch.where(mask, index, 0)
-        chosen.scatter_(2, rows, mask)
+        # Padding goes to an extra column K, sliced off, so it never overwrites a real neighbor.
+        E, K = adjacent.shape[:2]
+        chosen = torch.zeros(E, K, K + 1, dtype=torch.bool, device=device)
+        chosen.scatter_(2, torch.where(mask, index, K), True)
+        chosen = chosen[..., :K]
         index, mask = neighbor_table(chosen & chosen.transpose(1, 2), strength, c.max_neighbors)
         self.neighbor_index, self.neighbor_mask = index, mask
         self._fading = fading_innovations(c, self.purpose, self.seed, self.episode_ids, device)

@@ -46,7 +46,7 @@ def run_baselines(config: Config, scenario: Scenario, methods: list[str], device
                 summary["coordinate_descent_optimality"] = _optimality(policy)
     out.mkdir(parents=True, exist_ok=True)
     tmp = out / "baselines.json.tmp"
-    tmp.write_text(json.dumps(summary, indent=2) + "\n")
+    tmp.write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
     tmp.replace(out / "baselines.json")
     kind = "ccdf" if scenario.complementary_delay_plot else "cdf"
     title = f"{scenario.name}: packet delay {kind.upper()} (seed {seed}, {episodes} episode(s))"
@@ -63,8 +63,8 @@ def print_table(summary: dict, console: Console) -> None:
     for column in ("method", "mean", "90th pct.", "99th pct.", "delivered", "undelivered"):
         table.add_column(column, justify="left" if column == "method" else "right")
     for name, row in summary["methods"].items():
-        table.add_row(name, f"{row['mean_ms']:.1f}", f"{row['p90_ms']:.1f}", f"{row['p99_ms']:.1f}",
-                      str(row["delivered"]), str(row["undelivered"]))
+        cells = ["-" if row[key] is None else f"{row[key]:.1f}" for key in ("mean_ms", "p90_ms", "p99_ms")]
+        table.add_row(name, *cells, str(row["delivered"]), str(row["undelivered"]))
     console.print(table)
     optimality = summary.get("coordinate_descent_optimality")
     if optimality:

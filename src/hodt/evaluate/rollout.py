@@ -38,12 +38,11 @@ def rollout(env, policy, on_slot: Callable[[int], None] | None = None) -> Episod
 def delay_stats(delays: PacketDelays) -> dict:
     """Mean, 90th and 99th percentile delay (ms) over all delivered packets, pooled."""
     ms = delays.delay_s.double() * 1e3
-    if ms.numel() == 0:
-        nan = float("nan")
+    if ms.numel() == 0:  # nothing delivered: no delay to report (null in JSON, never NaN)
         return {
-            "mean_ms": nan,
-            "p90_ms": nan,
-            "p99_ms": nan,
+            "mean_ms": None,
+            "p90_ms": None,
+            "p99_ms": None,
             "delivered": 0,
             "undelivered": int(delays.undelivered.sum()),
         }

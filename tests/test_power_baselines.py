@@ -326,4 +326,5 @@ def test_delay_stats_by_hand():
     assert stats["delivered"] == 100 and stats["undelivered"] == 3
     empty = torch.zeros(0, dtype=torch.float64)
     stats = delay_stats(PacketDelays(empty, empty.long(), empty.long(), empty.long(), torch.tensor([2.0])))
-    assert stats["mean_ms"] is None and stats["p99_ms"] is None and stats["delivered"] == 0 and stats["undelivered"] == 2
+    assert stats["mean_ms"] is None and stats["p99_ms"] is None
+    assert stats["delivered"] == 0 and stats["undelivered"] == 2

@@ -90,6 +90,112 @@ def baselines(
     console.print(f"wrote {out / 'baselines.json'} and the delay plot in {out}")
 
 
+def _progress(console: Console):
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                    console=console)
+
+
+@app.command()
+def collect(
+    scenario: Annotated[ScenarioName, typer.Argument(help="which network")],
+    policy: Annotated[str, typer.Option(help="behavior policy: a method name of `hodt baselines`")],
+    episodes: Annotated[int, typer.Option(help="episodes to record (batched)")],
+    out: Annotated[Path, typer.Option(help="HDF5 file to write")],
+    slots: Annotated[int | None, typer.Option(help="slots per episode")] = None,
+    seed: Annotated[int, typer.Option(help="dataset seed (streams disjoint from evaluation)")] = 0,
+    device: Annotated[str, typer.Option(help="cpu, cuda or cuda:N")] = "cpu",
+    preset: Preset = "paper",
+    set_: Sets = None,
+) -> None:
+    """Record an offline dataset: what each agent saw, did and received under a baseline."""
+    from hodt.data.dataset import collect as collect_dataset
+    from hodt.data.dataset import save
+
+    spec = SCENARIOS[scenario.value]
+    overrides = configuration.parse_assignments(set_ or [])
+    if slots is not None:
+        overrides[spec.slots_field] = slots
+    if episodes < 1:
+        raise UserError(f"--episodes must be >= 1, got {episodes}")
+    if seed < 0:
+        raise UserError(f"--seed must be >= 0, got {seed}")
+    config = configuration.load(preset, overrides)
+    if policy not in spec.methods:
+        expected = ", ".join(spec.methods)
+        raise UserError(f"unknown policy {policy!r} for {spec.name}; expected one of {expected}")
+    torch_device = resolve_device(device)
+    console = Console(stderr=True)
+    with _progress(console) as progress:
+        task = progress.add_task(f"{policy} x {episodes}", total=getattr(config, spec.section).traffic.slots)
+        dataset = collect_dataset(config, spec, policy, episodes, seed, torch_device,
+                                  on_slot=lambda slot: progress.update(task, completed=slot))
+    save(dataset, out)
+    returns = dataset.episode_returns
+    console.print(f"wrote {out}: {episodes} episodes x {dataset.shape[1]} slots x {dataset.shape[2]} agents, "
+                  f"mean per-agent return {returns.mean():.4g}")
+
+
+@app.command()
+def pretrain(
+    dataset: Annotated[Path, typer.Option(help="HDF5 dataset from `hodt collect`")],
+    out: Annotated[Path, typer.Option(help="run folder")],
+    resume: Annotated[bool, typer.Option(help="continue the run in --out")] = False,
+    device: Annotated[str, typer.Option(help="cpu, cuda or cuda:N")] = "cpu",
+    preset: Preset = "paper",
+    set_: Sets = None,
+) -> None:
+    """Offline pretraining of the decision transformer with cross-entropy."""
+    from hodt.train.pretrain import pretrain as run_pretrain
+
+    config = configuration.load(preset, configuration.parse_assignments(set_ or []))
+    torch_device = resolve_device(device)
+    summary = run_pretrain(config, dataset, out, torch_device, resume=resume)
+    final = summary["final"]
+    Console().print(f"pretrained on {summary['scenario']}/{summary['dataset_policy']}: eval mean delay "
+                    f"{final['eval_mean_delay_ms']:.1f} ms, return {final['eval_return']:.4g} "
+                    f"(dataset average {summary['dataset_average_return']:.4g}); "
+                    f"{summary['wall_seconds']:.0f} s; run in {out}")
+
+
+@app.command()
+def evaluate(
+    run: Annotated[Path, typer.Option(help="run folder holding model.pt")],
+    out: Annotated[Path | None, typer.Option(help="output folder (default: the run folder)")] = None,
+    seed: Annotated[int | None, typer.Option(help="evaluation seed (default: the run's)")] = None,
+    episodes: Annotated[int | None, typer.Option(help="evaluation episodes")] = None,
+    device: Annotated[str, typer.Option(help="cpu, cuda or cuda:N")] = "cpu",
+) -> None:
+    """Score a trained policy on the common evaluation episode, like `hodt baselines`."""
+    import json
+
+    from hodt.evaluate.baselines import print_table
+    from hodt.train.checkpoint import write_json
+    from hodt.train.pretrain import evaluate_model, load_policy
+
+    model, state = load_policy(run / "model.pt")
+    config = configuration.from_dict(configuration.Config, json.loads(state["config"]))
+    if seed is not None:
+        config = configuration.override(config, "evaluation.seed", seed)
+    if episodes is not None:
+        config = configuration.override(config, "evaluation.episodes", episodes)
+    configuration.validate(config)
+    torch_device = resolve_device(device)
+    result = evaluate_model(model.to(torch_device), config, state["scenario"], state["target_return"],
+                            torch_device)
+    spec = SCENARIOS[state["scenario"]]
+    name = f"dt_{state.get('stage', 'pretrained')}_{state['dataset_policy']}"
+    stats = {key: result[key] for key in ("mean_ms", "p90_ms", "p99_ms", "delivered", "undelivered")}
+    summary = {"scenario": spec.name, "seed": config.evaluation.seed, "episodes": config.evaluation.episodes,
+               "slots": getattr(config, spec.section).traffic.slots, "methods": {name: stats},
+               "return": result["return"]}
+    out = out or run
+    write_json(summary, out / "evaluation.json")
+    print_table(summary, Console())
+    Console(stderr=True).print(f"wrote {out / 'evaluation.json'}")
+
+
 def main(argv: list[str] | None = None) -> int:
     try:
         return app(args=argv, prog_name="hodt", standalone_mode=False) or 0

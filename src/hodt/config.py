@@ -103,6 +103,31 @@ class BaselineConfig:
 
 
 @dataclass(frozen=True)
+class ModelConfig:
+    """The decision transformer (paper Sec. II-B; the paper gives no sizes)."""
+
+    context: int = param(20, "L: slots of history the policy conditions on", low=1)
+    d_model: int = param(128, "embedding width", low=4)
+    n_layer: int = param(3, "transformer blocks", low=1)
+    n_head: int = param(4, "attention heads (must divide d_model)", low=1)
+    dropout: float = param(0.1, "dropout probability in training", low=0.0, high=0.9)
+
+
+@dataclass(frozen=True)
+class PretrainConfig:
+    """Offline pretraining with the cross-entropy of Eq. (offline loss)."""
+
+    epochs: int = param(20, "epochs; each ends with a greedy evaluation", low=1)
+    steps_per_epoch: int = param(150, "optimizer steps per epoch", low=1)
+    batch_size: int = param(64, "windows of L slots per step (any agent, any episode)", low=1)
+    learning_rate: float = param(6e-4, "AdamW peak learning rate", low=0.0, low_open=True)
+    weight_decay: float = param(1e-4, "AdamW weight decay", low=0.0)
+    warmup_steps: int = param(300, "linear warmup steps, then cosine decay to 10%", low=0)
+    grad_clip: float = param(1.0, "gradient-norm clip", low=0.0, low_open=True)
+    seed: int = param(0, "seed of initialization, window sampling and dropout", low=0)
+
+
+@dataclass(frozen=True)
 class EvaluationConfig:
     """The common held-out evaluation episode(s), scored identically for every method."""
 
@@ -120,12 +145,22 @@ class Config:
     power: PowerConfig = field(default_factory=PowerConfig)
     beam: BeamConfig = field(default_factory=BeamConfig)
     baselines: BaselineConfig = field(default_factory=BaselineConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    pretrain: PretrainConfig = field(default_factory=PretrainConfig)
     evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
 
 
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
-    "quick": {"power.traffic.slots": 200, "beam.traffic.slots": 200},
+    "quick": {
+        "power.traffic.slots": 200,
+        "beam.traffic.slots": 200,
+        "pretrain.epochs": 4,
+        "pretrain.steps_per_epoch": 40,
+        "pretrain.warmup_steps": 20,
+        "model.d_model": 64,
+        "model.n_layer": 2,
+    },
 }
 
 
@@ -163,6 +198,8 @@ def validate(node, prefix: str = "") -> None:
                 f"config {prefix}band_half_width_deg={node.band_half_width_deg} must be <= half of "
                 f"{prefix}sector_width_deg ({node.sector_width_deg / 2:g}): users stay in their sector"
             )
+    if isinstance(node, ModelConfig) and node.d_model % node.n_head:
+        raise UserError(f"config {prefix}n_head={node.n_head} must divide {prefix}d_model={node.d_model}")
     if isinstance(node, PowerConfig) and node.max_power_dbm < node.min_power_dbm:
         raise UserError(
             f"config {prefix}max_power_dbm={node.max_power_dbm} must be >= "
@@ -235,3 +272,17 @@ def parse_assignments(items: list[str]) -> dict[str, str]:
 
 def to_dict(node) -> dict:
     return dataclasses.asdict(node)
+
+
+def from_dict(cls, values: dict):
+    """Rebuild a (nested) config dataclass from ``dataclasses.asdict`` output, validated."""
+    kwargs = {}
+    for f in dataclasses.fields(cls):
+        if f.name not in values:
+            continue
+        value = values[f.name]
+        default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
+        kwargs[f.name] = from_dict(type(default), value) if dataclasses.is_dataclass(default) else value
+    node = cls(**kwargs)
+    validate(node)
+    return node

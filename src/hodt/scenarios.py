@@ -8,8 +8,8 @@ from dataclasses import dataclass
 from hodt.baselines.beam import BEAM_METHODS, make_beam_policy
 from hodt.baselines.power import POWER_METHODS, make_power_policy
 from hodt.config import Config
-from hodt.envs.beam import BeamEnv
-from hodt.envs.power import PowerEnv
+from hodt.envs.beam import SHARED_FEATURES, BeamEnv, own_feature_names
+from hodt.envs.power import OWN_FEATURES, PowerEnv
 
 
 @dataclass(frozen=True)
@@ -21,6 +21,8 @@ class Scenario:
     complementary_delay_plot: bool  # CCDF on log axes (power) or CDF (beam), as in the paper
     slots_field: str  # dotted config path of the episode length
     section: str  # the config section of the scenario
+    own_features: Callable  # (section config) -> names of O_k's entries
+    shared_features: Callable  # (section config) -> names of what a neighbor shares
 
 
 def _power_env(config: Config, purpose: str, seed: int, episodes, device):
@@ -40,6 +42,8 @@ SCENARIOS = {
         complementary_delay_plot=True,
         slots_field="power.traffic.slots",
         section="power",
+        own_features=lambda section: OWN_FEATURES,
+        shared_features=lambda section: OWN_FEATURES,
     ),
     "beam": Scenario(
         name="beam",
@@ -49,5 +53,7 @@ SCENARIOS = {
         complementary_delay_plot=False,
         slots_field="beam.traffic.slots",
         section="beam",
+        own_features=own_feature_names,
+        shared_features=lambda section: SHARED_FEATURES,
     ),
 }

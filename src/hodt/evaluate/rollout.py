@@ -28,6 +28,8 @@ def rollout(env, policy, on_slot: Callable[[int], None] | None = None) -> Episod
         action = act(policy, env, observation)
         step = env.step(action)
         returns += step.reward
+        if hasattr(policy, "record"):  # return-conditioned policies track their target
+            policy.record(step.reward)
         actions.append(action)
         observation, done = step.observation, step.done
         if on_slot is not None:

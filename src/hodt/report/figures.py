@@ -89,3 +89,29 @@ def beam_deployment(config, seed: int, path: Path) -> None:
                  f"{config.beams} beams (AP 0 shown), users: {config.users}")
     ax.grid(True, alpha=0.3)
     _save(fig, path)
+
+
+def learning_curve(metrics: list[dict], dataset_return: float, path: Path, *, title: str,
+                   x_label: str, exploratory_key: str | None = None) -> None:
+    """Return on the left axis, mean delay on an inverted right axis; dataset average dashed."""
+    x = [m[x_label] if x_label in m else m.get("epoch") for m in metrics]
+    fig, left = plt.subplots(figsize=(6.4, 4.0))
+    if exploratory_key:
+        left.plot(x, [m[exploratory_key] for m in metrics], lw=0.8, color="C0", alpha=0.6,
+                  label="exploratory return")
+    left.plot(x, [m["eval_return"] for m in metrics], lw=2.2, color="C0", marker="o", ms=3,
+              label="evaluation return")
+    left.axhline(dataset_return, color="k", ls="--", lw=1.2, label="dataset average return")
+    left.set_xlabel(x_label)
+    left.set_ylabel("average episode return (per agent)")
+    right = left.twinx()
+    delays = [m["eval_mean_delay_ms"] if m["eval_mean_delay_ms"] is not None else np.nan for m in metrics]
+    right.plot(x, delays, lw=1.0, color="C3", ls=":", marker="s", ms=2, label="evaluation mean delay")
+    right.set_ylabel("mean packet delay (ms, inverted)")
+    right.invert_yaxis()
+    lines = left.get_legend_handles_labels()
+    more = right.get_legend_handles_labels()
+    left.legend(lines[0] + more[0], lines[1] + more[1], fontsize=8, loc="lower right")
+    left.set_title(title)
+    left.grid(True, alpha=0.3)
+    _save(fig, path)

@@ -1,0 +1,1 @@
+"""Offline datasets: collection from a baseline, the HDF5 format and its validation."""

@@ -1,0 +1,194 @@
+"""Offline datasets: what every agent could know, recorded while a baseline runs.
+
+HDF5 schema (version 1), one file per dataset; N episodes, T slots, K agents:
+
+    own            (N, T, K, F)      float32  O_k, raw units (features: attr own_features)
+    neighbors      (N, T, K, Nn, Fs) float32  what each neighbor shares, by local index, 0-padded
+    neighbor_mask  (N, K, Nn)        bool     which neighbor slots are real
+    neighbor_index (N, K, Nn)        int16    global index of each neighbor (-1 padded); used only
+                                              at training time (critics), never by the actor
+    actions        (N, T, K)         int16    a_k
+    rewards        (N, T, K)         float64  r_k (bits; negative)
+    returns_to_go  (N, T, K)         float64  R_k(t) = sum_{l >= t} r_k(l)
+    episode_returns(N, K)            float64  R_k(0)
+    episodes       (N,)              int64    episode index within the seed's dataset stream
+
+Attributes: schema_version, scenario, policy, seed, purpose ("dataset"), slots, num_agents,
+num_actions, own_features, shared_features, scenario_config (JSON of the resolved section),
+hodt_version, checksum (SHA-256 over every dataset's bytes in name order).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import h5py
+import numpy as np
+import torch
+
+from hodt.baselines.policy import act
+from hodt.config import Config
+from hodt.errors import UserError
+
+SCHEMA_VERSION = 1
+ARRAYS = ("own", "neighbors", "neighbor_mask", "neighbor_index", "actions", "rewards",
+          "returns_to_go", "episode_returns", "episodes")
+
+
+@dataclass
+class Dataset:
+    own: np.ndarray
+    neighbors: np.ndarray
+    neighbor_mask: np.ndarray
+    neighbor_index: np.ndarray
+    actions: np.ndarray
+    rewards: np.ndarray
+    returns_to_go: np.ndarray
+    episode_returns: np.ndarray
+    episodes: np.ndarray
+    scenario: str
+    policy: str
+    seed: int
+    num_actions: int
+    own_features: tuple[str, ...]
+    shared_features: tuple[str, ...]
+    scenario_config: dict
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        """(episodes, slots, agents)"""
+        return self.actions.shape
+
+    def top_quartile_return(self) -> float:
+        """Mean of the top quartile of per-agent episode returns (the DT's initial target)."""
+        returns = np.sort(self.episode_returns.reshape(-1))
+        return float(returns[int(np.floor(0.75 * returns.size)):].mean())
+
+
+def collect(config: Config, scenario, policy_name: str, episodes: int, seed: int, device,
+            on_slot: Callable[[int], None] | None = None) -> Dataset:
+    """Run ``policy_name`` on ``episodes`` dataset episodes (batched) and record everything."""
+    if policy_name not in scenario.methods:
+        raise UserError(f"unknown policy {policy_name!r} for {scenario.name}; expected one of "
+                        f"{', '.join(scenario.methods)}")
+    env = scenario.make_env(config, "dataset", seed, range(episodes), device)
+    policy = scenario.make_policy(policy_name, env, config, seed)
+    observation = env.reset()
+    own, neighbors, actions, rewards = [], [], [], []
+    done = False
+    while not done:
+        action = act(policy, env, observation)
+        own.append(observation.own.float().cpu())
+        neighbors.append(observation.neighbors.float().cpu())
+        step = env.step(action)
+        actions.append(action.cpu())
+        rewards.append(step.reward.cpu())
+        observation, done = step.observation, step.done
+        if on_slot is not None:
+            on_slot(env.slot)
+    rewards_t = torch.stack(rewards, dim=1)  # (N, T, K)
+    returns_to_go = rewards_t.flip(1).cumsum(1).flip(1)
+    section = getattr(config, scenario.section)
+    return Dataset(
+        own=torch.stack(own, dim=1).numpy(),
+        neighbors=torch.stack(neighbors, dim=1).numpy(),
+        neighbor_mask=env.neighbor_mask.cpu().numpy(),
+        neighbor_index=env.neighbor_index.cpu().numpy().astype(np.int16),
+        actions=torch.stack(actions, dim=1).numpy().astype(np.int16),
+        rewards=rewards_t.numpy(),
+        returns_to_go=returns_to_go.numpy(),
+        episode_returns=returns_to_go[:, 0].numpy(),
+        episodes=np.arange(episodes, dtype=np.int64),
+        scenario=scenario.name,
+        policy=policy_name,
+        seed=seed,
+        num_actions=env.num_actions,
+        own_features=tuple(scenario.own_features(section)),
+        shared_features=tuple(scenario.shared_features(section)),
+        scenario_config=dataclasses.asdict(section),
+    )
+
+
+def _checksum(arrays: dict[str, np.ndarray]) -> str:
+    digest = hashlib.sha256()
+    for name in ARRAYS:
+        array = np.ascontiguousarray(arrays[name])
+        digest.update(name.encode())
+        digest.update(str(array.dtype).encode())
+        digest.update(str(array.shape).encode())
+        digest.update(array.tobytes())
+    return digest.hexdigest()
+
+
+def save(dataset: Dataset, path: Path) -> None:
+    """Write atomically (temporary file, then rename)."""
+    from hodt import __version__
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    arrays = {name: getattr(dataset, name) for name in ARRAYS}
+    tmp = path.with_name(path.name + ".tmp")
+    with h5py.File(tmp, "w") as f:
+        for name, array in arrays.items():
+            big = array.ndim >= 3
+            compress = {"compression": "gzip", "compression_opts": 4, "shuffle": True} if big else {}
+            f.create_dataset(name, data=array, **compress)
+        attrs = {
+            "schema_version": SCHEMA_VERSION, "scenario": dataset.scenario, "policy": dataset.policy,
+            "seed": dataset.seed, "purpose": "dataset", "slots": dataset.shape[1],
+            "num_agents": dataset.shape[2], "num_actions": dataset.num_actions,
+            "own_features": json.dumps(list(dataset.own_features)),
+            "shared_features": json.dumps(list(dataset.shared_features)),
+            "scenario_config": json.dumps(dataset.scenario_config), "hodt_version": __version__,
+            "checksum": _checksum(arrays),
+        }
+        f.attrs.update(attrs)
+    tmp.replace(path)
+
+
+def load(path: Path, scenario: str | None = None) -> Dataset:
+    """Read and validate a dataset; any mismatch or corruption is a one-line ``UserError``."""
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"dataset {path} does not exist")
+    try:
+        with h5py.File(path, "r") as f:
+            attrs = dict(f.attrs)
+            missing = [name for name in ARRAYS if name not in f]
+            if missing:
+                raise UserError(f"dataset {path} is missing {', '.join(missing)}; re-run hodt collect")
+            arrays = {name: f[name][()] for name in ARRAYS}
+    except UserError:
+        raise
+    except (OSError, KeyError, ValueError) as error:
+        raise UserError(f"dataset {path} is not a readable hodt HDF5 file ({error}); re-run hodt collect") \
+            from None
+    version = attrs.get("schema_version")
+    if version != SCHEMA_VERSION:
+        raise UserError(f"dataset {path} has schema version {version}, this hodt reads version "
+                        f"{SCHEMA_VERSION}; re-run hodt collect")
+    if scenario is not None and attrs.get("scenario") != scenario:
+        raise UserError(f"dataset {path} is for scenario {attrs.get('scenario')!r}, not {scenario!r}")
+    N, T, K = arrays["actions"].shape
+    expected = {"own": (N, T, K), "neighbors": (N, T, K), "rewards": (N, T, K),
+                "returns_to_go": (N, T, K), "episode_returns": (N, K), "neighbor_mask": (N, K),
+                "neighbor_index": (N, K), "episodes": (N,)}
+    for name, prefix in expected.items():
+        if arrays[name].shape[: len(prefix)] != prefix:
+            raise UserError(f"dataset {path}: {name} has shape {arrays[name].shape}, expected {prefix}+...")
+    if attrs.get("slots") != T or attrs.get("num_agents") != K:
+        raise UserError(f"dataset {path}: attributes say {attrs.get('slots')} slots x "
+                        f"{attrs.get('num_agents')} agents, arrays hold {T} x {K}")
+    if _checksum(arrays) != attrs.get("checksum"):
+        raise UserError(f"dataset {path} fails its checksum (corrupt or edited); re-run hodt collect")
+    return Dataset(
+        **arrays, scenario=str(attrs["scenario"]), policy=str(attrs["policy"]), seed=int(attrs["seed"]),
+        num_actions=int(attrs["num_actions"]), own_features=tuple(json.loads(attrs["own_features"])),
+        shared_features=tuple(json.loads(attrs["shared_features"])),
+        scenario_config=json.loads(attrs["scenario_config"]),
+    )

@@ -1,0 +1,1 @@
+"""Networks: the multi-agent decision transformer (actor)."""

@@ -1,0 +1,219 @@
+"""The multi-agent decision transformer shared by all agents (paper Sec. II-B).
+
+Each agent's trajectory is a sequence of slots; slot t contributes three tokens in this order,
+
+    R_t (return-to-go)   X_t (aggregate information)   a_t (action)
+
+each from its own embedding, plus a learned embedding of the within-episode slot index t shared by
+the slot's three tokens. A causal GPT reads the interleaved sequence and the action head reads the
+output at X_t, so a_t is predicted from R_{<=t}, X_{<=t} and a_{<t}.
+
+Context. The policy conditions on at most L slots. Its context restarts every L slots (slot t sees
+slots L floor(t / L) .. t): training windows contain every such prefix, and a restart makes the
+incremental path exact. A sliding window would force a full recompute at every slot in every layer
+above the first (the cached keys of deeper layers depend on tokens that leave the window), which is
+the cost the key/value cache exists to avoid. ``context_start`` is the single definition both
+paths use.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+
+@dataclass
+class DTConfig:
+    num_actions: int  # |A_k|
+    own_features: int  # F: entries of O_k
+    shared_features: int  # F_s: entries each neighbor shares
+    max_neighbors: int  # N: padded neighbor slots
+    context: int = 20  # L: slots of history
+    max_slots: int = 1000  # episode length: size of the slot-index embedding
+    d_model: int = 128
+    n_layer: int = 3
+    n_head: int = 4
+    dropout: float = 0.1
+
+    @property
+    def x_dim(self) -> int:
+        return self.own_features + self.max_neighbors * (self.shared_features + 1)
+
+
+def context_start(slot: int, context: int) -> int:
+    """First slot of the context at ``slot``: the context restarts every ``context`` slots."""
+    return (slot // context) * context
+
+
+class FeatureScaler(nn.Module):
+    """Raw features -> signed log1p, standardized; statistics from the training dataset.
+
+    Features span many orders of magnitude (gains ~1e-12 W, backlogs ~1e6 bits), so each entry is
+    mapped to sign(x) log1p(|x| / s) with s its median non-zero magnitude, then standardized. The
+    statistics are buffers: they are saved with the model and reused at evaluation.
+    """
+
+    def __init__(self, own_features: int, shared_features: int):
+        super().__init__()
+        for prefix, n in (("own", own_features), ("shared", shared_features)):
+            self.register_buffer(f"{prefix}_scale", torch.ones(n))
+            self.register_buffer(f"{prefix}_mean", torch.zeros(n))
+            self.register_buffer(f"{prefix}_std", torch.ones(n))
+        self.register_buffer("return_scale", torch.ones(()))
+
+    @staticmethod
+    def _squash(x: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+        return torch.sign(x) * torch.log1p(x.abs() / scale)
+
+    @torch.no_grad()
+    def fit(self, own: torch.Tensor, shared: torch.Tensor, episode_returns: torch.Tensor) -> None:
+        """own (..., F); shared (M, F_s) rows of real neighbors only; returns of the dataset."""
+        for prefix, values in (("own", own.reshape(-1, own.shape[-1])), ("shared", shared)):
+            values = values.double()
+            magnitude = values.abs()
+            scale = torch.stack([
+                magnitude[:, f][magnitude[:, f] > 0].median() if (magnitude[:, f] > 0).any()
+                else torch.tensor(1.0, dtype=torch.float64) for f in range(values.shape[1])
+            ])
+            squashed = self._squash(values, scale)
+            getattr(self, f"{prefix}_scale").copy_(scale)
+            getattr(self, f"{prefix}_mean").copy_(squashed.mean(0))
+            getattr(self, f"{prefix}_std").copy_(squashed.std(0).clamp(min=1e-6))
+        self.return_scale.copy_(episode_returns.double().abs().mean().clamp(min=1.0))
+
+    def forward(self, own: torch.Tensor, neighbors: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """own (..., F), neighbors (..., N, F_s), mask (..., N) -> X token input (..., x_dim)."""
+        own_n = (self._squash(own.float(), self.own_scale) - self.own_mean) / self.own_std
+        shared_n = (self._squash(neighbors.float(), self.shared_scale) - self.shared_mean) / self.shared_std
+        m = mask.float()
+        shared_n = shared_n * m[..., None]  # padded neighbors contribute nothing
+        return torch.cat([own_n, shared_n.flatten(-2), m], dim=-1)
+
+    def returns(self, returns_to_go: torch.Tensor) -> torch.Tensor:
+        return (returns_to_go / self.return_scale).float()
+
+
+class CausalSelfAttention(nn.Module):
+    def __init__(self, config: DTConfig):
+        super().__init__()
+        assert config.d_model % config.n_head == 0
+        self.n_head = config.n_head
+        self.qkv = nn.Linear(config.d_model, 3 * config.d_model)
+        self.proj = nn.Linear(config.d_model, config.d_model)
+        self.dropout = config.dropout
+
+    def forward(self, x: torch.Tensor, cache: list | None = None) -> torch.Tensor:
+        B, S, C = x.shape
+        q, k, v = self.qkv(x).split(C, dim=2)
+        heads = (B, S, self.n_head, C // self.n_head)
+        q, k, v = (t.view(heads).transpose(1, 2) for t in (q, k, v))  # (B, H, S, hd)
+        dropout = self.dropout if self.training else 0.0
+        if cache is None:
+            y = F.scaled_dot_product_attention(q, k, v, is_causal=True, dropout_p=dropout)
+        else:
+            if cache[0] is not None:  # attend to every cached token and causally among the new ones
+                k = torch.cat([cache[0], k], dim=2)
+                v = torch.cat([cache[1], v], dim=2)
+            cache[0], cache[1] = k, v
+            past = k.shape[2] - S
+            allowed = torch.ones(S, past + S, dtype=torch.bool, device=x.device).tril(diagonal=past)
+            y = F.scaled_dot_product_attention(q, k, v, attn_mask=allowed)
+        y = y.transpose(1, 2).contiguous().view(B, S, C)  # (B, S, C)
+        return F.dropout(self.proj(y), dropout, self.training)
+
+
+class Block(nn.Module):
+    def __init__(self, config: DTConfig):
+        super().__init__()
+        self.ln1 = nn.LayerNorm(config.d_model)
+        self.attn = CausalSelfAttention(config)
+        self.ln2 = nn.LayerNorm(config.d_model)
+        self.mlp = nn.Sequential(
+            nn.Linear(config.d_model, 4 * config.d_model),
+            nn.GELU(),
+            nn.Linear(4 * config.d_model, config.d_model),
+            nn.Dropout(config.dropout),
+        )
+
+    def forward(self, x, cache=None):
+        x = x + self.attn(self.ln1(x), cache)
+        return x + self.mlp(self.ln2(x))
+
+
+class DecisionTransformer(nn.Module):
+    def __init__(self, config: DTConfig):
+        super().__init__()
+        self.config = config
+        d = config.d_model
+        self.scaler = FeatureScaler(config.own_features, config.shared_features)
+        self.embed_return = nn.Linear(1, d)
+        self.embed_x = nn.Sequential(nn.Linear(config.x_dim, d), nn.Tanh(), nn.Linear(d, d))
+        self.embed_action = nn.Embedding(config.num_actions, d)
+        self.embed_slot = nn.Embedding(config.max_slots, d)
+        self.drop = nn.Dropout(config.dropout)
+        self.blocks = nn.ModuleList(Block(config) for _ in range(config.n_layer))
+        self.ln_f = nn.LayerNorm(d)
+        self.head = nn.Linear(d, config.num_actions)
+        self.apply(self._init)
+
+    @staticmethod
+    def _init(module):
+        if isinstance(module, nn.Linear):
+            nn.init.normal_(module.weight, std=0.02)
+            nn.init.zeros_(module.bias)
+        elif isinstance(module, nn.Embedding):
+            nn.init.normal_(module.weight, std=0.02)
+
+    def _tokens(self, returns, x, actions, slots):
+        """returns (B, S), x (B, S, x_dim), actions (B, S), slots (B, S) -> (B, 3S, d)."""
+        slot = self.embed_slot(slots)  # (B, S, d)
+        r = self.embed_return(returns.unsqueeze(-1)) + slot
+        o = self.embed_x(x) + slot
+        a = self.embed_action(actions) + slot
+        B, S, d = r.shape
+        return torch.stack([r, o, a], dim=2).reshape(B, 3 * S, d)  # R_1, X_1, a_1, R_2, ...
+
+    def forward(self, returns, x, actions, slots) -> torch.Tensor:
+        """Full-context path: logits (B, S, A) for a_t at every slot of the windows."""
+        h = self.drop(self._tokens(returns, x, actions, slots))
+        for block in self.blocks:
+            h = block(h)
+        return self.head(self.ln_f(h[:, 1::3]))  # outputs at the X_t tokens
+
+    def new_cache(self) -> list:
+        return [[None, None] for _ in self.blocks]
+
+    def step(self, cache: list, returns, x, slot: int, previous_action=None) -> torch.Tensor:
+        """Incremental path: feed slot ``slot`` (and the action of the slot before it, unless the
+        context restarts here) into ``cache``; returns logits (B, A) for a_slot.
+
+        returns (B,), x (B, x_dim), previous_action (B,) or None at a context start.
+        """
+        B = x.shape[0]
+        device = x.device
+        t = torch.full((B, 1), slot, dtype=torch.long, device=device)
+        r = self.embed_return(returns.view(B, 1, 1)) + self.embed_slot(t)
+        o = self.embed_x(x.view(B, 1, -1)) + self.embed_slot(t)
+        tokens = [r, o]
+        if previous_action is not None:
+            a = self.embed_action(previous_action.view(B, 1)) + self.embed_slot(t - 1)
+            tokens.insert(0, a)
+        h = torch.cat(tokens, dim=1)  # (B, 2 or 3, d)
+        for block, layer_cache in zip(self.blocks, cache, strict=True):
+            h = block(h, layer_cache)
+        return self.head(self.ln_f(h[:, -1]))
+
+    def num_parameters(self) -> int:
+        return sum(p.numel() for p in self.parameters())
+
+    def flops_per_token(self) -> float:
+        """Forward+backward FLOPs per token (6 N + attention), for throughput accounting."""
+        c = self.config
+        n = sum(p.numel() for name, p in self.named_parameters() if "embed_slot" not in name)
+        attention = 12 * c.n_layer * c.d_model * 3 * c.context  # QK^T and AV, fwd + bwd
+        return 6.0 * n + attention
+
+

@@ -1,0 +1,74 @@
+"""The decision transformer as a LocalPolicy: each agent acts on its own X_k history only."""
+
+from __future__ import annotations
+
+import torch
+
+from hodt.baselines.policy import LocalPolicy
+from hodt.envs.base import Observation
+from hodt.models.decision_transformer import DecisionTransformer, context_start
+
+
+class DecisionTransformerPolicy(LocalPolicy):
+    """Return-conditioned rollout of a shared DT over E episodes x K agents.
+
+    The target return starts at ``target_return`` (raw reward units, one value for every agent)
+    and is decremented by each agent's realized reward (paper Sec. II-B). ``use_cache`` selects the
+    incremental key/value path; False recomputes the whole context every slot (the reference).
+    """
+
+    def __init__(self, model: DecisionTransformer, target_return: float, greedy: bool = True,
+                 use_cache: bool = True, generator: torch.Generator | None = None):
+        self.model = model.eval()
+        self.target_return = float(target_return)
+        self.greedy = greedy
+        self.use_cache = use_cache
+        self.generator = generator
+        self._reset()
+
+    def _reset(self):
+        self.remaining = None  # (E, K) return-to-go still to collect
+        self.cache = None
+        self.previous_action = None
+        self.history: dict[str, list] = {"returns": [], "x": [], "actions": []}
+
+    @torch.no_grad()
+    def act(self, observation: Observation) -> torch.Tensor:
+        E, K, _ = observation.own.shape
+        device = observation.own.device
+        if observation.slot == 0:
+            self._reset()
+            self.remaining = torch.full((E, K), self.target_return, dtype=torch.float64, device=device)
+        model = self.model
+        x = model.scaler(observation.own, observation.neighbors, observation.neighbor_mask).reshape(E * K, -1)
+        returns = model.scaler.returns(self.remaining).reshape(E * K)
+        slot = observation.slot
+        restart = slot == context_start(slot, model.config.context)
+        if self.use_cache:
+            if restart:
+                self.cache = model.new_cache()
+            previous = None if restart else self.previous_action
+            logits = model.step(self.cache, returns, x, slot, previous)
+        else:
+            if restart:
+                self.history = {"returns": [], "x": [], "actions": []}
+            self.history["returns"].append(returns)
+            self.history["x"].append(x)
+            self.history["actions"].append(torch.zeros(E * K, dtype=torch.long, device=device))
+            start = slot - len(self.history["x"]) + 1
+            slots = torch.arange(start, slot + 1, device=device).expand(E * K, -1)
+            logits = model(torch.stack(self.history["returns"], 1), torch.stack(self.history["x"], 1),
+                           torch.stack(self.history["actions"], 1), slots)[:, -1]
+        if self.greedy:
+            action = logits.argmax(dim=-1)
+        else:
+            probabilities = torch.softmax(logits.double(), dim=-1)
+            action = torch.multinomial(probabilities, 1, generator=self.generator).squeeze(-1)
+        self.previous_action = action
+        if not self.use_cache:
+            self.history["actions"][-1] = action
+        return action.reshape(E, K)
+
+    def record(self, reward: torch.Tensor) -> None:
+        """Decrement each agent's target by the reward it just received."""
+        self.remaining = self.remaining - reward.to(self.remaining.dtype)

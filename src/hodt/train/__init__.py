@@ -1,0 +1,1 @@
+"""Training stages: offline pretraining (and, later, online fine-tuning)."""

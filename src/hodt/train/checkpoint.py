@@ -1,0 +1,37 @@
+"""Atomic, pickle-free checkpoints: tensors and plain Python only, read with weights_only=True."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import torch
+
+from hodt.errors import UserError
+
+
+def save(state: dict, path: Path) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(state, tmp)
+    tmp.replace(path)
+
+
+def load(path: Path) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"checkpoint {path} does not exist")
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as error:  # any unreadable file is the same user-facing problem
+        kind = type(error).__name__
+        raise UserError(f"checkpoint {path} is not a readable hodt checkpoint ({kind})") from None
+
+
+def write_json(data, path: Path) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2, allow_nan=False) + "\n")
+    tmp.replace(path)

@@ -153,8 +153,10 @@ def pretrain(
     torch_device = resolve_device(device)
     summary = run_pretrain(config, dataset, out, torch_device, resume=resume)
     final = summary["final"]
+    delay = final["eval_mean_delay_ms"]
+    delay_text = "no packet delivered" if delay is None else f"{delay:.1f} ms"
     Console().print(f"pretrained on {summary['scenario']}/{summary['dataset_policy']}: eval mean delay "
-                    f"{final['eval_mean_delay_ms']:.1f} ms, return {final['eval_return']:.4g} "
+                    f"{delay_text}, return {final['eval_return']:.4g} "
                     f"(dataset average {summary['dataset_average_return']:.4g}); "
                     f"{summary['wall_seconds']:.0f} s; run in {out}")
 

@@ -110,7 +110,9 @@ class ModelConfig:
     d_model: int = param(128, "embedding width", low=4)
     n_layer: int = param(3, "transformer blocks", low=1)
     n_head: int = param(4, "attention heads (must divide d_model)", low=1)
-    dropout: float = param(0.1, "dropout probability in training", low=0.0, high=0.9)
+    # 0 by default: dropout doubled the CPU step time (bernoulli masks) and 40 episodes x 19 agents
+    # of data leave little to overfit at this size.
+    dropout: float = param(0.0, "dropout probability in training", low=0.0, high=0.9)
 
 
 @dataclass(frozen=True)

@@ -53,31 +53,38 @@ def wmmse(
     noise = torch.as_tensor(noise, dtype=gain.dtype, device=gain.device)
     tiny = torch.finfo(gain.dtype).tiny
     direct = torch.diagonal(gain, dim1=-2, dim2=-1).sqrt()  # sqrt(g_kk)
+    weighted_direct = weights * direct
     v_max = p_max.sqrt()
     v = v_max.clone()
+    track = tol > 0 or return_history  # the rate is needed only to stop early or to report it
     history = []
     rate = None
     active = torch.ones(weights.shape[:-1], dtype=torch.bool, device=gain.device)
     for iteration in range(max_iters + 1):
         # received[..., k] = sum_j g_jk v_j^2 + sigma^2, shared by the rate and the update
         received = (v * v).unsqueeze(-2).matmul(gain).squeeze(-2) + noise
-        signal = (direct * v) ** 2
-        new_rate = (weights * torch.log2(received / (received - signal))).sum(dim=-1)
-        if rate is not None:
-            # a frozen problem kept its powers; stop it once the rate moves by less than tol
-            converged = (new_rate - rate).abs() < tol * rate.abs().clamp(min=tiny)
-            active = active & ~converged
-        rate = new_rate
-        if return_history:
-            history.append(rate)
+        amplitude = direct * v  # sqrt(g_kk) v_k
+        signal = amplitude * amplitude
+        interference = received - signal  # interference plus noise
+        if track:
+            new_rate = (weights * torch.log2(received / interference)).sum(dim=-1)
+            if rate is not None:
+                # a frozen problem kept its powers; stop it once the rate moves by less than tol
+                converged = (new_rate - rate).abs() < tol * rate.abs().clamp(min=tiny)
+                active = active & ~converged
+            rate = new_rate
+            if return_history:
+                history.append(rate)
         if iteration == max_iters or (tol > 0 and not active.any()):
             break
-        u = direct * v / received
-        mu = 1.0 / (1.0 - u * direct * v).clamp(min=tiny)
-        numerator = weights * mu * u * direct
-        denominator = gain.matmul((weights * mu * u * u).unsqueeze(-1)).squeeze(-1)
-        update = torch.where(numerator > 0, numerator / denominator.clamp(min=tiny), 0.0)
-        v = torch.where(active.unsqueeze(-1), torch.minimum(update, v_max), v)
+        # With u_k = a_k / R_k and mu_k = 1 / (1 - u_k a_k) = R_k / (R_k - a_k^2):
+        #   w_k mu_k u_k sqrt(g_kk) = w_k sqrt(g_kk) a_k / (R_k - a_k^2)
+        #   w_k mu_k u_k^2          = w_k a_k^2 / (R_k (R_k - a_k^2))
+        numerator = weighted_direct * amplitude / interference
+        coefficient = weights * signal / (received * interference)
+        denominator = gain.matmul(coefficient.unsqueeze(-1)).squeeze(-1)  # sum_j g_kj w_j mu_j u_j^2
+        update = torch.minimum(numerator / denominator.clamp(min=tiny), v_max)
+        v = torch.where(active.unsqueeze(-1), update, v) if tol > 0 else update
     if return_history and len(history) < max_iters + 1:  # converged: the value stays
         history.extend([rate] * (max_iters + 1 - len(history)))
     power = v * v

@@ -58,6 +58,7 @@ class Dataset:
     own_features: tuple[str, ...]
     shared_features: tuple[str, ...]
     scenario_config: dict
+    checksum: str = ""  # SHA-256 of the arrays, set when saved or loaded
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -147,6 +148,7 @@ def save(dataset: Dataset, path: Path) -> None:
             "scenario_config": json.dumps(dataset.scenario_config), "hodt_version": __version__,
             "checksum": _checksum(arrays),
         }
+        dataset.checksum = attrs["checksum"]
         f.attrs.update(attrs)
     tmp.replace(path)
 
@@ -186,9 +188,13 @@ def load(path: Path, scenario: str | None = None) -> Dataset:
                         f"{attrs.get('num_agents')} agents, arrays hold {T} x {K}")
     if _checksum(arrays) != attrs.get("checksum"):
         raise UserError(f"dataset {path} fails its checksum (corrupt or edited); re-run hodt collect")
-    return Dataset(
-        **arrays, scenario=str(attrs["scenario"]), policy=str(attrs["policy"]), seed=int(attrs["seed"]),
-        num_actions=int(attrs["num_actions"]), own_features=tuple(json.loads(attrs["own_features"])),
-        shared_features=tuple(json.loads(attrs["shared_features"])),
-        scenario_config=json.loads(attrs["scenario_config"]),
-    )
+    try:
+        return Dataset(
+            **arrays, scenario=str(attrs["scenario"]), policy=str(attrs["policy"]), seed=int(attrs["seed"]),
+            num_actions=int(attrs["num_actions"]), own_features=tuple(json.loads(attrs["own_features"])),
+            shared_features=tuple(json.loads(attrs["shared_features"])),
+            scenario_config=json.loads(attrs["scenario_config"]), checksum=str(attrs["checksum"]),
+        )
+    except (KeyError, TypeError, ValueError) as error:  # json.JSONDecodeError is a ValueError
+        raise UserError(f"dataset {path} has a missing or malformed attribute ({error}); "
+                        "re-run hodt collect") from None

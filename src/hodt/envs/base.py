@@ -37,15 +37,6 @@ class StepResult:
     done: bool
 
 
-def gather_neighbors(values: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
-    """values (E, K, F), index (E, K, N) with -1 padding -> (E, K, N, F), zeros where padded."""
-    E, K, F = values.shape
-    N = index.shape[-1]
-    padded = torch.cat([values, values.new_zeros(E, 1, F)], dim=1)  # (E, K+1, F)
-    safe = torch.where(index < 0, K, index).reshape(E, K * N, 1).expand(E, K * N, F)
-    return torch.gather(padded, 1, safe).reshape(E, K, N, F)
-
-
 def neighbor_table(adjacent: torch.Tensor, strength: torch.Tensor, max_neighbors: int):
     """Neighbor indices by local index from a boolean adjacency (E, K, K) and coupling strength.
 
@@ -112,6 +103,7 @@ class BatchedEnv:
             self.traffic, self.num_agents, self.purpose, self.seed, self.episode_ids, self.device
         )
         self._reset_channel()
+        self._prepare_sharing()
         self.queues.arrive(self._arrivals.next())
         return self._observe()
 
@@ -120,10 +112,27 @@ class BatchedEnv:
         """Queued bits (E, K) after this slot's arrivals: q_{t-1} + zeta_t M."""
         return self.queues.backlog
 
+    def _prepare_sharing(self) -> None:
+        """Index tables for the per-slot neighbor exchange, built once per reset."""
+        E, K, N = self.neighbor_index.shape
+        safe = torch.where(self.neighbor_index < 0, K, self.neighbor_index)  # K = the zero row
+        offsets = torch.arange(E, device=self.device)[:, None, None] * (K + 1)
+        self._share_rows = (safe + offsets).reshape(-1)
+        neighborhood = torch.eye(K, dtype=torch.float64, device=self.device).repeat(E, 1, 1)
+        rows = torch.arange(K, device=self.device)[None, :, None].expand(E, K, N)
+        neighborhood[torch.arange(E, device=self.device)[:, None, None].expand(E, K, N)[self.neighbor_mask],
+                     rows[self.neighbor_mask], self.neighbor_index[self.neighbor_mask]] = 1.0
+        self._neighborhood = neighborhood  # (E, K, K): 1 where i in D(k), row k
+
+    def share(self, values: torch.Tensor) -> torch.Tensor:
+        """What each neighbor sends: values (E, K, F) -> (E, K, N, F), zeros where padded."""
+        E, K, F = values.shape
+        padded = torch.cat([values, values.new_zeros(E, 1, F)], dim=1).reshape(E * (K + 1), F)
+        return padded.index_select(0, self._share_rows).reshape(E, K, -1, F)
+
     def neighborhood_sum(self, values: torch.Tensor) -> torch.Tensor:
         """sum_{i in D(k)} values_i for every agent k: (E, K) -> (E, K)."""
-        shared = gather_neighbors(values.unsqueeze(-1), self.neighbor_index).squeeze(-1)
-        return values + shared.sum(dim=-1)
+        return torch.bmm(self._neighborhood, values.unsqueeze(-1)).squeeze(-1)
 
     def step(self, actions: torch.Tensor) -> StepResult:
         if self.slot >= self.traffic.slots:

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import torch
 
 from hodt.config import BeamConfig
-from hodt.envs.base import BatchedEnv, Observation, gather_neighbors
+from hodt.envs.base import BatchedEnv, Observation
 from hodt.envs.seeding import ChunkedDraws, generators
 
 MOBILITY_CHUNK = 100
@@ -212,7 +212,7 @@ class BeamEnv(BatchedEnv):
             self.previous_neighbor_interference,
         ], dim=-1)  # (E, K, B + 7)
         shared = torch.stack([self.previous_se, self.previous_action, self.backlog], dim=-1)
-        return Observation(own, gather_neighbors(shared, self.neighbor_index), self.neighbor_mask, self.slot)
+        return Observation(own, self.share(shared), self.neighbor_mask, self.slot)
 
     def neighborhood_sum(self, values):
         total = super().neighborhood_sum(values)

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import torch
 
 from hodt.config import PowerConfig
-from hodt.envs.base import BatchedEnv, Observation, gather_neighbors, neighbor_table
+from hodt.envs.base import BatchedEnv, Observation, neighbor_table
 from hodt.envs.seeding import ChunkedDraws, generators
 
 # Slots of fading innovations drawn per generator call (fixed: realizations never depend on E).
@@ -100,7 +100,9 @@ def fading_innovations(
     K = config.num_links
 
     def draw(generator, chunk):
-        return torch.randn(chunk, K, K, 2, generator=generator, dtype=torch.float64) * math.sqrt(0.5)
+        # Drawn in float32 (5x faster than float64 on CPU), then widened: the fading needs no
+        # more than float32 resolution, and the state evolves in float64.
+        return torch.randn(chunk, K, K, 2, generator=generator).double() * math.sqrt(0.5)
 
     return ChunkedDraws(generators(purpose, seed, episodes, "fading"), draw, FADING_CHUNK, device)
 
@@ -171,7 +173,8 @@ class PowerEnv(BatchedEnv):
         self.previous_se = torch.zeros(E, K, dtype=torch.float64, device=device)
 
     def _gain(self) -> torch.Tensor:
-        return self.path_gain * (self._beta * self._beta).sum(dim=-1)
+        real, imaginary = self._beta[..., 0], self._beta[..., 1]
+        return self.path_gain * (real * real + imaginary * imaginary)
 
     def _advance_fading(self) -> None:
         self._beta = self.rho * self._beta + math.sqrt(1.0 - self.rho**2) * self._fading.next()
@@ -204,7 +207,7 @@ class PowerEnv(BatchedEnv):
             ],
             dim=-1,
         )  # (E, K, 5)
-        return Observation(own, gather_neighbors(own, self.neighbor_index), self.neighbor_mask, self.slot)
+        return Observation(own, self.share(own), self.neighbor_mask, self.slot)
 
     def global_state(self) -> PowerState:
         return PowerState(self.gain, self.previous_gain, self.backlog, self.noise_w, self.levels)

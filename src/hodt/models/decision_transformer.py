@@ -72,6 +72,8 @@ class FeatureScaler(nn.Module):
     def fit(self, own: torch.Tensor, shared: torch.Tensor, episode_returns: torch.Tensor) -> None:
         """own (..., F); shared (M, F_s) rows of real neighbors only; returns of the dataset."""
         for prefix, values in (("own", own.reshape(-1, own.shape[-1])), ("shared", shared)):
+            if values.shape[0] == 0:  # e.g. a single link: no neighbor ever shares anything
+                continue  # keep the identity transform (scale 1, mean 0, std 1)
             values = values.double()
             magnitude = values.abs()
             scale = torch.stack([

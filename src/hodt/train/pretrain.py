@@ -117,7 +117,7 @@ def _schedule(config: Config):
 def _identity(config: Config, dataset_path: Path, dataset: Dataset) -> dict:
     return {"config": configuration.to_dict(config), "dataset": str(dataset_path),
             "dataset_policy": dataset.policy, "dataset_scenario": dataset.scenario,
-            "dataset_shape": list(dataset.shape)}
+            "dataset_shape": list(dataset.shape), "dataset_checksum": dataset.checksum}
 
 
 def pretrain(config: Config, dataset_path: Path, run_dir: Path, device, resume: bool = False,
@@ -134,7 +134,8 @@ def pretrain(config: Config, dataset_path: Path, run_dir: Path, device, resume: 
         raise UserError(f"--resume: no checkpoint in {run_dir}")
     if resume:
         saved = json.loads((run_dir / "config.json").read_text())
-        if saved["config"] != identity["config"] or saved["dataset_shape"] != identity["dataset_shape"]:
+        same = all(saved.get(key) == identity[key] for key in ("config", "dataset_shape", "dataset_checksum"))
+        if not same:
             raise UserError(f"--resume: {run_dir} was started with a different config or dataset")
 
     model = build_model(config, dataset).to(device)

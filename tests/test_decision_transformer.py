@@ -1,0 +1,320 @@
+"""The decision transformer: KV-cache = full context, causality, learning, feature scaling.
+
+Everything is tiny (d_model 16, 1-2 layers, context 4) so the whole file runs in a few seconds.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from hodt.baselines.policy import LocalPolicy
+from hodt.config import load
+from hodt.data.dataset import collect
+from hodt.envs.beam import BeamEnv
+from hodt.envs.power import PowerEnv
+from hodt.evaluate.rollout import rollout
+from hodt.models.decision_transformer import DecisionTransformer, DTConfig, FeatureScaler, context_start
+from hodt.models.dt_policy import DecisionTransformerPolicy
+from hodt.scenarios import SCENARIOS
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """Tiny models on a shared 2-core machine: intra-op threads only add contention."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def tiny_model(num_actions=5, own=3, shared=2, neighbors=3, context=4, max_slots=40, n_layer=2,
+               seed=0, dropout=0.1) -> DecisionTransformer:
+    torch.manual_seed(seed)
+    config = DTConfig(num_actions=num_actions, own_features=own, shared_features=shared,
+                      max_neighbors=neighbors, context=context, max_slots=max_slots, d_model=16,
+                      n_layer=n_layer, n_head=2, dropout=dropout)
+    return DecisionTransformer(config)
+
+
+def sharpen(model: DecisionTransformer, std: float = 0.5, seed: int = 1) -> DecisionTransformer:
+    """Re-draw every weight with a larger spread so that outputs depend visibly on every input.
+
+    The GPT initialization (std 0.02) makes logits nearly input-independent and nearly tied; tests
+    that compare argmax choices or look for a change in a prediction want decisive outputs.
+    """
+    generator = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for parameter in model.parameters():
+            if parameter.ndim >= 2:
+                parameter.copy_(torch.randn(parameter.shape, generator=generator) * std)
+    return model
+
+
+def random_inputs(model: DecisionTransformer, batch: int, slots: int, seed: int = 0, start: int = 0):
+    c = model.config
+    generator = torch.Generator().manual_seed(seed)
+    returns = torch.randn(batch, slots, generator=generator)
+    x = torch.randn(batch, slots, c.x_dim, generator=generator)
+    actions = torch.randint(c.num_actions, (batch, slots), generator=generator)
+    positions = torch.arange(start, start + slots).expand(batch, -1)
+    return returns, x, actions, positions
+
+
+# --- incremental (KV cache) path = full-context path ------------------------------------------------
+
+
+def test_context_start_restarts_every_L_slots():
+    assert [context_start(t, 4) for t in range(10)] == [0, 0, 0, 0, 4, 4, 4, 4, 8, 8]
+    assert context_start(0, 1) == 0 and context_start(7, 1) == 7
+
+
+@pytest.mark.parametrize("n_layer", [1, 2])
+def test_kv_cache_equals_full_context(n_layer):
+    model = tiny_model(n_layer=n_layer).eval()
+    sharpen(model, std=0.3)
+    L, T, B = model.config.context, 15, 3  # restarts at 0, 4, 8, 12: more than two
+    returns, x, actions, slots = random_inputs(model, B, T)
+    restarts = 0
+    cache = None
+    with torch.no_grad():
+        for t in range(T):
+            start = context_start(t, L)
+            if t == start:
+                cache = model.new_cache()
+                restarts += 1
+                step_logits = model.step(cache, returns[:, t], x[:, t], t)
+            else:
+                step_logits = model.step(cache, returns[:, t], x[:, t], t, previous_action=actions[:, t - 1])
+            full = model(returns[:, start:t + 1], x[:, start:t + 1], actions[:, start:t + 1],
+                         slots[:, start:t + 1])
+            assert full.shape == (B, t - start + 1, model.config.num_actions)
+            assert step_logits.shape == (B, model.config.num_actions)
+            torch.testing.assert_close(step_logits, full[:, -1], atol=1e-5, rtol=0)
+            # the cache holds exactly the tokens of the current context: 3 per slot, minus a_t
+            assert cache[0][0].shape[2] == 3 * (t - start + 1) - 1
+    assert restarts > 2
+
+
+def tiny_power_env(slots=30, episodes=(0, 1)):
+    config = load(overrides={"power.rings": 1, "power.traffic.slots": slots})
+    return config, PowerEnv(config.power, "evaluation", 0, list(episodes))
+
+
+def tiny_beam_env(slots=30, episodes=(0, 1)):
+    config = load(overrides={"beam.traffic.slots": slots})
+    return config, BeamEnv(config.beam, "evaluation", 0, list(episodes))
+
+
+def model_for(config, scenario: str, policy: str) -> DecisionTransformer:
+    """A sharpened tiny DT whose scaler is fitted on a tiny dataset of the scenario."""
+    from hodt.train.pretrain import build_model
+
+    dataset = collect(config, SCENARIOS[scenario], policy, 1, 0, "cpu")
+    config = load(overrides={"power.rings": 1, "model.d_model": 16, "model.n_layer": 2,
+                             "model.n_head": 2, "model.context": 4})
+    return sharpen(build_model(config, dataset), std=0.3)
+
+
+@pytest.mark.parametrize("scenario", ["power", "beam"])
+def test_policy_cache_and_full_recompute_choose_identical_actions(scenario):
+    if scenario == "power":
+        config, env = tiny_power_env()
+        model = model_for(config, "power", "itlinq")
+    else:
+        config, env = tiny_beam_env()
+        model = model_for(config, "beam", "max_gain")
+    target = -1e6
+    results = {}
+    for use_cache in (True, False):
+        policy = DecisionTransformerPolicy(model, target, use_cache=use_cache)
+        assert isinstance(policy, LocalPolicy)
+        results[use_cache] = rollout(env, policy)
+    cached, full = results[True], results[False]
+    assert cached.actions.shape == (30, 2, env.num_agents)
+    assert torch.equal(cached.actions, full.actions)
+    assert torch.equal(cached.returns, full.returns)
+    assert len(torch.unique(cached.actions)) > 1  # the comparison is not between two constant policies
+    # and a second rollout with the same policy object starts afresh (slot 0 resets its state)
+    policy = DecisionTransformerPolicy(model, target, use_cache=True)
+    first = rollout(env, policy).actions
+    assert torch.equal(rollout(env, policy).actions, first)
+
+
+# --- causal mask --------------------------------------------------------------------------------------
+
+
+def test_future_tokens_never_change_earlier_predictions_and_past_tokens_do():
+    model = sharpen(tiny_model(n_layer=2)).eval()
+    B, S = 2, 4
+    returns, x, actions, slots = random_inputs(model, B, S, seed=3, start=5)
+    with torch.no_grad():
+        base = model(returns, x, actions, slots)
+        for j in range(S):
+            for kind in ("return", "x", "action"):
+                r2, x2, a2 = returns.clone(), x.clone(), actions.clone()
+                if kind == "return":
+                    r2[:, j] += 3.0
+                elif kind == "x":
+                    x2[:, j] = -x2[:, j] + 1.0
+                else:
+                    a2[:, j] = (a2[:, j] + 1) % model.config.num_actions
+                out = model(r2, x2, a2, slots)
+                # R_j and X_j come before the prediction of a_j, a_j after it
+                first_affected = j + 1 if kind == "action" else j
+                torch.testing.assert_close(out[:, :first_affected], base[:, :first_affected], atol=1e-6,
+                                           rtol=0, msg=f"{kind} at slot {j} leaked into earlier slots")
+                if first_affected < S:
+                    change = (out[:, first_affected:] - base[:, first_affected:]).abs().amax(dim=-1)
+                    assert torch.all(change > 1e-4), f"{kind} at slot {j} does not reach later slots"
+
+
+def test_slot_embedding_is_used():
+    """Shifting the absolute slot indices changes the prediction (the learned slot embedding)."""
+    model = sharpen(tiny_model()).eval()
+    returns, x, actions, slots = random_inputs(model, 2, 4)
+    with torch.no_grad():
+        assert not torch.allclose(model(returns, x, actions, slots), model(returns, x, actions, slots + 8))
+
+
+def test_dropout_only_in_training():
+    model = tiny_model(dropout=0.5)
+    returns, x, actions, slots = random_inputs(model, 2, 4)
+    model.eval()
+    with torch.no_grad():
+        assert torch.equal(model(returns, x, actions, slots), model(returns, x, actions, slots))
+        model.train()
+        assert not torch.equal(model(returns, x, actions, slots), model(returns, x, actions, slots))
+
+
+# --- learning ------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("num_actions", [3, 9])
+def test_memorizes_a_deterministic_rule(num_actions):
+    """a_t = bucket of feature 0 of X_t: a tiny model reaches > 95% training accuracy."""
+    torch.manual_seed(0)
+    model = tiny_model(num_actions=num_actions, n_layer=1, dropout=0.0)
+    B, L = 128, model.config.context
+    generator = torch.Generator().manual_seed(1)
+    returns = torch.randn(B, L, generator=generator)
+    x = torch.randn(B, L, model.config.x_dim, generator=generator)
+    edges = torch.quantile(x[..., 0].flatten(), torch.linspace(0, 1, num_actions + 1)[1:-1])
+    actions = torch.bucketize(x[..., 0].contiguous(), edges)
+    assert set(actions.unique().tolist()) == set(range(num_actions))
+    slots = torch.arange(L).expand(B, -1) + torch.randint(0, 30, (B, 1), generator=generator)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=1e-2, weight_decay=0.0)
+    losses = []
+    for _ in range(200):
+        logits = model(returns, x, actions, slots)
+        loss = F.cross_entropy(logits.reshape(-1, num_actions), actions.reshape(-1))
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        losses.append(loss.item())
+    model.eval()
+    with torch.no_grad():
+        logits = model(returns, x, actions, slots)
+    accuracy = (logits.argmax(-1) == actions).float().mean().item()
+    assert logits.shape == (B, L, num_actions)
+    assert losses[-1] < 0.5 * losses[0]
+    assert accuracy > 0.95, accuracy
+    # the incremental path serves the same trained model, for any action count
+    cache = model.new_cache()
+    with torch.no_grad():
+        step = model.step(cache, returns[:, 0], x[:, 0], int(slots[0, 0]))
+    assert step.shape == (B, num_actions)
+
+
+def test_flops_per_token_counts_the_blocks():
+    model = tiny_model()
+    c = model.config
+    flops = model.flops_per_token()
+    block_params = sum(p.numel() for p in model.blocks.parameters())
+    assert flops >= 6 * block_params + 12 * c.n_layer * c.d_model * 3 * c.context * 0.5
+    assert flops <= 6 * model.num_parameters() + 12 * c.n_layer * c.d_model * 3 * c.context
+
+
+# --- feature scaling -----------------------------------------------------------------------------------
+
+
+def fitted_scaler(own=3, shared=2, seed=0) -> FeatureScaler:
+    generator = torch.Generator().manual_seed(seed)
+    scaler = FeatureScaler(own, shared)
+    own_values = torch.randn(50, own, generator=generator).exp() * torch.tensor([1e-12, 1e6, 0.1])[:own]
+    shared_values = torch.randn(40, shared, generator=generator) * 1e3
+    scaler.fit(own_values, shared_values, -torch.rand(10, generator=generator) * 1e7)
+    return scaler
+
+
+def test_padded_neighbors_contribute_zeros():
+    scaler = fitted_scaler()
+    generator = torch.Generator().manual_seed(2)
+    own = torch.randn(4, 3, generator=generator).abs()
+    neighbors = torch.randn(4, 3, 2, generator=generator) * 1e3
+    mask = torch.tensor([[True, True, False], [True, False, False], [False, False, False],
+                         [True, True, True]])
+    out = scaler(own, neighbors, mask)
+    assert out.shape == (4, 3 + 3 * (2 + 1))
+    shared = out[:, 3:3 + 6].reshape(4, 3, 2)
+    assert torch.all(shared[~mask] == 0)
+    assert torch.all(shared[mask] != 0)
+    assert torch.equal(out[:, -3:], mask.float())  # the mask itself is part of X
+    # whatever sits in a padded slot is ignored
+    garbage = neighbors.clone()
+    garbage[~mask] = 1e9
+    assert torch.equal(scaler(own, garbage, mask), out)
+    assert torch.isfinite(out).all()
+
+
+def test_scaler_standardizes_its_training_data():
+    generator = torch.Generator().manual_seed(0)
+    own = torch.randn(2000, 2, generator=generator).exp() * torch.tensor([1e-12, 1e6])
+    shared = torch.randn(2000, 1, generator=generator).exp() * 1e3
+    scaler = FeatureScaler(2, 1)
+    scaler.fit(own, shared, -torch.full((4,), 5e6))
+    out = scaler(own, shared.reshape(2000, 1, 1), torch.ones(2000, 1, dtype=torch.bool))
+    standardized = out[:, :3]  # two own features, then the one shared feature of the one neighbor
+    torch.testing.assert_close(standardized.mean(0), torch.zeros(3), atol=1e-4, rtol=0)
+    torch.testing.assert_close(standardized.std(0), torch.ones(3), atol=1e-3, rtol=0)
+    # the squashing scale is the median non-zero magnitude: the median itself maps to log1p(1)
+    torch.testing.assert_close(scaler.own_scale, own.median(0).values, rtol=1e-6, atol=0)
+    assert float(scaler.return_scale) == pytest.approx(5e6)
+    scaled = scaler.returns(torch.tensor([-5e6], dtype=torch.float64))
+    torch.testing.assert_close(scaled, torch.tensor([-1.0]))
+
+
+def test_scaler_statistics_are_buffers_that_survive_state_dict():
+    model = tiny_model()
+    model.scaler.load_state_dict(fitted_scaler().state_dict())
+    names = {name for name, _ in model.named_buffers()}
+    for expected in ("scaler.own_scale", "scaler.own_mean", "scaler.own_std", "scaler.shared_scale",
+                     "scaler.shared_mean", "scaler.shared_std", "scaler.return_scale"):
+        assert expected in names
+    assert not any(name.startswith("scaler.") for name, _ in model.named_parameters())  # not trained
+    state = model.state_dict()
+    fresh = tiny_model(seed=5)
+    assert not torch.equal(fresh.scaler.own_scale, model.scaler.own_scale)
+    fresh.load_state_dict(state)
+    for name, buffer in model.scaler.named_buffers():
+        assert torch.equal(getattr(fresh.scaler, name), buffer), name
+    own, neighbors = torch.rand(2, 3) * 1e6, torch.rand(2, 3, 2) * 1e3
+    mask = torch.tensor([[True, False, False], [True, True, False]])
+    assert torch.equal(fresh.scaler(own, neighbors, mask), model.scaler(own, neighbors, mask))
+
+
+def test_scaler_constant_zero_feature_is_finite():
+    scaler = FeatureScaler(2, 1)
+    own = torch.stack([torch.zeros(20), torch.rand(20) + 1], dim=-1)
+    scaler.fit(own, torch.rand(20, 1) + 1, -torch.ones(3))
+    out = scaler(own, torch.rand(20, 1, 1), torch.ones(20, 1, dtype=torch.bool))
+    assert torch.isfinite(out).all()
+
+
+@pytest.mark.filterwarnings(r"ignore:std\(\)")
+def test_scaler_without_any_real_neighbor_stays_finite():
+    scaler = FeatureScaler(2, 2)
+    scaler.fit(torch.rand(20, 2) + 1, torch.zeros(0, 2), -torch.ones(3))
+    out = scaler(torch.rand(4, 2) + 1, torch.zeros(4, 3, 2), torch.zeros(4, 3, dtype=torch.bool))
+    assert torch.isfinite(out).all()

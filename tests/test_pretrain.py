@@ -1,0 +1,280 @@
+"""Offline pretraining end to end: run folder, exact resume, CLI errors, ``hodt evaluate``."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+import hodt.train.pretrain as pretrain_module
+from hodt.cli import main
+from hodt.config import load as load_config
+from hodt.data.dataset import collect, save
+from hodt.errors import UserError
+from hodt.models.decision_transformer import DecisionTransformer
+from hodt.scenarios import SCENARIOS
+from hodt.train.pretrain import evaluate_model, load_policy, pretrain
+
+SLOTS = 24
+# the same overrides as a dict (library) and as --set flags (CLI); the dataset fixes the scenario
+OVERRIDES = {
+    "power.rings": 1, "power.traffic.slots": SLOTS, "beam.traffic.slots": SLOTS,
+    "pretrain.epochs": 3, "pretrain.steps_per_epoch": 3, "pretrain.batch_size": 8,
+    "pretrain.warmup_steps": 2, "model.d_model": 16, "model.n_layer": 1, "model.n_head": 2,
+    "model.context": 4,
+}
+SETS = [arg for key, value in OVERRIDES.items() for arg in ("--set", f"{key}={value}")]
+RUN_FILES = (
+    "config.json", "metrics.jsonl", "checkpoint.pt", "model.pt", "learning_curve.png", "summary.json",
+)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """Tiny models on a shared 2-core machine: intra-op threads only add contention."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def tiny_config(**extra):
+    return load_config("quick", {**OVERRIDES, **extra})
+
+
+@pytest.fixture(scope="module")
+def datasets(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("datasets")
+    config = tiny_config()
+    paths = {}
+    for scenario, policy in (("power", "itlinq"), ("beam", "max_gain")):
+        paths[scenario] = folder / f"{scenario}.h5"
+        save(collect(config, SCENARIOS[scenario], policy, 2, 0, "cpu"), paths[scenario])
+    return paths
+
+
+@pytest.fixture(scope="module")
+def finished_run(datasets, tmp_path_factory):
+    """Run A: three epochs, uninterrupted."""
+    run = tmp_path_factory.mktemp("runs") / "a"
+    summary = pretrain(tiny_config(), datasets["power"], run, "cpu")
+    return run, summary
+
+
+def metrics_of(run):
+    return [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+
+
+def without_wall_clock(rows):
+    return [{k: v for k, v in row.items() if k != "wall_seconds"} for row in rows]
+
+
+def test_run_folder(finished_run):
+    run, summary = finished_run
+    for name in RUN_FILES:
+        assert (run / name).is_file(), name
+    assert not list(run.glob("*.tmp*"))
+    rows = metrics_of(run)
+    assert [row["epoch"] for row in rows] == [1, 2, 3]
+    for row in rows:
+        for key in ("loss", "eval_return", "eval_mean_delay_ms", "wall_seconds"):
+            assert key in row, key
+        assert row["loss"] > 0 and row["eval_return"] <= 0 and row["wall_seconds"] > 0
+    assert [row["step"] for row in rows] == [3, 6, 9]
+    assert rows[0]["wall_seconds"] <= rows[1]["wall_seconds"] <= rows[2]["wall_seconds"]
+    saved = json.loads((run / "config.json").read_text())
+    assert saved["config"]["model"]["d_model"] == 16 and saved["config"]["pretrain"]["epochs"] == 3
+    assert saved["dataset_scenario"] == "power" and saved["dataset_shape"] == [2, SLOTS, 7]
+    on_disk = json.loads((run / "summary.json").read_text())
+    assert on_disk == summary
+    assert summary["scenario"] == "power" and summary["dataset_policy"] == "itlinq"
+    assert summary["final"] == rows[-1] and summary["epochs"] == 3
+    assert summary["target_return"] >= summary["dataset_average_return"]
+    assert (run / "learning_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_checkpoints_load_with_weights_only(finished_run):
+    run, _ = finished_run
+    state = torch.load(run / "checkpoint.pt", map_location="cpu", weights_only=True)
+    assert {"model", "optimizer", "scheduler", "sampler_rng", "torch_rng", "epoch"} <= set(state)
+    assert state["epoch"] == 3
+    policy = torch.load(run / "model.pt", map_location="cpu", weights_only=True)
+    assert torch.equal(policy["state_dict"]["head.weight"], state["model"]["head.weight"])
+    model, meta = load_policy(run / "model.pt")
+    assert isinstance(model, DecisionTransformer) and not model.training
+    assert meta["scenario"] == "power" and meta["model_config"]["context"] == 4
+    # the scaler's statistics travel with the model
+    assert not torch.equal(model.scaler.own_scale, torch.ones_like(model.scaler.own_scale))
+
+
+def test_evaluation_cached_equals_full_recompute(finished_run):
+    run, summary = finished_run
+    model, meta = load_policy(run / "model.pt")
+    config = pretrain_module.scenario_config(pretrain_module.load_dataset(json.loads(
+        (run / "config.json").read_text())["dataset"]), tiny_config())
+    cached = evaluate_model(model, config, "power", meta["target_return"], "cpu", use_cache=True)
+    full = evaluate_model(model, config, "power", meta["target_return"], "cpu", use_cache=False)
+    assert cached == full
+    assert cached["return"] == pytest.approx(summary["final"]["eval_return"])
+
+
+def test_resume_after_interruption_is_exact(datasets, finished_run, tmp_path, monkeypatch):
+    run_a, _ = finished_run
+    run_b = tmp_path / "b"
+    real = pretrain_module.evaluate_model
+    calls = []
+
+    def crash_on_second_call(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt  # the user pressed ^C during epoch 2's evaluation
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(pretrain_module, "evaluate_model", crash_on_second_call)
+    with pytest.raises(KeyboardInterrupt):
+        pretrain(tiny_config(), datasets["power"], run_b, "cpu")
+    assert [row["epoch"] for row in metrics_of(run_b)] == [1]
+    assert torch.load(run_b / "checkpoint.pt", weights_only=True)["epoch"] == 1
+    assert not (run_b / "model.pt").exists() and not (run_b / "summary.json").exists()
+    monkeypatch.setattr(pretrain_module, "evaluate_model", real)
+
+    pretrain(tiny_config(), datasets["power"], run_b, "cpu", resume=True)
+    a = torch.load(run_a / "model.pt", weights_only=True)["state_dict"]
+    b = torch.load(run_b / "model.pt", weights_only=True)["state_dict"]
+    assert a.keys() == b.keys()
+    for name in a:
+        assert torch.equal(a[name], b[name]), name
+    assert without_wall_clock(metrics_of(run_a)) == without_wall_clock(metrics_of(run_b))
+    ca = torch.load(run_a / "checkpoint.pt", weights_only=True)
+    cb = torch.load(run_b / "checkpoint.pt", weights_only=True)
+    assert torch.equal(ca["sampler_rng"], cb["sampler_rng"]) and torch.equal(ca["torch_rng"], cb["torch_rng"])
+    assert ca["scheduler"] == cb["scheduler"]
+
+
+def test_resume_of_a_finished_run_changes_nothing(datasets, finished_run):
+    run, summary = finished_run
+    before = metrics_of(run)
+    weights = torch.load(run / "model.pt", weights_only=True)["state_dict"]
+    again = pretrain(tiny_config(), datasets["power"], run, "cpu", resume=True)
+    assert without_wall_clock(metrics_of(run)) == without_wall_clock(before)
+    assert again["final"] == summary["final"]
+    after = torch.load(run / "model.pt", weights_only=True)["state_dict"]
+    assert all(torch.equal(weights[name], after[name]) for name in weights)
+
+
+def test_resume_with_another_config_is_refused(datasets, finished_run):
+    run, _ = finished_run
+    with pytest.raises(UserError, match="different config"):
+        pretrain(tiny_config(**{"pretrain.learning_rate": 1e-3}), datasets["power"], run, "cpu", resume=True)
+
+
+def test_beam_pretraining(datasets, tmp_path):
+    run = tmp_path / "beam"
+    summary = pretrain(tiny_config(**{"pretrain.epochs": 1}), datasets["beam"], run, "cpu")
+    assert summary["scenario"] == "beam" and summary["dataset_policy"] == "max_gain"
+    for name in RUN_FILES:
+        assert (run / name).is_file(), name
+    model, _ = load_policy(run / "model.pt")
+    assert model.config.num_actions == 9 and model.config.max_slots == SLOTS
+
+
+# --- the commands ---------------------------------------------------------------------------------------
+
+
+def one_error_line(capsys, needle):
+    captured = capsys.readouterr()
+    lines = captured.err.splitlines()
+    assert len(lines) == 1, captured.err
+    assert lines[0].startswith("hodt: error: ") and needle in lines[0], lines[0]
+    assert "Traceback" not in captured.err
+
+
+def test_cli_resume_without_checkpoint_exits_2(datasets, tmp_path, capsys):
+    run = tmp_path / "fresh"
+    code = main(["pretrain", "--dataset", str(datasets["power"]), "--out", str(run), "--resume",
+                 "--preset", "quick", *SETS])
+    assert code == 2
+    one_error_line(capsys, "--resume")
+    assert not run.exists()
+
+
+def test_cli_second_run_into_a_used_folder_exits_2(datasets, finished_run, capsys):
+    run, _ = finished_run
+    before = {name: (run / name).read_bytes() for name in ("metrics.jsonl", "model.pt", "summary.json")}
+    code = main(["pretrain", "--dataset", str(datasets["power"]), "--out", str(run), "--preset", "quick",
+                 *SETS])
+    assert code == 2
+    one_error_line(capsys, "--resume")
+    assert {name: (run / name).read_bytes() for name in before} == before
+
+
+def test_cli_missing_dataset_exits_2(tmp_path, capsys):
+    code = main(["pretrain", "--dataset", str(tmp_path / "nope.h5"), "--out", str(tmp_path / "r"), "--preset",
+                 "quick", *SETS])
+    assert code == 2
+    one_error_line(capsys, "nope.h5")
+    assert not (tmp_path / "r").exists()
+
+
+def test_cli_pretrain_then_evaluate(datasets, tmp_path, capsys):
+    run = tmp_path / "cli"
+    code = main(["pretrain", "--dataset", str(datasets["power"]), "--out", str(run), "--preset", "quick",
+                 *SETS, "--set", "pretrain.epochs=1"])
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+    for name in RUN_FILES:
+        assert (run / name).is_file(), name
+    code = main(["evaluate", "--run", str(run)])
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+    report = json.loads((run / "evaluation.json").read_text())
+    assert report["scenario"] == "power" and report["slots"] == SLOTS
+    assert report["seed"] == 4 and report["episodes"] == 1
+    assert len(report["methods"]) == 1
+    (name, stats), = report["methods"].items()
+    assert name.startswith("dt_") and "itlinq" in name
+    for key in ("mean_ms", "p90_ms", "p99_ms", "delivered", "undelivered"):
+        assert key in stats, key
+    assert isinstance(stats["delivered"], int) and stats["delivered"] > 0
+    assert 0 < stats["mean_ms"] and stats["p90_ms"] <= stats["p99_ms"]
+    # the same numbers as the last evaluation of training (same episode, same greedy policy)
+    final = json.loads((run / "summary.json").read_text())["final"]
+    assert stats["mean_ms"] == pytest.approx(final["eval_mean_delay_ms"])
+    assert report["return"] == pytest.approx(final["eval_return"])
+    # another seed and --out elsewhere
+    out = tmp_path / "elsewhere"
+    assert main(["evaluate", "--run", str(run), "--seed", "7", "--out", str(out)]) == 0
+    other = json.loads((out / "evaluation.json").read_text())
+    assert other["seed"] == 7
+    capsys.readouterr()
+
+
+def test_cli_evaluate_without_a_run_exits_2(tmp_path, capsys):
+    code = main(["evaluate", "--run", str(tmp_path / "nothing")])
+    assert code == 2
+    one_error_line(capsys, "model.pt")
+
+
+# --- known bugs ------------------------------------------------------------------------------------------
+
+
+def test_cli_pretrain_when_nothing_is_delivered(tmp_path, capsys):
+    config = tiny_config(**{"power.traffic.packet_bits": 1e9, "power.traffic.slots": 8})
+    path = tmp_path / "heavy.h5"
+    save(collect(config, SCENARIOS["power"], "full_power", 1, 0, "cpu"), path)
+    run = tmp_path / "run"
+    code = main(["pretrain", "--dataset", str(path), "--out", str(run), "--preset", "quick", *SETS,
+                 "--set", "pretrain.epochs=1"])
+    capsys.readouterr()
+    assert json.loads((run / "summary.json").read_text())["final"]["eval_mean_delay_ms"] is None
+    assert code == 0
+
+
+def test_resume_with_another_dataset_is_refused(datasets, tmp_path):
+    run = tmp_path / "run"
+    pretrain(tiny_config(**{"pretrain.epochs": 1}), datasets["power"], run, "cpu")
+    other = tmp_path / "other.h5"
+    save(collect(tiny_config(), SCENARIOS["power"], "full_power", 2, 9, "cpu"), other)
+    with pytest.raises(UserError, match="dataset"):
+        pretrain(tiny_config(**{"pretrain.epochs": 1}), other, run, "cpu", resume=True)

@@ -120,7 +120,7 @@ def reference_episode(config: PowerConfig, episode: int, slots: int):
     def next_innovation():
         nonlocal fading_buffer
         if not fading_buffer:
-            draw = torch.randn(FADING_CHUNK, K, K, 2, generator=fading_gen, dtype=torch.float64)
+            draw = torch.randn(FADING_CHUNK, K, K, 2, generator=fading_gen).double()  # as the simulator
             fading_buffer = (draw * math.sqrt(0.5)).tolist()[::-1]
         return fading_buffer.pop()
 

@@ -93,18 +93,25 @@ def power_levels_w(config: PowerConfig) -> torch.Tensor:
     return torch.cat([torch.zeros(1, dtype=torch.float64), dbm_to_watt(nonzero)])
 
 
-def fading_innovations(
-    config: PowerConfig, purpose: str, seed: int, episodes: list[int], device: torch.device
-) -> ChunkedDraws:
-    """CN(0, 1) draws (E, K, K, 2) [real, imaginary] per slot; the first draw is beta_{-1}."""
+def fading_innovations(config: PowerConfig, purpose: str, seed: int, episodes: list[int],
+                       device: torch.device, raw: bool = False) -> ChunkedDraws:
+    """CN(0, 1) draws (E, K, K, 2) [real, imaginary] per slot; the first draw is beta_{-1}.
+
+    ``raw`` serves the underlying float32 N(0, 1) normals unscaled (CN(0, 1) = sqrt(1/2) of them),
+    for the simulator's in-place update.
+    """
     K = config.num_links
 
     def draw(generator, chunk):
-        # Drawn in float32 (5x faster than float64 on CPU), then widened: the fading needs no
-        # more than float32 resolution, and the state evolves in float64.
-        return torch.randn(chunk, K, K, 2, generator=generator).double() * math.sqrt(0.5)
+        # Drawn and buffered in float32 (5x faster than float64 on CPU, half the memory), widened
+        # slot by slot: the fading needs no more than float32 resolution; the state is float64.
+        return torch.randn(chunk, K, K, 2, generator=generator)
 
-    return ChunkedDraws(generators(purpose, seed, episodes, "fading"), draw, FADING_CHUNK, device)
+    def widen(normals):
+        return normals.double() * math.sqrt(0.5)
+
+    gens = generators(purpose, seed, episodes, "fading")
+    return ChunkedDraws(gens, draw, FADING_CHUNK, device, transform=None if raw else widen)
 
 
 @dataclass
@@ -162,8 +169,8 @@ class PowerEnv(BatchedEnv):
         chosen = chosen[..., :K]
         index, mask = neighbor_table(chosen & chosen.transpose(1, 2), strength, c.max_neighbors)
         self.neighbor_index, self.neighbor_mask = index, mask
-        self._fading = fading_innovations(c, self.purpose, self.seed, self.episode_ids, device)
-        self._beta = self._fading.next()  # beta_{-1}
+        self._fading = fading_innovations(c, self.purpose, self.seed, self.episode_ids, device, raw=True)
+        self._beta = self._fading.next().double() * math.sqrt(0.5)  # beta_{-1}
         self.previous_gain = self._gain()
         self._advance_fading()
         self.gain = self._gain()
@@ -177,7 +184,9 @@ class PowerEnv(BatchedEnv):
         return self.path_gain * (real * real + imaginary * imaginary)
 
     def _advance_fading(self) -> None:
-        self._beta = self.rho * self._beta + math.sqrt(1.0 - self.rho**2) * self._fading.next()
+        # beta <- rho beta + sqrt(1 - rho^2) e in place, with e = sqrt(1/2) x the raw float32 normals
+        spread = math.sqrt(1.0 - self.rho**2) * math.sqrt(0.5)
+        self._beta = self._beta.mul_(self.rho).add_(self._fading.next(), alpha=spread)
 
     def _advance_channel(self) -> None:
         self.previous_gain = self.gain

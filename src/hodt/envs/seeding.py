@@ -52,11 +52,12 @@ class ChunkedDraws:
     depends only on its own seed: the same episode gives the same numbers alone or in any batch.
     """
 
-    def __init__(self, gens: list, draw, chunk: int, device: torch.device):
+    def __init__(self, gens: list, draw, chunk: int, device: torch.device, transform=None):
         self._gens = gens
         self._draw = draw  # draw(generator, chunk) -> tensor (chunk, ...)
         self._chunk = chunk
         self._device = device
+        self._transform = transform  # applied to each served slot, e.g. widen and scale
         self._buffer: torch.Tensor | None = None
         self._position = chunk
 
@@ -68,4 +69,4 @@ class ChunkedDraws:
             self._position = 0
         value = self._buffer[self._position]
         self._position += 1
-        return value
+        return value if self._transform is None else self._transform(value)

@@ -6,19 +6,13 @@ model is the paper-default ``ModelConfig`` (d_model 128, 3 layers, 4 heads, cont
 power-allocation-shaped input (5 own features, 5 shared, 6 neighbors, 7 actions, 1000 slots);
 inputs are random (throughput does not depend on their values).
 
-FLOPs per token. ``DecisionTransformer.flops_per_token()`` returns 6 N + 12 n_layer d (3 L), N = all
-parameters but the slot embedding. Reviewed: the block term 6 N_blocks and the attention term are the
-usual (PaLM / nanoGPT) estimate, but three things are off, all in the same direction (overcount):
-  * the X embedding MLP, the return embedding and the action head run on one token in three (X_t,
-    R_t and X_t tokens respectively), not on every token;
-  * the action embedding is a table lookup (no multiply-adds), yet its parameters are counted;
-  * the first layer of the X embedding needs no input gradient (its input is data): 4, not 6, FLOPs
-    per parameter;
-and the attention term counts every (query, key) pair, while the causal mask leaves (3L + 1) / 2
-keys per query on average. This script counts exactly that: per token, averaged over a window,
+FLOPs per token, counted exactly (the usual 6 N + 12 n_layer d (3L) estimate overcounts here: the
+embeddings and the head run on one token in three, the action embedding is a lookup, the first
+layer of the X embedding needs no input gradient, and causal attention uses (3L + 1) / 2
+keys per query on average). This script counts: per token, averaged over a window,
     6 N_blocks + 12 n_layer d (3L + 1) / 2 + (4 N_xembed,1 + 6 N_xembed,2 + 4 N_return + 6 N_head
     + 6 N_ln_f) / 3,
-prints both counts, and reports achieved FLOP/s with the exact count (the optimizer step, the
+and reports achieved FLOP/s with that count (the optimizer step, the
 layer norms' elementwise work and the softmax are not counted: they are overhead, not FLOPs the
 model needs).
 
@@ -143,15 +137,14 @@ def main() -> None:
     generator = torch.Generator().manual_seed(0)
     batches = [random_batch(args.batch, c.context, c.x_dim, device, generator) for _ in range(4)]
     tokens_per_step = 3 * args.batch * c.context
-    exact, claimed = exact_flops_per_token(model), model.flops_per_token()
+    exact = exact_flops_per_token(model)
 
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, device {device}, load {load:.2f}")
     print(f"model: d_model {c.d_model}, {c.n_layer} layers, {c.n_head} heads, context {c.context} slots "
           f"({3 * c.context} tokens), x_dim {c.x_dim}, {NUM_ACTIONS} actions, {model.num_parameters():,} "
           f"parameters ({count(model.blocks):,} in the blocks)")
-    print(f"FLOPs/token (fwd+bwd): exact {exact:,.0f}; model.flops_per_token() {claimed:,.0f} "
-          f"({100 * (claimed / exact - 1):+.1f}%)")
+    print(f"FLOPs/token (fwd+bwd), exact count: {exact:,.0f}")
 
     time_training(model, optimizer, batches, 2, p.grad_clip, device)  # warm-up
     matmul = make_matmul(args.matmul_size, device)
@@ -168,8 +161,7 @@ def main() -> None:
     achieved = tokens_per_s * exact
     reference = statistics.median(matmul_rates)
     print(f"training median: {tokens_per_s:,.0f} tokens/s = {tokens_per_s / (3 * c.context):,.0f} windows/s "
-          f"= {achieved / 1e9:,.2f} GFLOP/s (exact count; {tokens_per_s * claimed / 1e9:,.2f} with "
-          f"model.flops_per_token())")
+          f"= {achieved / 1e9:,.2f} GFLOP/s")
     print(f"dense fp32 matmul {n}x{n} @ {n}x{n} median: {reference / 1e9:,.2f} GFLOP/s")
     print(f"fraction of matmul rate: {achieved / reference:.3f}")
     print(json.dumps({"name": "dt_train_throughput", "value": achieved, "unit": "FLOP/s",

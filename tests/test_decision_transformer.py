@@ -227,15 +227,6 @@ def test_memorizes_a_deterministic_rule(num_actions):
     assert step.shape == (B, num_actions)
 
 
-def test_flops_per_token_counts_the_blocks():
-    model = tiny_model()
-    c = model.config
-    flops = model.flops_per_token()
-    block_params = sum(p.numel() for p in model.blocks.parameters())
-    assert flops >= 6 * block_params + 12 * c.n_layer * c.d_model * 3 * c.context * 0.5
-    assert flops <= 6 * model.num_parameters() + 12 * c.n_layer * c.d_model * 3 * c.context
-
-
 # --- feature scaling -----------------------------------------------------------------------------------
 
 

@@ -210,12 +210,3 @@ class DecisionTransformer(nn.Module):
 
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())
-
-    def flops_per_token(self) -> float:
-        """Forward+backward FLOPs per token (6 N + attention), for throughput accounting."""
-        c = self.config
-        n = sum(p.numel() for name, p in self.named_parameters() if "embed_slot" not in name)
-        attention = 12 * c.n_layer * c.d_model * 3 * c.context  # QK^T and AV, fwd + bwd
-        return 6.0 * n + attention
-
-

@@ -133,9 +133,8 @@ class PretrainConfig:
 class EvaluationConfig:
     """The common held-out evaluation episode(s), scored identically for every method."""
 
-    # Seed 4 is the first seed whose episode is typical of the population: its full-power mean
-    # delay lies within 25% of the mean over 64 episodes (docs/evaluation-episode.md). Seed 0's
-    # episode is a light one (full power 25.8 ms against a population mean of 77 ms).
+    # Seed 4's episode is a heavy drop like the paper's (full power 120.9 ms, ideal WMMSE 24.5 ms);
+    # the per-episode spread and how the seed was chosen: docs/evaluation-episode.md.
     seed: int = param(4, "evaluation seed; its streams are disjoint from every training seed", low=0)
     episodes: int = param(1, "evaluation episodes (batched)", low=1)
 

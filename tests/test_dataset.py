@@ -7,7 +7,6 @@ import dataclasses
 import h5py
 import numpy as np
 import pytest
-import torch
 
 from hodt.baselines.policy import act
 from hodt.cli import main
@@ -18,15 +17,6 @@ from hodt.scenarios import SCENARIOS
 
 SLOTS, EPISODES, SEED = 24, 2, 3
 CASES = [("power", "itlinq"), ("power", "random_power"), ("beam", "random"), ("beam", "max_gain")]
-
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Tiny tensors on a shared 2-core machine: intra-op threads only add contention."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 def tiny_config():

@@ -20,15 +20,6 @@ from hodt.models.dt_policy import DecisionTransformerPolicy
 from hodt.scenarios import SCENARIOS
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Tiny models on a shared 2-core machine: intra-op threads only add contention."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 def tiny_model(num_actions=5, own=3, shared=2, neighbors=3, context=4, max_slots=40, n_layer=2,
                seed=0, dropout=0.1) -> DecisionTransformer:
     torch.manual_seed(seed)

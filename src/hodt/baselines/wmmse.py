@@ -80,10 +80,12 @@ def wmmse(
         # With u_k = a_k / R_k and mu_k = 1 / (1 - u_k a_k) = R_k / (R_k - a_k^2):
         #   w_k mu_k u_k sqrt(g_kk) = w_k sqrt(g_kk) a_k / (R_k - a_k^2)
         #   w_k mu_k u_k^2          = w_k a_k^2 / (R_k (R_k - a_k^2))
-        numerator = weighted_direct * amplitude / interference
-        coefficient = weights * signal / (received * interference)
+        # (in-place steps on fresh temporaries: the loop is bound by per-operation overhead)
+        inverse = interference.reciprocal_()
+        numerator = torch.mul(weighted_direct, amplitude).mul_(inverse)
+        coefficient = torch.mul(weights, signal).mul_(inverse).div_(received)
         denominator = gain.matmul(coefficient.unsqueeze(-1)).squeeze(-1)  # sum_j g_kj w_j mu_j u_j^2
-        update = torch.minimum(numerator / denominator.clamp(min=tiny), v_max)
+        update = torch.minimum(numerator.div_(denominator.clamp_(min=tiny)), v_max)
         v = torch.where(active.unsqueeze(-1), update, v) if tol > 0 else update
     if return_history and len(history) < max_iters + 1:  # converged: the value stays
         history.extend([rate] * (max_iters + 1 - len(history)))

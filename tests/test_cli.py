@@ -26,6 +26,7 @@ TINY = ["--slots", "5", "--set", "power.rings=1"]
         (["baselines", "power", "--set", "power.bogus=1"], "bogus"),
         (["baselines", "power", "--set", "power.rings"], "FIELD=VALUE"),
         (["baselines", "power", "--set", "power.rings=1.5"], "power.rings"),
+        (["baselines", "power", "--set", "power.rings=inf"], "power.rings"),
         (["baselines", "power", "--slots", "x"], "--slots"),
         (["baselines", "power", "--preset", "huge"], "huge"),
         (["baselines", "power", "--seed", "-1"], "seed"),

@@ -209,25 +209,23 @@ def validate(node, prefix: str = "") -> None:
 
 
 def _coerce(path: str, target_type, raw):
-    if not isinstance(raw, str):
-        value = raw
-    elif target_type is bool:
+    """``raw`` (a CLI string or a value) as the field's type."""
+    if target_type is bool and isinstance(raw, str):
         if raw.lower() not in ("true", "false"):
             raise UserError(f"config {path} expects true or false, got {raw!r}")
         return raw.lower() == "true"
-    else:
-        value = raw
     try:
         if target_type is int:
-            as_float = float(value)
+            as_float = float(raw)
             if as_float != int(as_float):
                 raise ValueError
             return int(as_float)
         if target_type is float:
-            return float(value)
-    except (TypeError, ValueError):
-        raise UserError(f"config {path} expects a {target_type.__name__}, got {raw!r}") from None
-    return value
+            return float(raw)
+    except (TypeError, ValueError, OverflowError):
+        kind = "an integer" if target_type is int else "a number"
+        raise UserError(f"config {path} expects {kind}, got {raw!r}") from None
+    return raw
 
 
 def override(node, path: str, raw, _prefix: str = ""):

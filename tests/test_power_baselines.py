@@ -5,14 +5,13 @@ from __future__ import annotations
 import pytest
 import torch
 
-from hodt.baselines.policy import GlobalPolicy, LocalPolicy, act
+from hodt.baselines.policy import GlobalPolicy, LocalPolicy, UniformRandom, act
 from hodt.baselines.power import (
     POWER_METHODS,
     DelayedWMMSE,
     FullPower,
     IdealWMMSE,
     ITLinQ,
-    RandomPower,
     make_power_policy,
 )
 from hodt.baselines.wmmse import quantize_power, wmmse
@@ -68,7 +67,7 @@ def test_random_power_is_uniform():
     config = tiny(**{"power.traffic.slots": 400})
     env = make_env(config, episodes=range(3))
     observation = env.reset()
-    policy = RandomPower(env, seed=0)
+    policy = UniformRandom(env, seed=0)
     draws = torch.stack([policy.act(observation) for _ in range(400)])  # (T, E, K)
     A = config.power.power_levels
     assert draws.dtype == torch.long and draws.min() >= 0 and draws.max() < A
@@ -90,14 +89,14 @@ def test_random_power_is_seeded_per_episode():
     def draws(policy, slots=150):  # crosses a chunk boundary (100)
         return torch.stack([policy.act(None) for _ in range(slots)])
 
-    a = draws(RandomPower(env, seed=1))
-    assert torch.equal(a, draws(RandomPower(env, seed=1)))
-    assert not torch.equal(a, draws(RandomPower(env, seed=2)))
-    alone = draws(RandomPower(make_env(config, episodes=(3,)), seed=1))
+    a = draws(UniformRandom(env, seed=1))
+    assert torch.equal(a, draws(UniformRandom(env, seed=1)))
+    assert not torch.equal(a, draws(UniformRandom(env, seed=2)))
+    alone = draws(UniformRandom(make_env(config, episodes=(3,)), seed=1))
     assert torch.equal(alone[:, 0], a[:, 1])
     assert not torch.equal(a[:, 0], a[:, 1])
     # the actions do not depend on the channel realization
-    other_channel = draws(RandomPower(make_env(config, seed=9, episodes=(0, 3)), seed=1))
+    other_channel = draws(UniformRandom(make_env(config, seed=9, episodes=(0, 3)), seed=1))
     assert torch.equal(other_channel, a)
 
 

@@ -19,10 +19,14 @@ class Scenario:
     methods: tuple[str, ...]
     make_policy: Callable  # (name, env, config, seed) -> policy
     complementary_delay_plot: bool  # CCDF on log axes (power) or CDF (beam), as in the paper
-    slots_field: str  # dotted config path of the episode length
     section: str  # the config section of the scenario
     own_features: Callable  # (section config) -> names of O_k's entries
     shared_features: Callable  # (section config) -> names of what a neighbor shares
+
+    @property
+    def slots_field(self) -> str:
+        """Dotted config path of the episode length."""
+        return f"{self.section}.traffic.slots"
 
 
 def _power_env(config: Config, purpose: str, seed: int, episodes, device):
@@ -40,7 +44,6 @@ SCENARIOS = {
         methods=POWER_METHODS,
         make_policy=lambda name, env, config, seed: make_power_policy(name, env, config.baselines, seed),
         complementary_delay_plot=True,
-        slots_field="power.traffic.slots",
         section="power",
         own_features=lambda section: OWN_FEATURES,
         shared_features=lambda section: OWN_FEATURES,
@@ -51,7 +54,6 @@ SCENARIOS = {
         methods=BEAM_METHODS,
         make_policy=lambda name, env, config, seed: make_beam_policy(name, env, config.baselines, seed),
         complementary_delay_plot=False,
-        slots_field="beam.traffic.slots",
         section="beam",
         own_features=own_feature_names,
         shared_features=lambda section: SHARED_FEATURES,

@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from hodt.baselines.policy import GlobalPolicy, LocalPolicy
-from hodt.baselines.power import uniform_actions
+from hodt.baselines.policy import GlobalPolicy, LocalPolicy, UniformRandom
 from hodt.config import BaselineConfig
 from hodt.envs.beam import BeamEnv, BeamState, spectral_efficiency
 
@@ -19,16 +18,6 @@ def weighted_sum_rate(state: BeamState, actions: torch.Tensor, weights: torch.Te
 def queue_weights(state: BeamState) -> torch.Tensor:
     """Backlogs scaled to at most 1 per episode (the objective's argmax is scale-free)."""
     return state.backlog / state.backlog.amax(dim=1, keepdim=True).clamp(min=1.0)
-
-
-class RandomBeam(LocalPolicy):
-    """Silence or any beam, uniformly at random, every slot."""
-
-    def __init__(self, env: BeamEnv, seed: int = 0):
-        self.draws = uniform_actions(env, seed, env.num_actions)
-
-    def act(self, observation):
-        return self.draws.next()
 
 
 class MaxGain(LocalPolicy):
@@ -168,7 +157,7 @@ BEAM_METHODS = ("random", "max_gain", "coordinate_descent", "exhaustive")
 
 def make_beam_policy(name: str, env: BeamEnv, config: BaselineConfig, seed: int = 0):
     if name == "random":
-        return RandomBeam(env, seed)
+        return UniformRandom(env, seed)
     if name == "max_gain":
         return MaxGain(env)
     if name == "coordinate_descent":

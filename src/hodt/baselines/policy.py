@@ -10,6 +10,9 @@ from __future__ import annotations
 import torch
 
 from hodt.envs.base import Observation
+from hodt.envs.seeding import ChunkedDraws, generators
+
+ACTION_CHUNK = 100  # slots of random actions drawn per generator call
 
 
 class LocalPolicy:
@@ -24,6 +27,23 @@ class GlobalPolicy:
 
     def act(self, state) -> torch.Tensor:  # (E, K) action indices
         raise NotImplementedError
+
+
+class UniformRandom(LocalPolicy):
+    """Every agent picks any action (0 included) uniformly at random each slot: random power,
+    random beam. Seeded per episode from the ``policy`` purpose, independent of the channel."""
+
+    def __init__(self, env, seed: int = 0):
+        shape = (ACTION_CHUNK, env.num_agents)
+
+        def draw(generator, _chunk):
+            return torch.randint(env.num_actions, shape, generator=generator)
+
+        gens = generators("policy", seed, env.episode_ids, "actions")
+        self.draws = ChunkedDraws(gens, draw, ACTION_CHUNK, env.device)
+
+    def act(self, observation):
+        return self.draws.next()
 
 
 def act(policy, env, observation: Observation) -> torch.Tensor:

@@ -4,24 +4,10 @@ from __future__ import annotations
 
 import torch
 
-from hodt.baselines.policy import GlobalPolicy, LocalPolicy
+from hodt.baselines.policy import GlobalPolicy, LocalPolicy, UniformRandom
 from hodt.baselines.wmmse import quantize_power, wmmse
 from hodt.config import BaselineConfig
 from hodt.envs.power import PowerEnv, PowerState
-from hodt.envs.seeding import ChunkedDraws, generators
-
-ACTION_CHUNK = 100
-
-
-def uniform_actions(env, seed: int, num_actions: int) -> ChunkedDraws:
-    """Per-episode seeded uniform action draws (E, K), independent of the channel streams."""
-    shape = (ACTION_CHUNK, env.num_agents)
-
-    def draw(generator, _chunk):
-        return torch.randint(num_actions, shape, generator=generator)
-
-    gens = generators("policy", seed, env.episode_ids, "actions")
-    return ChunkedDraws(gens, draw, ACTION_CHUNK, env.device)
 
 
 class FullPower(LocalPolicy):
@@ -33,16 +19,6 @@ class FullPower(LocalPolicy):
     def act(self, observation):
         E, K, _ = observation.own.shape
         return torch.full((E, K), self.action, dtype=torch.long, device=observation.own.device)
-
-
-class RandomPower(LocalPolicy):
-    """Every AP picks one of the power levels (0 included) uniformly at random each slot."""
-
-    def __init__(self, env: PowerEnv, seed: int = 0):
-        self.draws = uniform_actions(env, seed, env.num_actions)
-
-    def act(self, observation):
-        return self.draws.next()
 
 
 class ITLinQ(GlobalPolicy):
@@ -108,7 +84,7 @@ def make_power_policy(name: str, env: PowerEnv, config: BaselineConfig, seed: in
     if name == "full_power":
         return FullPower(env)
     if name == "random_power":
-        return RandomPower(env, seed)
+        return UniformRandom(env, seed)
     if name == "itlinq":
         return ITLinQ(env, config)
     if name == "wmmse":

@@ -162,6 +162,37 @@ def pretrain(
 
 
 @app.command()
+def finetune(
+    out: Annotated[Path, typer.Option(help="run folder")],
+    from_: Annotated[Path | None, typer.Option("--from", help="pretrained run folder (`hodt pretrain --out`)")] = None,
+    scratch: Annotated[ScenarioName | None, typer.Option(help="train online from a random init instead")] = None,
+    dataset: Annotated[Path | None, typer.Option(help="offline dataset for the anchors (default: the "
+                                                      "pretrained run's)")] = None,
+    resume: Annotated[bool, typer.Option(help="continue the run in --out")] = False,
+    device: Annotated[str, typer.Option(help="cpu, cuda or cuda:N")] = "cpu",
+    preset: Preset = "paper",
+    set_: Sets = None,
+) -> None:
+    """Online fine-tuning with the hybrid loss and twin critics (or online training from scratch)."""
+    from hodt.train.finetune import finetune as run_finetune
+
+    if (from_ is None) == (scratch is None):
+        raise UserError("give exactly one of --from PRETRAINED_RUN and --scratch SCENARIO")
+    if from_ is not None and not (from_ / "model.pt").is_file():
+        raise UserError(f"--from {from_}: no model.pt there; point it at a finished `hodt pretrain` run")
+    config = configuration.load(preset, configuration.parse_assignments(set_ or []))
+    torch_device = resolve_device(device)
+    summary = run_finetune(config, out, torch_device, pretrained=from_,
+                           scratch_scenario=scratch.value if scratch else None, dataset_path=dataset,
+                           resume=resume)
+    final = summary["final"]
+    delay = final["mean_ms"]
+    delay_text = "no packet delivered" if delay is None else f"{delay:.1f} ms"
+    Console().print(f"{summary['stage']} on {summary['scenario']}/{summary['dataset_policy']}: eval mean delay "
+                    f"{delay_text}, return {final['return']:.4g}; {summary['wall_seconds']:.0f} s; run in {out}")
+
+
+@app.command()
 def evaluate(
     run: Annotated[Path, typer.Option(help="run folder holding model.pt")],
     out: Annotated[Path | None, typer.Option(help="output folder (default: the run folder)")] = None,

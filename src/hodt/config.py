@@ -130,6 +130,50 @@ class PretrainConfig:
 
 
 @dataclass(frozen=True)
+class FinetuneConfig:
+    """Online fine-tuning (paper Sec. II-C and II-D); the paper gives no values for these.
+
+    Every stability and coordination mechanism of Sec. II-D has a switch here, on by default; the
+    value that turns it off is named in its doc.
+    """
+
+    iterations: int = param(200, "iterations; each collects one exploratory episode", low=1)
+    seed: int = param(0, "seed of exploration episodes, exploration draws and batch sampling", low=0)
+    actor_steps: int = param(20, "actor updates per iteration", low=0)
+    critic_steps_per_actor_step: int = param(2, "critic updates before each actor update", low=1)
+    batch_size: int = param(32, "context blocks of L slots per update (any agent, any episode)", low=1)
+    actor_learning_rate: float = param(1e-4, "actor AdamW learning rate", low=0.0, low_open=True)
+    critic_learning_rate: float = param(3e-4, "critic Adam learning rate", low=0.0, low_open=True)
+    grad_clip: float = param(1.0, "gradient-norm clip (actor and critics)", low=0.0, low_open=True)
+    lambda_rl: float = param(1.0, "weight of the critic-guided RL term (0: supervised only, ODT)", low=0.0)
+    lambda_entropy: float = param(0.01, "weight of the entropy bonus", low=0.0)
+    critic_gamma: float = param(0.9, "bootstrapping discount gamma_c of the critic", low=0.0, high=0.999)
+    polyak: float = param(0.005, "kappa: target networks move this fraction per step (1: no targets)",
+                          low=0.0, low_open=True, high=1.0)
+    critic_hidden: int = param(256, "hidden width of the two-layer critic MLPs", low=1)
+    twin_critics: bool = param(True, "bootstrap on the minimum of two critics (False: one critic)")
+    neighbor_actions: bool = param(True, "critic conditioned on the neighbors' concurrent actions")
+    critic_warmup_iterations: int = param(5, "iterations of critic-only updates, actor frozen (0: off)",
+                                          low=0)
+    lambda_rl_ramp_iterations: int = param(20, "iterations over which lambda_rl ramps from 0 (0: off)",
+                                           low=0)
+    anchor_episodes: int = param(10, "highest-return offline episodes kept as anchors (0: off)", low=0)
+    anchor_fraction: float = param(0.25, "share of every mini-batch drawn from the anchors", low=0.0,
+                                   high=1.0)
+    replay_episodes: int = param(100, "online episodes kept in replay, oldest dropped first", low=1)
+    return_weighted: bool = param(True, "sample episodes with probability increasing in their return")
+    return_temperature: float = param(1.0, "softmax temperature on standardized returns", low=0.0,
+                                      low_open=True)
+    running_max_target: bool = param(True, "collection target = running max of observed returns")
+    exploration_epsilon: float = param(0.01, "per-slot probability an agent is an exploration centre",
+                                       low=0.0, high=1.0)
+    exploration_hold_slots: int = param(4, "slots an exploratory action is held (1: no extension)", low=1)
+    exploration_correlated: bool = param(True, "a trigger reaches the centre's whole neighborhood")
+    checkpoint_every: int = param(10, "iterations between checkpoints (replay is saved every iteration)",
+                                  low=1)
+
+
+@dataclass(frozen=True)
 class EvaluationConfig:
     """The common held-out evaluation episode(s), scored identically for every method."""
 
@@ -148,6 +192,7 @@ class Config:
     baselines: BaselineConfig = field(default_factory=BaselineConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     pretrain: PretrainConfig = field(default_factory=PretrainConfig)
+    finetune: FinetuneConfig = field(default_factory=FinetuneConfig)
     evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
 
 
@@ -159,6 +204,10 @@ PRESETS: dict[str, dict[str, Any]] = {
         "pretrain.epochs": 4,
         "pretrain.steps_per_epoch": 40,
         "pretrain.warmup_steps": 20,
+        "finetune.iterations": 20,
+        "finetune.actor_steps": 10,
+        "finetune.critic_warmup_iterations": 2,
+        "finetune.lambda_rl_ramp_iterations": 5,
         "model.d_model": 64,
         "model.n_layer": 2,
     },

@@ -31,15 +31,19 @@ def stream_seed(purpose: str, seed: int, episode: int, stream: str) -> int:
     return int(sequence.generate_state(1, dtype=np.uint64)[0] >> np.uint64(1))
 
 
-def generators(purpose: str, seed: int, episodes: range | list[int], stream: str) -> list:
+def generators(purpose: str, seed: int, episodes, stream: str) -> list:
     """One CPU ``torch.Generator`` per episode for ``stream``.
 
-    Generators live on the CPU so that an episode's realization is bit-identical on every device.
+    An entry of ``episodes`` is an episode index under (``purpose``, ``seed``), or a full key
+    ``(purpose, seed, index)``: one batch may then mix, say, an exploration episode with the
+    evaluation episode, each drawing exactly what it would draw alone. Generators live on the CPU
+    so that an episode's realization is bit-identical on every device.
     """
     out = []
     for episode in episodes:
+        key = tuple(episode) if isinstance(episode, (tuple, list)) else (purpose, seed, episode)
         generator = torch.Generator(device="cpu")
-        generator.manual_seed(stream_seed(purpose, seed, episode, stream))
+        generator.manual_seed(stream_seed(*key, stream))
         out.append(generator)
     return out
 

@@ -69,6 +69,13 @@ class DecisionTransformerPolicy(LocalPolicy):
             self.history["actions"][-1] = action
         return action.reshape(E, K)
 
+    def played(self, actions: torch.Tensor) -> None:
+        """The actions (E, K) actually played this slot, when a wrapper (exploration) replaced some:
+        the history the transformer conditions on holds what was played, not what it proposed."""
+        self.previous_action = actions.reshape(-1)
+        if not self.use_cache:
+            self.history["actions"][-1] = self.previous_action
+
     def record(self, reward: torch.Tensor) -> None:
         """Decrement each agent's target by the reward it just received."""
         self.remaining = self.remaining - reward.to(self.remaining.dtype)

@@ -91,7 +91,7 @@ def beam_deployment(config, seed: int, path: Path) -> None:
     _save(fig, path)
 
 
-def learning_curve(metrics: list[dict], dataset_return: float, path: Path, *, title: str,
+def learning_curve(metrics: list[dict], dataset_return: float | None, path: Path, *, title: str,
                    x_label: str, exploratory_key: str | None = None) -> None:
     """Return on the left axis, mean delay on an inverted right axis; dataset average dashed."""
     x = [m[x_label] if x_label in m else m.get("epoch") for m in metrics]
@@ -101,7 +101,8 @@ def learning_curve(metrics: list[dict], dataset_return: float, path: Path, *, ti
                   label="exploratory return")
     left.plot(x, [m["eval_return"] for m in metrics], lw=2.2, color="C0", marker="o", ms=3,
               label="evaluation return")
-    left.axhline(dataset_return, color="k", ls="--", lw=1.2, label="dataset average return")
+    if dataset_return is not None and np.isfinite(dataset_return):  # none when trained from scratch
+        left.axhline(dataset_return, color="k", ls="--", lw=1.2, label="dataset average return")
     left.set_xlabel(x_label)
     left.set_ylabel("average episode return (per agent)")
     right = left.twinx()

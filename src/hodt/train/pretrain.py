@@ -199,7 +199,8 @@ def pretrain(config: Config, dataset_path: Path, run_dir: Path, device, resume: 
                              "torch_rng": torch.get_rng_state(), "epoch": epoch}, checkpoint_path)
             progress.update(epochs, advance=1, status=f"delay {evaluation['mean_ms'] or float('nan'):.1f} ms")
 
-    save_policy(model, run_dir / "model.pt", target_return, dataset, config)
+    save_policy(model, run_dir / "model.pt", target_return, dataset.scenario, dataset.policy, config,
+                dataset_average_return=dataset_return)
     from hodt.report.figures import learning_curve
 
     learning_curve(metrics, dataset_return, run_dir / "learning_curve.png",
@@ -211,12 +212,14 @@ def pretrain(config: Config, dataset_path: Path, run_dir: Path, device, resume: 
     return summary
 
 
-def save_policy(model: DecisionTransformer, path: Path, target_return: float, dataset: Dataset,
-                config: Config) -> None:
+def save_policy(model: DecisionTransformer, path: Path, target_return: float, scenario: str,
+                dataset_policy: str, config: Config, stage: str = "pretrained",
+                dataset_average_return: float | None = None) -> None:
+    """The actor alone, with what ``hodt evaluate`` needs: target return, scenario, config."""
     checkpoint.save({"model_config": dataclasses.asdict(model.config), "state_dict": model.state_dict(),
-                     "target_return": target_return, "scenario": dataset.scenario,
-                     "dataset_policy": dataset.policy, "config": json.dumps(configuration.to_dict(config))},
-                    path)
+                     "target_return": target_return, "scenario": scenario, "dataset_policy": dataset_policy,
+                     "stage": stage, "dataset_average_return": dataset_average_return,
+                     "config": json.dumps(configuration.to_dict(config))}, path)
 
 
 def load_policy(path: Path) -> tuple[DecisionTransformer, dict]:

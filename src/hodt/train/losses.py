@@ -1,0 +1,53 @@
+"""The fine-tuning objectives as functions of plain tensors (paper Sec. II-C).
+
+Kept apart from the training loop so each can be checked against a hand computation.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+
+def hybrid_actor_loss(logits: torch.Tensor, actions: torch.Tensor, q_values: torch.Tensor | None,
+                      lambda_rl: float, lambda_entropy: float) -> tuple[torch.Tensor, dict]:
+    """L_online = L_CE + lambda_RL L_RL - lambda_ent H (Eq. online loss).
+
+    logits (..., A) of the actor, actions (...) taken in the data, q_values (..., A) from Q_phi1
+    (treated as constants). The advantage A(a) = Q(a) - sum_a' pi(a') Q(a') uses the policy as a
+    constant baseline: with a differentiable baseline sum_a pi(a) A(a) would vanish identically.
+    sigma_A is the standard deviation of A over every (sample, action) entry of the batch, also a
+    constant, so the RL gradient's scale does not depend on the reward's. With the baseline taken
+    under the same policy, L_RL's *value* is zero by construction (its gradient is not), so the info
+    also reports ``max_advantage``: the mean over samples of max_a A(a) / sigma_A, the improvement
+    the critic still sees over the current policy.
+    """
+    log_probs = F.log_softmax(logits, dim=-1)
+    probs = log_probs.exp()
+    ce = F.nll_loss(log_probs.reshape(-1, log_probs.shape[-1]), actions.reshape(-1))
+    entropy = -(probs * log_probs).sum(-1).mean()
+    info = {"ce": ce.item(), "entropy": entropy.item(), "rl_loss": 0.0, "sigma_a": 0.0, "max_advantage": 0.0}
+    loss = ce - lambda_entropy * entropy
+    if q_values is not None and lambda_rl > 0:
+        q = q_values.detach()
+        advantage = q - (probs.detach() * q).sum(-1, keepdim=True)
+        sigma = advantage.std().clamp(min=1e-8)
+        rl = -(probs * advantage).sum(-1).mean() / sigma
+        loss = loss + lambda_rl * rl
+        info.update(rl_loss=rl.item(), sigma_a=sigma.item(),
+                    max_advantage=(advantage.amax(-1) / sigma).mean().item())
+    return loss, info
+
+
+def td_target(rewards: torch.Tensor, next_probs: torch.Tensor, next_min_q: torch.Tensor,
+              has_next: torch.Tensor, gamma: float) -> torch.Tensor:
+    """y = r + gamma_c sum_a' pi_bar(a'|h_{t+1}) min_i Q_bar_i(X_{t+1}, a'); no bootstrap at the
+    episode's last slot. rewards (...), next_probs and next_min_q (..., A), has_next (...)."""
+    bootstrap = (next_probs * next_min_q).sum(-1)
+    return rewards + gamma * has_next.to(rewards.dtype) * bootstrap
+
+
+def critic_regression(q_values: list[torch.Tensor], actions: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+    """Eq. (critic loss): sum over the critics of the mean squared TD error at the taken action."""
+    taken = actions.unsqueeze(-1)
+    return sum(((q.gather(-1, taken).squeeze(-1) - targets) ** 2).mean() for q in q_values)

@@ -332,6 +332,7 @@ def finetune(config: Config, run_dir: Path, device, pretrained: Path | None = No
         run_dir.mkdir(parents=True, exist_ok=True)
         checkpoint.write_json(identity, run_dir / "config.json")
 
+    torch.manual_seed(f.seed)  # critic initialization
     tuner = FineTuner(model, config)
     replay = ReplayBuffer(model.config.context, f.replay_episodes, f.anchor_fraction, f.return_weighted,
                           f.return_temperature)

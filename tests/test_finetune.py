@@ -1,0 +1,339 @@
+"""Online fine-tuning: each loss by hand, targets, replay, the loop, resume, ablation switches, CLI."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import hodt.train.finetune as finetune_module
+from hodt.cli import main
+from hodt.config import load as load_config
+from hodt.data.dataset import collect, save
+from hodt.envs.seeding import generators
+from hodt.scenarios import SCENARIOS
+from hodt.train import checkpoint
+from hodt.train.critic import Critic, TwinCritics, polyak_update
+from hodt.train.finetune import finetune, top_quartile
+from hodt.train.losses import critic_regression, hybrid_actor_loss, td_target
+from hodt.train.pretrain import evaluate_model, load_policy, pretrain
+from hodt.train.replay import Episode, ReplayBuffer
+
+SLOTS = 24
+OVERRIDES = {
+    "power.rings": 1, "power.traffic.slots": SLOTS, "beam.traffic.slots": SLOTS,
+    "pretrain.epochs": 2, "pretrain.steps_per_epoch": 3, "pretrain.batch_size": 8,
+    "pretrain.warmup_steps": 2, "model.d_model": 16, "model.n_layer": 1, "model.n_head": 2,
+    "model.context": 4, "finetune.iterations": 4, "finetune.actor_steps": 2, "finetune.batch_size": 4,
+    "finetune.critic_warmup_iterations": 1, "finetune.lambda_rl_ramp_iterations": 2,
+    "finetune.anchor_episodes": 1, "finetune.checkpoint_every": 2, "finetune.critic_hidden": 16,
+    "finetune.exploration_epsilon": 0.2,
+}
+SETS = [arg for key, value in OVERRIDES.items() for arg in ("--set", f"{key}={value}")]
+
+
+def tiny_config(**extra):
+    return load_config("quick", {**OVERRIDES, **extra})
+
+
+@pytest.fixture(scope="module")
+def pretrained(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("pretrained")
+    runs = {}
+    for scenario, policy in (("power", "itlinq"), ("beam", "max_gain")):
+        path = folder / f"{scenario}.h5"
+        save(collect(tiny_config(), SCENARIOS[scenario], policy, 3, 0, "cpu"), path)
+        pretrain(tiny_config(), path, folder / scenario, "cpu")
+        runs[scenario] = folder / scenario
+    return runs
+
+
+@pytest.fixture(scope="module")
+def finished(pretrained, tmp_path_factory):
+    run = tmp_path_factory.mktemp("finetuned") / "a"
+    summary = finetune(tiny_config(), run, "cpu", pretrained=pretrained["power"])
+    return run, summary
+
+
+def rows(run):
+    return [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+
+
+def without_wall_clock(metrics):
+    return [{k: v for k, v in row.items() if k != "wall_seconds"} for row in metrics]
+
+
+def actor_weights(run):
+    return torch.load(run / "model.pt", weights_only=True)["state_dict"]
+
+
+# ---- losses, by hand -------------------------------------------------------------------------
+
+
+def test_hybrid_actor_loss_matches_a_hand_computation():
+    logits = torch.tensor([[0.0, math.log(3.0)]])  # pi = (1/4, 3/4)
+    actions = torch.tensor([1])
+    q = torch.tensor([[1.0, 3.0]])
+    loss, info = hybrid_actor_loss(logits, actions, q, lambda_rl=2.0, lambda_entropy=0.5)
+    ce = -math.log(0.75)
+    entropy = -(0.25 * math.log(0.25) + 0.75 * math.log(0.75))
+    # V = 1/4 + 9/4 = 2.5, A = (-1.5, 0.5); std of {-1.5, 0.5} (unbiased) = sqrt(2)
+    sigma = math.sqrt(2.0)
+    rl = -(0.25 * -1.5 + 0.75 * 0.5) / sigma  # = 0 by construction; its gradient is not
+    assert info["ce"] == pytest.approx(ce)
+    assert info["entropy"] == pytest.approx(entropy)
+    assert info["sigma_a"] == pytest.approx(sigma)
+    assert info["rl_loss"] == pytest.approx(rl, abs=1e-6)
+    assert info["max_advantage"] == pytest.approx(0.5 / sigma)
+    assert loss.item() == pytest.approx(ce + 2.0 * rl - 0.5 * entropy, abs=1e-6)
+
+
+def test_rl_gradient_moves_probability_toward_the_better_action():
+    logits = torch.zeros(1, 2, requires_grad=True)
+    q = torch.tensor([[0.0, 1.0]])
+    loss, _ = hybrid_actor_loss(logits, torch.tensor([0]), q, lambda_rl=1.0, lambda_entropy=0.0)
+    loss_ce, _ = hybrid_actor_loss(logits, torch.tensor([0]), None, lambda_rl=1.0, lambda_entropy=0.0)
+    (grad,) = torch.autograd.grad(loss - loss_ce, logits)
+    # A = (-0.5, 0.5), sigma = std{-0.5, 0.5} = sqrt(1/2); d(sum_a pi_a A_a)/dz_1 = 0.25 + 0.25 * 0.5 * 2 / 2
+    assert grad[0, 1] < 0 < grad[0, 0]
+    assert grad[0, 1].item() == pytest.approx(-0.25 / math.sqrt(0.5), rel=1e-5)
+
+
+def test_td_target_and_critic_regression_by_hand():
+    rewards = torch.tensor([1.0, -2.0])
+    probs = torch.tensor([[0.5, 0.5], [1.0, 0.0]])
+    min_q = torch.tensor([[2.0, 4.0], [10.0, -7.0]])
+    has_next = torch.tensor([True, False])
+    y = td_target(rewards, probs, min_q, has_next, gamma=0.9)
+    assert torch.allclose(y, torch.tensor([1.0 + 0.9 * 3.0, -2.0]))
+    q1 = torch.tensor([[0.0, 5.0], [1.0, 1.0]])
+    q2 = torch.tensor([[1.0, 3.7], [0.0, 0.0]])
+    actions = torch.tensor([1, 0])
+    loss = critic_regression([q1, q2], actions, y)
+    hand = ((5.0 - 3.7) ** 2 + (1.0 + 2.0) ** 2) / 2 + ((3.7 - 3.7) ** 2 + (0.0 + 2.0) ** 2) / 2
+    assert loss.item() == pytest.approx(hand)
+
+
+def test_polyak_moves_targets_by_exactly_kappa():
+    critics = TwinCritics(x_dim=3, max_neighbors=2, num_actions=4, hidden=5)
+    before = [p.clone() for p in critics.target.parameters()]
+    with torch.no_grad():
+        for p in critics.online.parameters():
+            p.add_(1.0)
+    polyak_update(critics.target, critics.online, 0.01)
+    for old, new, online in zip(before, critics.target.parameters(), critics.online.parameters(), strict=True):
+        assert torch.allclose(new, old + 0.01 * (online - old), atol=1e-7)
+
+
+def test_critic_reads_neighbor_actions_only_when_configured():
+    torch.manual_seed(0)
+    x = torch.randn(5, 7)
+    mask = torch.tensor([[True, True, False]]).expand(5, 3)
+    a = torch.zeros(5, 3, dtype=torch.long)
+    b = a.clone()
+    b[:, 1] = 2  # a real neighbor changes its action
+    padded = a.clone()
+    padded[:, 2] = 3  # a padded slot's value must not matter
+    with_neighbors = Critic(7, 3, 4, 8, neighbor_actions=True)
+    assert not torch.allclose(with_neighbors(x, a, mask), with_neighbors(x, b, mask))
+    assert torch.equal(with_neighbors(x, a, mask), with_neighbors(x, padded, mask))
+    local = Critic(7, 3, 4, 8, neighbor_actions=False)
+    assert torch.equal(local(x, a, mask), local(x, b, mask))
+
+
+# ---- replay ----------------------------------------------------------------------------------
+
+
+def toy_episode(value: float, T=8, K=2) -> Episode:
+    return Episode(x=torch.full((T, K, 3), value), returns=torch.zeros(T, K),
+                   actions=torch.zeros(T, K, dtype=torch.long), rewards=torch.zeros(T, K),
+                   neighbor_index=torch.tensor([[1], [0]]), neighbor_mask=torch.ones(K, 1, dtype=torch.bool),
+                   episode_return=value)
+
+
+def test_replay_favours_high_returns_and_keeps_the_anchor_share():
+    replay = ReplayBuffer(context=4, capacity=3, anchor_fraction=0.25, return_weighted=True, temperature=1.0)
+    replay.add_anchor(toy_episode(100.0))
+    for value in (-3.0, -2.0, -1.0, 0.0, 1.0):  # capacity 3: -3 and -2 are evicted
+        replay.add(toy_episode(value))
+    assert [e.episode_return for e in replay.online] == [-1.0, 0.0, 1.0]
+    generator = torch.Generator().manual_seed(0)
+    counts = {}
+    for _ in range(200):
+        batch = replay.sample(8, generator)
+        assert int(batch.anchor.sum()) == 2  # round(8 * 0.25), every batch
+        assert torch.all(batch.x[batch.anchor][..., 0] == 100.0)
+        for value in batch.x[~batch.anchor][:, 0, 0].tolist():
+            counts[value] = counts.get(value, 0) + 1
+    assert counts[1.0] > counts[0.0] > counts[-1.0]
+    uniform = ReplayBuffer(context=4, capacity=3, anchor_fraction=0.25, return_weighted=False, temperature=1.0)
+    for value in (-1.0, 0.0, 1.0):
+        uniform.add(toy_episode(value))
+    anchor_p, online_p = uniform.probabilities()
+    assert np.allclose(online_p, 1 / 3)
+
+
+def test_replay_blocks_are_aligned_to_context_starts():
+    replay = ReplayBuffer(context=4, capacity=3, anchor_fraction=0.0, return_weighted=False, temperature=1.0)
+    replay.add(toy_episode(0.0, T=10))  # blocks start at 0 and 4; slots 8-9 never start a block
+    batch = replay.sample(64, torch.Generator().manual_seed(1))
+    assert set(batch.slots[:, 0].tolist()) == {0, 4}
+    assert torch.equal(batch.has_next, torch.ones(64, dtype=torch.bool))
+
+
+# ---- the loop --------------------------------------------------------------------------------
+
+
+def test_run_folder_and_metrics(finished):
+    run, summary = finished
+    for name in ("config.json", "metrics.jsonl", "checkpoint.pt", "model.pt", "learning_curve.png",
+                 "summary.json"):
+        assert (run / name).is_file(), name
+    metrics = rows(run)
+    assert [m["iteration"] for m in metrics] == [1, 2, 3, 4]
+    for key in ("exploratory_return", "eval_return", "eval_mean_delay_ms", "critic_loss", "ce", "rl_loss",
+                "entropy", "lambda_rl", "sigma_a", "wall_seconds"):
+        assert key in metrics[0], key
+    assert metrics[0]["actor_frozen"] and metrics[0]["ce"] is None  # critic warm-up
+    assert [m["lambda_rl"] for m in metrics] == [0.0, 0.5, 1.0, 1.0]
+    assert summary["interaction_episodes"] == 4
+    assert sorted(p.name for p in (run / "replay").iterdir()) == [f"episode_{i:04d}.pt" for i in range(1, 5)]
+
+
+def test_first_evaluation_is_the_pretrained_policy_on_the_common_episode(pretrained, finished):
+    """The evaluation rows of the batched rollout see no exploration and no other episode."""
+    run, _ = finished
+    model, state = load_policy(pretrained["power"] / "model.pt")
+    alone = evaluate_model(model, tiny_config(), "power", state["target_return"], "cpu")
+    first = rows(run)[0]
+    assert first["eval_mean_delay_ms"] == pytest.approx(alone["mean_ms"], rel=1e-12)
+    assert first["eval_return"] == pytest.approx(alone["return"], rel=1e-12)
+
+
+def test_saved_policy_is_the_actor_alone(finished):
+    run, _ = finished
+    state = torch.load(run / "model.pt", weights_only=True)
+    assert state["stage"] == "finetuned"
+    model, _ = load_policy(run / "model.pt")
+    assert set(state["state_dict"]) == set(model.state_dict())  # no critic travels with the policy
+
+
+def test_running_max_target_follows_the_exploratory_episodes(pretrained, finished, tmp_path):
+    run, summary = finished
+    best = summary["initial_target_return"]
+    for row in rows(run):
+        episode = checkpoint.load(run / "replay" / f"episode_{row['iteration']:04d}.pt")
+        best = max(best, top_quartile(episode["rewards"].sum(0).numpy()))
+        assert row["target_return"] == pytest.approx(best)
+    fixed = finetune(tiny_config(**{"finetune.running_max_target": False}), tmp_path / "fixed", "cpu",
+                     pretrained=pretrained["power"])
+    assert {row["target_return"] for row in rows(tmp_path / "fixed")} == {fixed["initial_target_return"]}
+
+
+def test_resume_after_interruption_is_exact(pretrained, finished, tmp_path, monkeypatch):
+    run_a, _ = finished
+    run_b = tmp_path / "b"
+    real = finetune_module.run_episodes
+    calls = []
+
+    def crash_in_iteration_four(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 4:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(finetune_module, "run_episodes", crash_in_iteration_four)
+    with pytest.raises(KeyboardInterrupt):
+        finetune(tiny_config(), run_b, "cpu", pretrained=pretrained["power"])
+    assert checkpoint.load(run_b / "checkpoint.pt")["iteration"] == 2  # checkpoint_every = 2
+    monkeypatch.setattr(finetune_module, "run_episodes", real)
+    finetune(tiny_config(), run_b, "cpu", pretrained=pretrained["power"], resume=True)
+    a, b = actor_weights(run_a), actor_weights(run_b)
+    for name in a:
+        assert torch.equal(a[name], b[name]), name
+    assert without_wall_clock(rows(run_a)) == without_wall_clock(rows(run_b))
+    ca, cb = checkpoint.load(run_a / "checkpoint.pt"), checkpoint.load(run_b / "checkpoint.pt")
+    for name, value in ca["tuner"]["critics"].items():
+        assert torch.equal(value, cb["tuner"]["critics"][name]), name
+
+
+def test_resume_with_another_config_is_refused(pretrained, finished):
+    run, _ = finished
+    with pytest.raises(Exception, match="different config"):
+        finetune(tiny_config(**{"finetune.lambda_rl": 0.5}), run, "cpu", pretrained=pretrained["power"],
+                 resume=True)
+
+
+SWITCHES = {
+    "finetune.neighbor_actions": False, "finetune.twin_critics": False, "finetune.polyak": 1.0,
+    "finetune.critic_warmup_iterations": 0, "finetune.lambda_rl_ramp_iterations": 0,
+    "finetune.anchor_episodes": 0, "finetune.return_weighted": False, "finetune.exploration_hold_slots": 1,
+    "finetune.exploration_correlated": False, "finetune.lambda_rl": 0.0, "finetune.lambda_entropy": 0.0,
+    "finetune.exploration_epsilon": 0.0,
+}
+
+
+@pytest.mark.parametrize("field", sorted(SWITCHES))
+def test_every_ablation_switch_changes_the_result(pretrained, finished, tmp_path, field):
+    run, _ = finished
+    other = tmp_path / "ablation"
+    finetune(tiny_config(**{field: SWITCHES[field]}), other, "cpu", pretrained=pretrained["power"])
+    a, b = actor_weights(run), actor_weights(other)
+    assert any(not torch.equal(a[name], b[name]) for name in a), f"{field} changed nothing"
+
+
+def test_beam_finetuning_and_training_from_scratch(pretrained, tmp_path):
+    beam = finetune(tiny_config(), tmp_path / "beam", "cpu", pretrained=pretrained["beam"])
+    assert beam["scenario"] == "beam" and beam["final"]["delivered"] > 0
+    scratch = finetune(tiny_config(), tmp_path / "scratch", "cpu", scratch_scenario="power")
+    assert scratch["stage"] == "scratch" and scratch["interaction_episodes"] == 5
+    assert (tmp_path / "scratch" / "replay" / "episode_0000.pt").is_file()
+
+
+def test_mixed_batch_episode_draws_what_it_draws_alone():
+    mixed = generators("exploration", 0, [("exploration", 3, 1), ("evaluation", 4, 0)], "fading")
+    alone = generators("evaluation", 4, [0], "fading")
+    assert torch.equal(torch.randn(5, generator=mixed[1]), torch.randn(5, generator=alone[0]))
+
+
+# ---- CLI -------------------------------------------------------------------------------------
+
+
+def one_error_line(capsys, needle):
+    err = capsys.readouterr().err.strip()
+    assert needle in err and len(err.splitlines()) == 1, err
+
+
+def test_cli_needs_exactly_one_source(tmp_path, capsys):
+    assert main(["finetune", "--out", str(tmp_path / "r")]) == 2
+    one_error_line(capsys, "exactly one of")
+    assert main(["finetune", "--out", str(tmp_path / "r"), "--from", str(tmp_path), "--scratch", "power"]) == 2
+    one_error_line(capsys, "exactly one of")
+
+
+def test_cli_from_a_folder_without_a_model_exits_2(tmp_path, capsys):
+    assert main(["finetune", "--out", str(tmp_path / "r"), "--from", str(tmp_path)]) == 2
+    one_error_line(capsys, "no model.pt")
+
+
+def test_cli_used_folder_and_missing_checkpoint_exit_2(pretrained, finished, tmp_path, capsys):
+    run, _ = finished
+    args = ["finetune", "--from", str(pretrained["power"]), "--preset", "quick", *SETS]
+    assert main([*args, "--out", str(run)]) == 2
+    one_error_line(capsys, "already holds a run")
+    assert main([*args, "--out", str(tmp_path / "empty"), "--resume"]) == 2
+    one_error_line(capsys, "no checkpoint")
+
+
+def test_cli_finetune_then_evaluate(pretrained, tmp_path, capsys):
+    run = tmp_path / "cli"
+    args = ["finetune", "--from", str(pretrained["beam"]), "--out", str(run), "--preset", "quick", *SETS]
+    assert main(args) == 0
+    assert main(["evaluate", "--run", str(run)]) == 0
+    evaluation = json.loads((run / "evaluation.json").read_text())
+    assert list(evaluation["methods"]) == ["dt_finetuned_max_gain"]
+    summary = json.loads((run / "summary.json").read_text())
+    assert evaluation["methods"]["dt_finetuned_max_gain"]["mean_ms"] == pytest.approx(summary["final"]["mean_ms"])

@@ -16,11 +16,11 @@ from hodt.data.dataset import collect, save
 from hodt.envs.seeding import generators
 from hodt.scenarios import SCENARIOS
 from hodt.train import checkpoint
-from hodt.train.critic import Critic, TwinCritics, polyak_update
+from hodt.models.critic import Critic, TwinCritics, polyak_update
 from hodt.train.finetune import finetune, top_quartile
 from hodt.train.losses import critic_regression, hybrid_actor_loss, td_target
 from hodt.train.pretrain import evaluate_model, load_policy, pretrain
-from hodt.train.replay import Episode, ReplayBuffer
+from hodt.data.replay import Episode, ReplayBuffer
 
 SLOTS = 24
 OVERRIDES = {

@@ -8,7 +8,7 @@ import torch
 from pettingzoo.test import parallel_api_test
 
 from hodt.config import load as load_config
-from hodt.envs.pettingzoo_env import parallel_env
+from hodt.envs.pettingzoo import parallel_env
 from hodt.errors import UserError
 from hodt.scenarios import SCENARIOS
 

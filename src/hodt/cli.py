@@ -229,6 +229,59 @@ def evaluate(
     Console(stderr=True).print(f"wrote {out / 'evaluation.json'}")
 
 
+@app.command()
+def reproduce(
+    scenario: Annotated[ScenarioName, typer.Argument(help="which network")],
+    preset: Annotated[str, typer.Option(help="configuration preset: quick (minutes) or paper (hours)")] = "quick",
+    seed: Annotated[int, typer.Option(help="training seed: datasets, initialization, exploration")] = 0,
+    out: Annotated[Path | None, typer.Option(help="output folder (default results/reproduce-...)")] = None,
+    device: Annotated[str, typer.Option(help="cpu, cuda or cuda:N")] = "cpu",
+    set_: Sets = None,
+) -> None:
+    """The whole pipeline: baselines, datasets, pretraining, fine-tuning, evaluation, report."""
+    from hodt.report.claims import percent
+    from hodt.reproduce.pipeline import reproduce as run_reproduce
+
+    if seed < 0:
+        raise UserError(f"--seed must be >= 0, got {seed}")
+    config = configuration.load(preset, configuration.parse_assignments(set_ or []))
+    torch_device = resolve_device(device)
+    out = out or Path("results") / f"reproduce-{scenario.value}-{preset}-seed{seed}"
+    results = run_reproduce(scenario.value, config, seed, out, torch_device, preset=preset)
+    from hodt.evaluate.baselines import print_table
+
+    section = getattr(config, SCENARIOS[scenario.value].section)
+    print_table({"scenario": scenario.value, "seed": config.evaluation.seed, "episodes": config.evaluation.episodes,
+                 "slots": section.traffic.slots, "methods": results["methods"]}, Console())
+    for claim in results["claims"]:
+        mark = "yes" if claim["holds"] else "no "
+        Console().print(f"[{mark}] {claim['text']}: {percent(claim['ours'])} (paper {percent(claim['paper'])})")
+    Console(stderr=True).print(f"wrote {out / 'report.md'} and {out / 'results.json'}")
+
+
+@app.command()
+def sweep(
+    scenario: Annotated[ScenarioName, typer.Argument(help="which network")],
+    seeds: Annotated[int, typer.Option(help="independent reproductions (training seeds 0..N-1)")] = 3,
+    preset: Annotated[str, typer.Option(help="configuration preset: quick or paper")] = "quick",
+    address: Annotated[str | None, typer.Option(help="an existing Ray cluster (default: a local Ray)")] = None,
+    out: Annotated[Path | None, typer.Option(help="output folder (default results/sweep-...)")] = None,
+    device: Annotated[str, typer.Option(help="cpu, cuda or cuda:N (on every worker)")] = "cpu",
+    set_: Sets = None,
+) -> None:
+    """Many reproductions as Ray tasks; every number as mean ± 95% interval over seeds."""
+    from hodt.reproduce.sweep import sweep as run_sweep
+
+    overrides = configuration.parse_assignments(set_ or [])
+    resolve_device(device)
+    out = out or Path("results") / f"sweep-{scenario.value}-{preset}"
+    console = Console(stderr=True)
+    summary = run_sweep(scenario.value, seeds, preset, overrides, out, device, address,
+                        on_result=lambda seed, done, total: console.print(f"seed {seed} finished ({done}/{total})"))
+    Console().print((out / "sweep.md").read_text())
+    console.print(f"wrote {out / 'sweep.md'} and {out / 'sweep.json'} ({summary['seeds']} seeds)")
+
+
 def main(argv: list[str] | None = None) -> int:
     try:
         return app(args=argv, prog_name="hodt", standalone_mode=False) or 0

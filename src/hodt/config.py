@@ -174,6 +174,18 @@ class FinetuneConfig:
 
 
 @dataclass(frozen=True)
+class ReproduceConfig:
+    """The offline datasets ``hodt reproduce`` collects (paper Sec. IV-A, IV-B)."""
+
+    power_expert: str = param("wmmse", "power: behavior policy of the expert dataset (ideal WMMSE)")
+    power_medium: str = param("delayed_wmmse", "power: behavior policy of the medium dataset")
+    power_episodes: int = param(40, "power: episodes per dataset", low=1)
+    beam_expert: str = param("coordinate_descent", "beam: behavior policy of the expert dataset")
+    beam_medium: str = param("max_gain", "beam: behavior policy of the medium dataset")
+    beam_episodes: int = param(10, "beam: episodes per dataset", low=1)
+
+
+@dataclass(frozen=True)
 class EvaluationConfig:
     """The common held-out evaluation episode(s), scored identically for every method."""
 
@@ -193,6 +205,7 @@ class Config:
     model: ModelConfig = field(default_factory=ModelConfig)
     pretrain: PretrainConfig = field(default_factory=PretrainConfig)
     finetune: FinetuneConfig = field(default_factory=FinetuneConfig)
+    reproduce: ReproduceConfig = field(default_factory=ReproduceConfig)
     evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
 
 
@@ -204,6 +217,8 @@ PRESETS: dict[str, dict[str, Any]] = {
         "pretrain.epochs": 4,
         "pretrain.steps_per_epoch": 40,
         "pretrain.warmup_steps": 20,
+        "reproduce.power_episodes": 8,
+        "reproduce.beam_episodes": 4,
         "finetune.iterations": 20,
         "finetune.actor_steps": 10,
         "finetune.critic_warmup_iterations": 2,

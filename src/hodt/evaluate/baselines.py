@@ -6,11 +6,12 @@ import json
 from pathlib import Path
 
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.progress import Progress
 from rich.table import Table
 
 from hodt.config import Config
-from hodt.evaluate.rollout import delay_stats, rollout
+from hodt.evaluate.rollout import delay_stats, rollout, save_delays
+from hodt.progress import stage_progress
 from hodt.report.figures import beam_deployment, delay_distribution
 from hodt.scenarios import Scenario
 
@@ -27,18 +28,16 @@ def _optimality(policy) -> dict:
 
 
 def run_baselines(config: Config, scenario: Scenario, methods: list[str], device, out: Path,
-                  console: Console) -> dict:
+                  console: Console, progress: Progress | None = None) -> dict:
     seed, episodes = config.evaluation.seed, config.evaluation.episodes
     summary = {"scenario": scenario.name, "seed": seed, "episodes": episodes,
                "slots": getattr(config, scenario.section).traffic.slots, "methods": {}}
     delays_ms = {}
-    progress = Progress(TextColumn("{task.description:<18}"), BarColumn(), MofNCompleteColumn(),
-                        TimeElapsedColumn(), console=console)
-    with progress:
+    with stage_progress(console, progress) as progress:
         for name in methods:
             env = scenario.make_env(config, "evaluation", seed, range(episodes), device)
             policy = scenario.make_policy(name, env, config, seed)
-            task = progress.add_task(name, total=env.traffic.slots)
+            task = progress.add_task(name, total=env.traffic.slots, status="")
             result = rollout(env, policy, on_slot=lambda slot, t=task: progress.update(t, completed=slot))
             summary["methods"][name] = delay_stats(result.delays)
             delays_ms[name] = (result.delays.delay_s * 1e3).cpu().numpy()
@@ -48,6 +47,7 @@ def run_baselines(config: Config, scenario: Scenario, methods: list[str], device
     tmp = out / "baselines.json.tmp"
     tmp.write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
     tmp.replace(out / "baselines.json")
+    save_delays(delays_ms, out / "delays.npz")
     kind = "ccdf" if scenario.complementary_delay_plot else "cdf"
     title = f"{scenario.name}: packet delay {kind.upper()} (seed {seed}, {episodes} episode(s))"
     delay_distribution(delays_ms, out / f"delay_{kind}.png",
@@ -64,7 +64,7 @@ def print_table(summary: dict, console: Console) -> None:
         table.add_column(column, justify="left" if column == "method" else "right")
     for name, row in summary["methods"].items():
         cells = ["-" if row[key] is None else f"{row[key]:.1f}" for key in ("mean_ms", "p90_ms", "p99_ms")]
-        table.add_row(name, *cells, str(row["delivered"]), str(row["undelivered"]))
+        table.add_row(name, *cells, str(row["delivered"]), str(row.get("undelivered", "-")))
     console.print(table)
     optimality = summary.get("coordinate_descent_optimality")
     if optimality:

@@ -4,6 +4,9 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
 
 import torch
 
@@ -56,3 +59,17 @@ def delay_stats(delays: PacketDelays) -> dict:
         "delivered": int(ms.numel()),
         "undelivered": int(delays.undelivered.sum()),
     }
+
+
+def save_delays(delays_ms: dict[str, np.ndarray], path: Path) -> None:
+    """Per-packet delays (ms) of several methods in one .npz (plain arrays, no pickle)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.stem + ".tmp.npz")
+    np.savez_compressed(tmp, **{name: np.asarray(values, dtype=np.float64) for name, values in delays_ms.items()})
+    tmp.replace(path)
+
+
+def load_delays(path: Path) -> dict[str, np.ndarray]:
+    with np.load(path, allow_pickle=False) as data:
+        return {name: data[name] for name in data.files}

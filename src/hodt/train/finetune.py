@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.progress import Progress
 
 from hodt import config as configuration
 from hodt.baselines.policy import LocalPolicy, UniformRandom
@@ -50,13 +50,14 @@ from hodt.errors import UserError
 from hodt.evaluate.rollout import delay_stats
 from hodt.models.decision_transformer import DecisionTransformer, DTConfig
 from hodt.models.dt_policy import DecisionTransformerPolicy
+from hodt.progress import stage_progress
 from hodt.scenarios import SCENARIOS
 from hodt.train import checkpoint
-from hodt.train.critic import TwinCritics, polyak_update
+from hodt.models.critic import TwinCritics, polyak_update
 from hodt.train.exploration import NeighborhoodExploration
 from hodt.train.losses import critic_regression, hybrid_actor_loss, td_target
 from hodt.train.pretrain import evaluate_model, load_policy, save_policy
-from hodt.train.replay import Batch, Episode, ReplayBuffer
+from hodt.data.replay import Batch, Episode, ReplayBuffer
 
 
 def top_quartile(returns: np.ndarray) -> float:
@@ -273,7 +274,7 @@ def _anchors(dataset: Dataset, model, count: int, reward_scale: float) -> list[E
 
 def finetune(config: Config, run_dir: Path, device, pretrained: Path | None = None,
              scratch_scenario: str | None = None, dataset_path: Path | None = None, resume: bool = False,
-             console: Console | None = None) -> dict:
+             console: Console | None = None, progress: Progress | None = None) -> dict:
     """Fine-tune the policy of ``pretrained`` (a ``hodt pretrain`` run folder), or train from
     scratch on ``scratch_scenario`` when ``pretrained`` is None."""
     console = console or Console(stderr=True)
@@ -366,9 +367,7 @@ def finetune(config: Config, run_dir: Path, device, pretrained: Path | None = No
 
     started = time.perf_counter() - (metrics[-1]["wall_seconds"] if metrics else 0.0)
     eval_rows = list(range(1, 1 + config.evaluation.episodes))
-    progress = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                        TextColumn("{task.fields[status]}"), TimeElapsedColumn(), console=console)
-    with progress:
+    with stage_progress(console, progress) as progress:
         task = progress.add_task("fine-tune", total=f.iterations, completed=first_iteration - 1, status="")
         for iteration in range(first_iteration, f.iterations + 1):
             keys = [("exploration", f.seed, iteration)] + [("evaluation", config.evaluation.seed, j)

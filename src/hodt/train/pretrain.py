@@ -22,7 +22,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.progress import Progress
 
 from hodt import config as configuration
 from hodt.config import Config
@@ -32,6 +32,7 @@ from hodt.errors import UserError
 from hodt.evaluate.rollout import delay_stats, rollout
 from hodt.models.decision_transformer import DecisionTransformer, DTConfig
 from hodt.models.dt_policy import DecisionTransformerPolicy
+from hodt.progress import stage_progress
 from hodt.scenarios import SCENARIOS
 from hodt.train import checkpoint
 
@@ -121,7 +122,7 @@ def _identity(config: Config, dataset_path: Path, dataset: Dataset) -> dict:
 
 
 def pretrain(config: Config, dataset_path: Path, run_dir: Path, device, resume: bool = False,
-             console: Console | None = None) -> dict:
+             console: Console | None = None, progress: Progress | None = None) -> dict:
     console = console or Console(stderr=True)
     dataset = load_dataset(dataset_path)
     config = scenario_config(dataset, config)
@@ -165,9 +166,7 @@ def pretrain(config: Config, dataset_path: Path, run_dir: Path, device, resume: 
 
     sampler = WindowSampler(model, dataset, device)
     started = time.perf_counter() - (metrics[-1]["wall_seconds"] if metrics else 0.0)
-    progress = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                        TextColumn("{task.fields[status]}"), TimeElapsedColumn(), console=console)
-    with progress:
+    with stage_progress(console, progress) as progress:
         epochs = progress.add_task("epochs", total=p.epochs, completed=first_epoch - 1, status="")
         steps = progress.add_task("steps ", total=p.steps_per_epoch, status="")
         for epoch in range(first_epoch, p.epochs + 1):

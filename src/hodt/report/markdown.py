@@ -1,0 +1,122 @@
+"""report.md and results.json of a reproduction, and the multi-seed sweep report."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from hodt.report.claims import LABELS, PAPER_TABLES, percent
+from hodt.report.figures import delay_distribution
+from hodt.scenarios import SCENARIOS
+from hodt.train import checkpoint
+
+
+def _ms(value) -> str:
+    return "n/a" if value is None else f"{value:.1f}"
+
+
+def _table(results: dict) -> list[str]:
+    paper = PAPER_TABLES[results["scenario"]]
+    lines = ["| method | mean (ms) | p90 (ms) | p99 (ms) | delivered | paper mean | paper p90 | paper p99 |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for name, stats in results["methods"].items():
+        row = paper.get(name)
+        theirs = [f"{v:.1f}" for v in row] if row else ["—"] * 3
+        lines.append(f"| {LABELS.get(name, name)} | {_ms(stats['mean_ms'])} | {_ms(stats['p90_ms'])} | "
+                     f"{_ms(stats['p99_ms'])} | {stats['delivered']} | " + " | ".join(theirs) + " |")
+    return lines
+
+
+def _claims(claims: list[dict]) -> list[str]:
+    lines = ["| claim | ours | paper | holds |", "|---|---:|---:|:---:|"]
+    for claim in claims:
+        lines.append(f"| {claim['text']} | {percent(claim['ours'])} | {percent(claim['paper'])} | "
+                     f"{'yes' if claim['holds'] else 'no'} |")
+    return lines
+
+
+def write_report(results: dict, config, stages: dict, delays: dict[str, np.ndarray], out: Path) -> None:
+    scenario = SCENARIOS[results["scenario"]]
+    figures = out / "figures"
+    figures.mkdir(parents=True, exist_ok=True)
+    kind = "ccdf" if scenario.complementary_delay_plot else "cdf"
+    named = {LABELS.get(name, name): delays[name] for name in results["methods"] if name in delays}
+    delay_distribution(named, figures / f"delay_{kind}.png", complementary=scenario.complementary_delay_plot,
+                       title=f"{scenario.name}: packet delay {kind.upper()}, common evaluation episode")
+    curves = []
+    for quality in ("expert", "medium"):
+        for step, phase in (("pretrain", "offline"), ("finetune", "online")):
+            source = stages[f"{step}-{quality}"].folder / "learning_curve.png"
+            target = figures / f"{phase}_{quality}.png"
+            shutil.copyfile(source, target)
+            curves.append((phase, quality, target.name))
+    wall = results["wall_seconds"]
+    lines = [
+        f"# hodt reproduction: {scenario.name}",
+        "",
+        f"Preset `{results['preset']}`, training seed {results['seed']}, evaluation seed "
+        f"{config.evaluation.seed} ({config.evaluation.episodes} episode(s) of "
+        f"{getattr(config, scenario.section).traffic.slots} slots). Every method is scored on the same "
+        "held-out evaluation episode; the paper's numbers (its Table "
+        f"{'II' if scenario.name == 'power' else 'III'}) come from its own preset and episode.",
+        "",
+        "## Packet delay",
+        "",
+        *_table(results),
+        "",
+        f"![delay {kind}](figures/delay_{kind}.png)",
+        "",
+        "## Claims",
+        "",
+        "Relative changes of mean delay, ours beside the paper's.",
+        "",
+        *_claims(results["claims"]),
+        "",
+        "## Learning curves",
+        "",
+        "Offline pretraining (per epoch) and online fine-tuning (per iteration); return on the left axis, "
+        "mean delay on the inverted right axis, the dataset's average return dashed.",
+        "",
+        *[f"![{phase} {quality}](figures/{name})" for phase, quality, name in curves],
+        "",
+        "## Wall time",
+        "",
+        "| stage | seconds | |",
+        "|---|---:|---|",
+        *[f"| {stage} | {seconds:.0f} | {'cached' if stage in results['cached_stages'] else ''} |"
+          for stage, seconds in wall.items()],
+        "",
+    ]
+    (out / "report.md").write_text("\n".join(lines))
+    checkpoint.write_json(results, out / "results.json")
+
+
+def write_sweep_report(summary: dict, out: Path) -> None:
+    scenario = summary["scenario"]
+    paper = PAPER_TABLES[scenario]
+    lines = [f"# hodt sweep: {scenario}", "",
+             f"{summary['seeds']} independent reproductions (training seeds {summary['seed_list']}), preset "
+             f"`{summary['preset']}`; mean ± 95% confidence interval (Student t) over seeds.", "",
+             "| method | mean (ms) | p90 (ms) | p99 (ms) | paper mean |", "|---|---:|---:|---:|---:|"]
+    for name, stats in summary["methods"].items():
+        cells = [_interval(stats[key]) for key in ("mean_ms", "p90_ms", "p99_ms")]
+        theirs = f"{paper[name][0]:.1f}" if name in paper else "—"
+        lines.append(f"| {LABELS.get(name, name)} | {' | '.join(cells)} | {theirs} |")
+    lines += ["", "## Claims (judged on the mean; 'robust' when the whole interval agrees)", "",
+              "| claim | ours | paper | holds | robust |", "|---|---:|---:|:---:|:---:|"]
+    for claim in summary["claims"]:
+        ours = claim["ours"]
+        text = "n/a" if ours["mean"] is None else (
+            f"{100 * ours['mean']:+.1f}% ± {100 * ours['half_width']:.1f}%")
+        lines.append(f"| {claim['text']} | {text} | {percent(claim['paper'])} | "
+                     f"{'yes' if claim['holds'] else 'no'} | {'yes' if claim['robust'] else 'no'} |")
+    (out / "sweep.md").write_text("\n".join(lines) + "\n")
+    checkpoint.write_json(summary, out / "sweep.json")
+
+
+def _interval(stat: dict) -> str:
+    if stat["mean"] is None:
+        return "n/a"
+    return f"{stat['mean']:.1f} ± {stat['half_width']:.1f}"

@@ -1,0 +1,220 @@
+"""``hodt reproduce``: the paper's three-phase workflow for one scenario, cached stage by stage.
+
+Stages: score the baselines; collect the expert and medium datasets; pretrain on each; fine-tune
+each; score the four DT variants on the common evaluation episode; write the report.
+
+Each stage runs in ``OUT/stages/<name>-<key>/`` where ``key`` hashes exactly the inputs that
+stage depends on (its config sections and the keys of the stages it reads), so a rerun with the
+same config skips finished stages, a changed field reruns only the stages downstream of it, and
+stages of different configs never overwrite each other. A stage is finished when its
+``stage.json`` exists; an unfinished pretraining or fine-tuning run resumes from its checkpoint.
+``--seed`` seeds the training side (datasets, initialization, batches, exploration); the
+evaluation episode is the same for every seed, as the comparison requires.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from rich.console import Console
+from rich.progress import Progress
+
+from hodt import config as configuration
+from hodt.config import Config
+from hodt.data.dataset import collect, save
+from hodt.errors import UserError
+from hodt.evaluate.baselines import run_baselines
+from hodt.evaluate.rollout import delay_stats, load_delays, rollout, save_delays
+from hodt.models.dt_policy import DecisionTransformerPolicy
+from hodt.progress import new_progress
+from hodt.report.claims import DT_METHODS, check_claims
+from hodt.scenarios import SCENARIOS
+from hodt.train import checkpoint
+from hodt.train.finetune import finetune
+from hodt.train.pretrain import load_policy, pretrain
+
+QUALITIES = ("expert", "medium")
+
+
+def _key(inputs: dict) -> str:
+    return hashlib.sha256(json.dumps(inputs, sort_keys=True).encode()).hexdigest()[:12]
+
+
+def seeded(config: Config, seed: int) -> Config:
+    """The config with every training-side seed set to ``seed``."""
+    return dataclasses.replace(
+        config, pretrain=dataclasses.replace(config.pretrain, seed=seed),
+        finetune=dataclasses.replace(config.finetune, seed=seed))
+
+
+@dataclass
+class Stage:
+    name: str
+    inputs: dict
+    folder: Path = field(init=False)
+
+    def place(self, root: Path) -> Stage:
+        self.key = _key({"stage": self.name, **self.inputs})
+        self.folder = root / "stages" / f"{self.name}-{self.key}"
+        return self
+
+    @property
+    def done(self) -> bool:
+        return (self.folder / "stage.json").is_file()
+
+    def finish(self, wall_seconds: float, outputs: dict | None = None) -> None:
+        checkpoint.write_json({"stage": self.name, "key": self.key, "inputs": self.inputs,
+                               "wall_seconds": wall_seconds, "outputs": outputs or {}},
+                              self.folder / "stage.json")
+
+    def record(self) -> dict:
+        return json.loads((self.folder / "stage.json").read_text())
+
+
+def plan(config: Config, scenario_name: str, seed: int, root: Path) -> dict[str, Stage]:
+    """Every stage with the inputs it depends on."""
+    scenario = SCENARIOS[scenario_name]
+    section = configuration.to_dict(getattr(config, scenario.section))
+    evaluation = configuration.to_dict(config.evaluation)
+    baselines_cfg = configuration.to_dict(config.baselines)
+    r = config.reproduce
+    stages = {"baselines": Stage("baselines", {"scenario": scenario_name, "section": section,
+                                               "baselines": baselines_cfg, "evaluation": evaluation})}
+    for quality in QUALITIES:
+        policy = getattr(r, f"{scenario_name}_{quality}")
+        if policy not in scenario.methods:
+            raise UserError(f"config reproduce.{scenario_name}_{quality}={policy!r} must be one of "
+                            f"{', '.join(scenario.methods)}")
+        collect_stage = Stage(f"collect-{quality}", {
+            "scenario": scenario_name, "section": section, "baselines": baselines_cfg, "policy": policy,
+            "episodes": getattr(r, f"{scenario_name}_episodes"), "seed": seed}).place(root)
+        pretrain_stage = Stage(f"pretrain-{quality}", {
+            "dataset": collect_stage.key, "model": configuration.to_dict(config.model),
+            "pretrain": configuration.to_dict(config.pretrain), "evaluation": evaluation}).place(root)
+        finetune_stage = Stage(f"finetune-{quality}", {
+            "pretrained": pretrain_stage.key, "finetune": configuration.to_dict(config.finetune),
+            "evaluation": evaluation}).place(root)
+        stages.update({collect_stage.name: collect_stage, pretrain_stage.name: pretrain_stage,
+                       finetune_stage.name: finetune_stage})
+    stages["baselines"].place(root)
+    return stages
+
+
+def evaluate_run(run_dir: Path, config: Config, device) -> tuple[dict, list]:
+    """A trained DT on the common evaluation episode: delay statistics, per-packet delays (ms)."""
+    model, state = load_policy(run_dir / "model.pt")
+    scenario = SCENARIOS[state["scenario"]]
+    env = scenario.make_env(config, "evaluation", config.evaluation.seed, range(config.evaluation.episodes),
+                            device)
+    result = rollout(env, DecisionTransformerPolicy(model.to(device), state["target_return"]))
+    return delay_stats(result.delays), (result.delays.delay_s.double() * 1e3).cpu().numpy()
+
+
+def reproduce(scenario_name: str, config: Config, seed: int, out: Path, device, preset: str = "custom",
+              console: Console | None = None, show_progress: bool = True) -> dict:
+    """Run (or resume) every stage and write OUT/report.md and OUT/results.json."""
+    if scenario_name not in SCENARIOS:
+        raise UserError(f"unknown scenario {scenario_name!r}; expected one of {', '.join(SCENARIOS)}")
+    console = console or Console(stderr=True)
+    config = seeded(config, seed)
+    scenario = SCENARIOS[scenario_name]
+    out = Path(out)
+    stages = plan(config, scenario_name, seed, out)
+    order = ["baselines"] + [f"{step}-{q}" for step in ("collect", "pretrain", "finetune") for q in QUALITIES]
+    wall: dict[str, float] = {}
+    cached: list[str] = []
+    progress = new_progress(console) if show_progress else None
+    context = progress if progress is not None else _Quiet()
+    with context:
+        overall = progress.add_task("reproduce", total=len(order) + 1, status=scenario_name) if progress else None
+        for name in order:
+            stage = stages[name]
+            if progress:
+                progress.update(overall, status=name)
+            if stage.done:
+                cached.append(name)
+            else:
+                started = time.perf_counter()
+                _run_stage(stage, stages, config, scenario, seed, device, console, progress)
+                stage.finish(time.perf_counter() - started)
+            wall[name] = stage.record()["wall_seconds"]
+            if progress:
+                progress.advance(overall)
+        if progress:
+            progress.update(overall, status="evaluate")
+        started = time.perf_counter()
+        methods = json.loads((stages["baselines"].folder / "baselines.json").read_text())["methods"]
+        delays = load_delays(stages["baselines"].folder / "delays.npz")
+        for quality in QUALITIES:
+            for step, label in (("pretrain", "pretrained"), ("finetune", "finetuned")):
+                folder = stages[f"{step}-{quality}"].folder
+                name = f"dt_{label}_{quality}"
+                if not (folder / "evaluation_delays.npz").is_file():
+                    stats, ms = evaluate_run(folder, config, device)
+                    checkpoint.write_json(stats, folder / "evaluation_stats.json")
+                    save_delays({name: ms}, folder / "evaluation_delays.npz")
+                methods[name] = json.loads((folder / "evaluation_stats.json").read_text())
+                delays[name] = load_delays(folder / "evaluation_delays.npz")[name]
+        wall["evaluate"] = time.perf_counter() - started
+        if progress:
+            progress.advance(overall)
+
+    from hodt.report.markdown import write_report
+
+    results = {"scenario": scenario_name, "preset": preset, "seed": seed,
+               "methods": {name: _four(methods[name]) for name in list(scenario.methods) + list(DT_METHODS)},
+               "claims": check_claims(scenario_name, methods), "wall_seconds": wall, "cached_stages": cached}
+    write_report(results, config, stages, delays, out)
+    return results
+
+
+def _four(stats: dict) -> dict:
+    return {key: stats.get(key) for key in ("mean_ms", "p90_ms", "p99_ms", "delivered")}
+
+
+class _Quiet:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+
+def _run_stage(stage: Stage, stages: dict[str, Stage], config: Config, scenario, seed: int, device,
+               console: Console, progress: Progress | None) -> None:
+    kind, _, quality = stage.name.partition("-")
+    folder = stage.folder
+    if kind == "baselines":
+        run_baselines(config, scenario, list(scenario.methods), device, folder, console, progress=progress)
+    elif kind == "collect":
+        policy = stage.inputs["policy"]
+        episodes = stage.inputs["episodes"]
+        folder.mkdir(parents=True, exist_ok=True)
+        task = progress.add_task(f"collect {quality}", total=getattr(config, scenario.section).traffic.slots,
+                                 status=policy) if progress else None
+        dataset = collect(config, scenario, policy, episodes, seed, device,
+                          on_slot=(lambda slot: progress.update(task, completed=slot)) if progress else None)
+        save(dataset, folder / "dataset.h5")
+        if progress:
+            progress.remove_task(task)
+    elif kind == "pretrain":
+        dataset = stages[f"collect-{quality}"].folder / "dataset.h5"
+        resume = (folder / "checkpoint.pt").is_file()
+        if folder.exists() and not resume:
+            shutil.rmtree(folder)  # an interrupted start with nothing to resume from
+        pretrain(config, dataset, folder, device, resume=resume, console=console, progress=progress)
+    elif kind == "finetune":
+        resume = (folder / "checkpoint.pt").is_file()
+        if folder.exists() and not resume:
+            shutil.rmtree(folder)
+        finetune(config, folder, device, pretrained=stages[f"pretrain-{quality}"].folder,
+                 dataset_path=stages[f"collect-{quality}"].folder / "dataset.h5", resume=resume,
+                 console=console, progress=progress)
+    else:  # a plan/stage-name mismatch is a bug, not a user error
+        raise AssertionError(stage.name)

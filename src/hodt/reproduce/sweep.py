@@ -1,0 +1,111 @@
+"""``hodt sweep``: independent reproductions as Ray tasks, aggregated over seeds.
+
+Each seed is one ``reproduce`` in ``OUT/seed_<s>/`` (cached and resumable like any reproduction),
+run as a Ray task on a local Ray (started here) or an existing cluster (``address``; every node
+needs hodt installed and OUT on a shared file system). The driver aggregates the returned
+results: every table entry as mean ± the 95% Student-t half-width over seeds, and every claim's
+relative change likewise; a claim holds when its mean satisfies it and is robust when the whole
+interval does.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+from scipy import stats as scipy_stats
+
+from hodt import config as configuration
+from hodt.errors import UserError
+from hodt.report.claims import CLAIMS, check_claims
+from hodt.report.markdown import write_sweep_report
+
+
+def interval(values: list[float | None]) -> dict:
+    """Mean and 95% half-width (Student t, n - 1 degrees of freedom) of the non-missing values."""
+    present = np.array([v for v in values if v is not None], dtype=np.float64)
+    if present.size == 0:
+        return {"mean": None, "half_width": None, "n": 0}
+    if present.size == 1:
+        return {"mean": float(present[0]), "half_width": math.inf, "n": 1}
+    half = scipy_stats.t.ppf(0.975, present.size - 1) * present.std(ddof=1) / math.sqrt(present.size)
+    return {"mean": float(present.mean()), "half_width": float(half), "n": int(present.size)}
+
+
+def aggregate(scenario: str, preset: str, seeds: list[int], results: list[dict]) -> dict:
+    methods = {}
+    for name in results[0]["methods"]:
+        methods[name] = {key: interval([r["methods"][name][key] for r in results])
+                         for key in ("mean_ms", "p90_ms", "p99_ms", "delivered")}
+    means = {name: {"mean_ms": stat["mean_ms"]["mean"]} for name, stat in methods.items()}
+    on_means = check_claims(scenario, means)
+    claims = []
+    for index, claim in enumerate(CLAIMS[scenario]):
+        ours = interval([r["claims"][index]["ours"] for r in results])
+        robust = False
+        if ours["mean"] is not None and math.isfinite(ours["half_width"]):
+            robust = all(claim.holds(ours["mean"] + sign * ours["half_width"]) for sign in (-1, 1))
+        claims.append({"text": claim.text, "ours": ours, "ours_on_means": on_means[index]["ours"],
+                       "paper": on_means[index]["paper"], "holds": claim.holds(ours["mean"]), "robust": robust})
+    json_safe = _finite(methods), [_finite(c) for c in claims]
+    return {"scenario": scenario, "preset": preset, "seeds": len(seeds), "seed_list": seeds,
+            "methods": json_safe[0], "claims": json_safe[1]}
+
+
+def _finite(node):
+    """JSON has no infinity: a one-seed interval's half-width becomes null."""
+    if isinstance(node, dict):
+        return {k: _finite(v) for k, v in node.items()}
+    if isinstance(node, float) and not math.isfinite(node):
+        return None
+    return node
+
+
+def _task(scenario: str, preset: str, overrides: dict, seed: int, out: str, device: str) -> dict:
+    import torch
+
+    from hodt.reproduce.pipeline import reproduce
+
+    torch.set_num_threads(1)  # one core per task; Ray schedules one task per CPU
+    config = configuration.load(preset, overrides)
+    return reproduce(scenario, config, seed, Path(out), device, preset=preset, show_progress=False)
+
+
+def sweep(scenario: str, seeds: int, preset: str, overrides: dict, out: Path, device: str = "cpu",
+          address: str | None = None, on_result=None) -> dict:
+    import ray
+
+    if seeds < 1:
+        raise UserError(f"--seeds must be >= 1, got {seeds}")
+    configuration.load(preset, overrides)  # fail here, not inside a worker
+    out = Path(out).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    started_here = not ray.is_initialized()
+    if started_here:
+        try:
+            if address:
+                ray.init(address=address, log_to_driver=False)
+            else:
+                ray.init(num_cpus=os.cpu_count(), include_dashboard=False, log_to_driver=False)
+        except (ConnectionError, RuntimeError, ValueError) as error:
+            raise UserError(f"cannot start or reach Ray ({address or 'local'}): {error}".splitlines()[0]) from None
+    try:
+        task = ray.remote(num_cpus=1)(_task)
+        seed_list = list(range(seeds))
+        pending = {task.remote(scenario, preset, overrides, s, str(out / f"seed_{s}"), device): s
+                   for s in seed_list}
+        results = {}
+        while pending:
+            done, _ = ray.wait(list(pending), num_returns=1)
+            seed = pending.pop(done[0])
+            results[seed] = ray.get(done[0])
+            if on_result is not None:
+                on_result(seed, len(results), seeds)
+    finally:
+        if started_here:
+            ray.shutdown()
+    summary = aggregate(scenario, preset, seed_list, [results[s] for s in seed_list])
+    write_sweep_report(summary, out)
+    return summary

@@ -13,23 +13,36 @@ import hodt.train.finetune as finetune_module
 from hodt.cli import main
 from hodt.config import load as load_config
 from hodt.data.dataset import collect, save
+from hodt.data.replay import Episode, ReplayBuffer
 from hodt.envs.seeding import generators
+from hodt.models.critic import Critic, TwinCritics, polyak_update
 from hodt.scenarios import SCENARIOS
 from hodt.train import checkpoint
-from hodt.models.critic import Critic, TwinCritics, polyak_update
 from hodt.train.finetune import finetune, top_quartile
 from hodt.train.losses import critic_regression, hybrid_actor_loss, td_target
 from hodt.train.pretrain import evaluate_model, load_policy, pretrain
-from hodt.data.replay import Episode, ReplayBuffer
 
 SLOTS = 24
 OVERRIDES = {
-    "power.rings": 1, "power.traffic.slots": SLOTS, "beam.traffic.slots": SLOTS,
-    "pretrain.epochs": 2, "pretrain.steps_per_epoch": 3, "pretrain.batch_size": 8,
-    "pretrain.warmup_steps": 2, "model.d_model": 16, "model.n_layer": 1, "model.n_head": 2,
-    "model.context": 4, "finetune.iterations": 4, "finetune.actor_steps": 2, "finetune.batch_size": 4,
-    "finetune.critic_warmup_iterations": 1, "finetune.lambda_rl_ramp_iterations": 2,
-    "finetune.anchor_episodes": 1, "finetune.checkpoint_every": 2, "finetune.critic_hidden": 16,
+    "power.rings": 1,
+    "power.traffic.slots": SLOTS,
+    "beam.traffic.slots": SLOTS,
+    "pretrain.epochs": 2,
+    "pretrain.steps_per_epoch": 3,
+    "pretrain.batch_size": 8,
+    "pretrain.warmup_steps": 2,
+    "model.d_model": 16,
+    "model.n_layer": 1,
+    "model.n_head": 2,
+    "model.context": 4,
+    "finetune.iterations": 4,
+    "finetune.actor_steps": 2,
+    "finetune.batch_size": 4,
+    "finetune.critic_warmup_iterations": 1,
+    "finetune.lambda_rl_ramp_iterations": 2,
+    "finetune.anchor_episodes": 1,
+    "finetune.checkpoint_every": 2,
+    "finetune.critic_hidden": 16,
     "finetune.exploration_epsilon": 0.2,
 }
 SETS = [arg for key, value in OVERRIDES.items() for arg in ("--set", f"{key}={value}")]
@@ -124,7 +137,9 @@ def test_polyak_moves_targets_by_exactly_kappa():
         for p in critics.online.parameters():
             p.add_(1.0)
     polyak_update(critics.target, critics.online, 0.01)
-    for old, new, online in zip(before, critics.target.parameters(), critics.online.parameters(), strict=True):
+    for old, new, online in zip(
+        before, critics.target.parameters(), critics.online.parameters(), strict=True
+    ):
         assert torch.allclose(new, old + 0.01 * (online - old), atol=1e-7)
 
 
@@ -148,10 +163,15 @@ def test_critic_reads_neighbor_actions_only_when_configured():
 
 
 def toy_episode(value: float, T=8, K=2) -> Episode:
-    return Episode(x=torch.full((T, K, 3), value), returns=torch.zeros(T, K),
-                   actions=torch.zeros(T, K, dtype=torch.long), rewards=torch.zeros(T, K),
-                   neighbor_index=torch.tensor([[1], [0]]), neighbor_mask=torch.ones(K, 1, dtype=torch.bool),
-                   episode_return=value)
+    return Episode(
+        x=torch.full((T, K, 3), value),
+        returns=torch.zeros(T, K),
+        actions=torch.zeros(T, K, dtype=torch.long),
+        rewards=torch.zeros(T, K),
+        neighbor_index=torch.tensor([[1], [0]]),
+        neighbor_mask=torch.ones(K, 1, dtype=torch.bool),
+        episode_return=value,
+    )
 
 
 def test_replay_favours_high_returns_and_keeps_the_anchor_share():
@@ -169,7 +189,9 @@ def test_replay_favours_high_returns_and_keeps_the_anchor_share():
         for value in batch.x[~batch.anchor][:, 0, 0].tolist():
             counts[value] = counts.get(value, 0) + 1
     assert counts[1.0] > counts[0.0] > counts[-1.0]
-    uniform = ReplayBuffer(context=4, capacity=3, anchor_fraction=0.25, return_weighted=False, temperature=1.0)
+    uniform = ReplayBuffer(
+        context=4, capacity=3, anchor_fraction=0.25, return_weighted=False, temperature=1.0
+    )
     for value in (-1.0, 0.0, 1.0):
         uniform.add(toy_episode(value))
     anchor_p, online_p = uniform.probabilities()
@@ -189,13 +211,29 @@ def test_replay_blocks_are_aligned_to_context_starts():
 
 def test_run_folder_and_metrics(finished):
     run, summary = finished
-    for name in ("config.json", "metrics.jsonl", "checkpoint.pt", "model.pt", "learning_curve.png",
-                 "summary.json"):
+    for name in (
+        "config.json",
+        "metrics.jsonl",
+        "checkpoint.pt",
+        "model.pt",
+        "learning_curve.png",
+        "summary.json",
+    ):
         assert (run / name).is_file(), name
     metrics = rows(run)
     assert [m["iteration"] for m in metrics] == [1, 2, 3, 4]
-    for key in ("exploratory_return", "eval_return", "eval_mean_delay_ms", "critic_loss", "ce", "rl_loss",
-                "entropy", "lambda_rl", "sigma_a", "wall_seconds"):
+    for key in (
+        "exploratory_return",
+        "eval_return",
+        "eval_mean_delay_ms",
+        "critic_loss",
+        "ce",
+        "rl_loss",
+        "entropy",
+        "lambda_rl",
+        "sigma_a",
+        "wall_seconds",
+    ):
         assert key in metrics[0], key
     assert metrics[0]["actor_frozen"] and metrics[0]["ce"] is None  # critic warm-up
     assert [m["lambda_rl"] for m in metrics] == [0.0, 0.5, 1.0, 1.0]
@@ -228,8 +266,12 @@ def test_running_max_target_follows_the_exploratory_episodes(pretrained, finishe
         episode = checkpoint.load(run / "replay" / f"episode_{row['iteration']:04d}.pt")
         best = max(best, top_quartile(episode["rewards"].sum(0).numpy()))
         assert row["target_return"] == pytest.approx(best)
-    fixed = finetune(tiny_config(**{"finetune.running_max_target": False}), tmp_path / "fixed", "cpu",
-                     pretrained=pretrained["power"])
+    fixed = finetune(
+        tiny_config(**{"finetune.running_max_target": False}),
+        tmp_path / "fixed",
+        "cpu",
+        pretrained=pretrained["power"],
+    )
     assert {row["target_return"] for row in rows(tmp_path / "fixed")} == {fixed["initial_target_return"]}
 
 
@@ -263,15 +305,27 @@ def test_resume_after_interruption_is_exact(pretrained, finished, tmp_path, monk
 def test_resume_with_another_config_is_refused(pretrained, finished):
     run, _ = finished
     with pytest.raises(Exception, match="different config"):
-        finetune(tiny_config(**{"finetune.lambda_rl": 0.5}), run, "cpu", pretrained=pretrained["power"],
-                 resume=True)
+        finetune(
+            tiny_config(**{"finetune.lambda_rl": 0.5}),
+            run,
+            "cpu",
+            pretrained=pretrained["power"],
+            resume=True,
+        )
 
 
 SWITCHES = {
-    "finetune.neighbor_actions": False, "finetune.twin_critics": False, "finetune.polyak": 1.0,
-    "finetune.critic_warmup_iterations": 0, "finetune.lambda_rl_ramp_iterations": 0,
-    "finetune.anchor_episodes": 0, "finetune.return_weighted": False, "finetune.exploration_hold_slots": 1,
-    "finetune.exploration_correlated": False, "finetune.lambda_rl": 0.0, "finetune.lambda_entropy": 0.0,
+    "finetune.neighbor_actions": False,
+    "finetune.twin_critics": False,
+    "finetune.polyak": 1.0,
+    "finetune.critic_warmup_iterations": 0,
+    "finetune.lambda_rl_ramp_iterations": 0,
+    "finetune.anchor_episodes": 0,
+    "finetune.return_weighted": False,
+    "finetune.exploration_hold_slots": 1,
+    "finetune.exploration_correlated": False,
+    "finetune.lambda_rl": 0.0,
+    "finetune.lambda_entropy": 0.0,
     "finetune.exploration_epsilon": 0.0,
 }
 
@@ -310,7 +364,9 @@ def one_error_line(capsys, needle):
 def test_cli_needs_exactly_one_source(tmp_path, capsys):
     assert main(["finetune", "--out", str(tmp_path / "r")]) == 2
     one_error_line(capsys, "exactly one of")
-    assert main(["finetune", "--out", str(tmp_path / "r"), "--from", str(tmp_path), "--scratch", "power"]) == 2
+    assert (
+        main(["finetune", "--out", str(tmp_path / "r"), "--from", str(tmp_path), "--scratch", "power"]) == 2
+    )
     one_error_line(capsys, "exactly one of")
 
 
@@ -336,4 +392,6 @@ def test_cli_finetune_then_evaluate(pretrained, tmp_path, capsys):
     evaluation = json.loads((run / "evaluation.json").read_text())
     assert list(evaluation["methods"]) == ["dt_finetuned_max_gain"]
     summary = json.loads((run / "summary.json").read_text())
-    assert evaluation["methods"]["dt_finetuned_max_gain"]["mean_ms"] == pytest.approx(summary["final"]["mean_ms"])
+    assert evaluation["methods"]["dt_finetuned_max_gain"]["mean_ms"] == pytest.approx(
+        summary["final"]["mean_ms"]
+    )

@@ -27,10 +27,13 @@ def test_rewards_and_observations_equal_the_batched_simulator():
     observation = env.reset()
     rng = np.random.default_rng(0)
     for _ in range(CONFIG.power.traffic.slots - 1):
-        own = torch.stack([torch.from_numpy(observations[a][:observation.own.shape[-1]]) for a in adapter.agents])
+        own = torch.stack(
+            [torch.from_numpy(observations[a][: observation.own.shape[-1]]) for a in adapter.agents]
+        )
         assert torch.allclose(own.double(), observation.own[0].double().float().double(), rtol=1e-6)
         actions = rng.integers(env.num_actions, size=env.num_agents)
-        observations, rewards, _, truncations, _ = adapter.step(dict(zip(adapter.agents, actions.tolist())))
+        chosen = dict(zip(adapter.agents, actions.tolist(), strict=True))
+        observations, rewards, _, truncations, _ = adapter.step(chosen)
         step = env.step(torch.tensor(actions)[None])
         assert [rewards[a] for a in adapter.possible_agents] == step.reward[0].tolist()
         assert not any(truncations.values())

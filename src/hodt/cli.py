@@ -93,8 +93,13 @@ def baselines(
 def _progress(console: Console):
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                    console=console)
+    return Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        console=console,
+    )
 
 
 @app.command()
@@ -129,12 +134,21 @@ def collect(
     console = Console(stderr=True)
     with _progress(console) as progress:
         task = progress.add_task(f"{policy} x {episodes}", total=getattr(config, spec.section).traffic.slots)
-        dataset = collect_dataset(config, spec, policy, episodes, seed, torch_device,
-                                  on_slot=lambda slot: progress.update(task, completed=slot))
+        dataset = collect_dataset(
+            config,
+            spec,
+            policy,
+            episodes,
+            seed,
+            torch_device,
+            on_slot=lambda slot: progress.update(task, completed=slot),
+        )
     save(dataset, out)
     returns = dataset.episode_returns
-    console.print(f"wrote {out}: {episodes} episodes x {dataset.shape[1]} slots x {dataset.shape[2]} agents, "
-                  f"mean per-agent return {returns.mean():.4g}")
+    console.print(
+        f"wrote {out}: {episodes} episodes x {dataset.shape[1]} slots x {dataset.shape[2]} agents, "
+        f"mean per-agent return {returns.mean():.4g}"
+    )
 
 
 @app.command()
@@ -155,19 +169,26 @@ def pretrain(
     final = summary["final"]
     delay = final["eval_mean_delay_ms"]
     delay_text = "no packet delivered" if delay is None else f"{delay:.1f} ms"
-    Console().print(f"pretrained on {summary['scenario']}/{summary['dataset_policy']}: eval mean delay "
-                    f"{delay_text}, return {final['eval_return']:.4g} "
-                    f"(dataset average {summary['dataset_average_return']:.4g}); "
-                    f"{summary['wall_seconds']:.0f} s; run in {out}")
+    Console().print(
+        f"pretrained on {summary['scenario']}/{summary['dataset_policy']}: eval mean delay "
+        f"{delay_text}, return {final['eval_return']:.4g} "
+        f"(dataset average {summary['dataset_average_return']:.4g}); "
+        f"{summary['wall_seconds']:.0f} s; run in {out}"
+    )
 
 
 @app.command()
 def finetune(
     out: Annotated[Path, typer.Option(help="run folder")],
-    from_: Annotated[Path | None, typer.Option("--from", help="pretrained run folder (`hodt pretrain --out`)")] = None,
-    scratch: Annotated[ScenarioName | None, typer.Option(help="train online from a random init instead")] = None,
-    dataset: Annotated[Path | None, typer.Option(help="offline dataset for the anchors (default: the "
-                                                      "pretrained run's)")] = None,
+    from_: Annotated[
+        Path | None, typer.Option("--from", help="pretrained run folder (`hodt pretrain --out`)")
+    ] = None,
+    scratch: Annotated[
+        ScenarioName | None, typer.Option(help="train online from a random init instead")
+    ] = None,
+    dataset: Annotated[
+        Path | None, typer.Option(help="offline dataset for the anchors (default: the pretrained run's)")
+    ] = None,
     resume: Annotated[bool, typer.Option(help="continue the run in --out")] = False,
     device: Annotated[str, typer.Option(help="cpu, cuda or cuda:N")] = "cpu",
     preset: Preset = "paper",
@@ -182,14 +203,22 @@ def finetune(
         raise UserError(f"--from {from_}: no model.pt there; point it at a finished `hodt pretrain` run")
     config = configuration.load(preset, configuration.parse_assignments(set_ or []))
     torch_device = resolve_device(device)
-    summary = run_finetune(config, out, torch_device, pretrained=from_,
-                           scratch_scenario=scratch.value if scratch else None, dataset_path=dataset,
-                           resume=resume)
+    summary = run_finetune(
+        config,
+        out,
+        torch_device,
+        pretrained=from_,
+        scratch_scenario=scratch.value if scratch else None,
+        dataset_path=dataset,
+        resume=resume,
+    )
     final = summary["final"]
     delay = final["mean_ms"]
     delay_text = "no packet delivered" if delay is None else f"{delay:.1f} ms"
-    Console().print(f"{summary['stage']} on {summary['scenario']}/{summary['dataset_policy']}: eval mean delay "
-                    f"{delay_text}, return {final['return']:.4g}; {summary['wall_seconds']:.0f} s; run in {out}")
+    Console().print(
+        f"{summary['stage']} on {summary['scenario']}/{summary['dataset_policy']}: eval mean delay "
+        f"{delay_text}, return {final['return']:.4g}; {summary['wall_seconds']:.0f} s; run in {out}"
+    )
 
 
 @app.command()
@@ -215,14 +244,20 @@ def evaluate(
         config = configuration.override(config, "evaluation.episodes", episodes)
     configuration.validate(config)
     torch_device = resolve_device(device)
-    result = evaluate_model(model.to(torch_device), config, state["scenario"], state["target_return"],
-                            torch_device)
+    result = evaluate_model(
+        model.to(torch_device), config, state["scenario"], state["target_return"], torch_device
+    )
     spec = SCENARIOS[state["scenario"]]
     name = f"dt_{state.get('stage', 'pretrained')}_{state['dataset_policy']}"
     stats = {key: result[key] for key in ("mean_ms", "p90_ms", "p99_ms", "delivered", "undelivered")}
-    summary = {"scenario": spec.name, "seed": config.evaluation.seed, "episodes": config.evaluation.episodes,
-               "slots": getattr(config, spec.section).traffic.slots, "methods": {name: stats},
-               "return": result["return"]}
+    summary = {
+        "scenario": spec.name,
+        "seed": config.evaluation.seed,
+        "episodes": config.evaluation.episodes,
+        "slots": getattr(config, spec.section).traffic.slots,
+        "methods": {name: stats},
+        "return": result["return"],
+    }
     out = out or run
     write_json(summary, out / "evaluation.json")
     print_table(summary, Console())
@@ -232,7 +267,9 @@ def evaluate(
 @app.command()
 def reproduce(
     scenario: Annotated[ScenarioName, typer.Argument(help="which network")],
-    preset: Annotated[str, typer.Option(help="configuration preset: quick (minutes) or paper (hours)")] = "quick",
+    preset: Annotated[
+        str, typer.Option(help="configuration preset: quick (minutes) or paper (hours)")
+    ] = "quick",
     seed: Annotated[int, typer.Option(help="training seed: datasets, initialization, exploration")] = 0,
     out: Annotated[Path | None, typer.Option(help="output folder (default results/reproduce-...)")] = None,
     device: Annotated[str, typer.Option(help="cpu, cuda or cuda:N")] = "cpu",
@@ -251,11 +288,21 @@ def reproduce(
     from hodt.evaluate.baselines import print_table
 
     section = getattr(config, SCENARIOS[scenario.value].section)
-    print_table({"scenario": scenario.value, "seed": config.evaluation.seed, "episodes": config.evaluation.episodes,
-                 "slots": section.traffic.slots, "methods": results["methods"]}, Console())
+    print_table(
+        {
+            "scenario": scenario.value,
+            "seed": config.evaluation.seed,
+            "episodes": config.evaluation.episodes,
+            "slots": section.traffic.slots,
+            "methods": results["methods"],
+        },
+        Console(),
+    )
     for claim in results["claims"]:
         mark = "yes" if claim["holds"] else "no "
-        Console().print(f"[{mark}] {claim['text']}: {percent(claim['ours'])} (paper {percent(claim['paper'])})")
+        Console().print(
+            f"[{mark}] {claim['text']}: {percent(claim['ours'])} (paper {percent(claim['paper'])})"
+        )
     Console(stderr=True).print(f"wrote {out / 'report.md'} and {out / 'results.json'}")
 
 
@@ -264,7 +311,9 @@ def sweep(
     scenario: Annotated[ScenarioName, typer.Argument(help="which network")],
     seeds: Annotated[int, typer.Option(help="independent reproductions (training seeds 0..N-1)")] = 3,
     preset: Annotated[str, typer.Option(help="configuration preset: quick or paper")] = "quick",
-    address: Annotated[str | None, typer.Option(help="an existing Ray cluster (default: a local Ray)")] = None,
+    address: Annotated[
+        str | None, typer.Option(help="an existing Ray cluster (default: a local Ray)")
+    ] = None,
     out: Annotated[Path | None, typer.Option(help="output folder (default results/sweep-...)")] = None,
     device: Annotated[str, typer.Option(help="cpu, cuda or cuda:N (on every worker)")] = "cpu",
     set_: Sets = None,
@@ -276,8 +325,16 @@ def sweep(
     resolve_device(device)
     out = out or Path("results") / f"sweep-{scenario.value}-{preset}"
     console = Console(stderr=True)
-    summary = run_sweep(scenario.value, seeds, preset, overrides, out, device, address,
-                        on_result=lambda seed, done, total: console.print(f"seed {seed} finished ({done}/{total})"))
+    summary = run_sweep(
+        scenario.value,
+        seeds,
+        preset,
+        overrides,
+        out,
+        device,
+        address,
+        on_result=lambda seed, done, total: console.print(f"seed {seed} finished ({done}/{total})"),
+    )
     Console().print((out / "sweep.md").read_text())
     console.print(f"wrote {out / 'sweep.md'} and {out / 'sweep.json'} ({summary['seeds']} seeds)")
 

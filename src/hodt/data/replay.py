@@ -55,8 +55,9 @@ class Batch:
 
 
 class ReplayBuffer:
-    def __init__(self, context: int, capacity: int, anchor_fraction: float, return_weighted: bool,
-                 temperature: float):
+    def __init__(
+        self, context: int, capacity: int, anchor_fraction: float, return_weighted: bool, temperature: float
+    ):
         self.context = context
         self.capacity = capacity
         self.anchor_fraction = anchor_fraction
@@ -102,8 +103,10 @@ class ReplayBuffer:
         anchor_p, online_p = self.probabilities()
         n_anchor, n_online = self._counts(batch)
         items = []
-        for pool, p, n, is_anchor in ((self.anchors, anchor_p, n_anchor, True),
-                                      (self.online, online_p, n_online, False)):
+        for pool, p, n, is_anchor in (
+            (self.anchors, anchor_p, n_anchor, True),
+            (self.online, online_p, n_online, False),
+        ):
             if n == 0:
                 continue
             picks = torch.multinomial(torch.from_numpy(p), n, replacement=True, generator=generator)

@@ -26,8 +26,9 @@ from hodt.scenarios import SCENARIOS
 class HodtParallelEnv(ParallelEnv):
     metadata = {"name": "hodt_v0", "render_modes": [], "is_parallelizable": True}
 
-    def __init__(self, scenario: str = "power", config: Config | None = None, seed: int = 0,
-                 device: str = "cpu"):
+    def __init__(
+        self, scenario: str = "power", config: Config | None = None, seed: int = 0, device: str = "cpu"
+    ):
         if scenario not in SCENARIOS:
             raise UserError(f"unknown scenario {scenario!r}; expected one of {', '.join(SCENARIOS)}")
         self.scenario = SCENARIOS[scenario]
@@ -89,7 +90,9 @@ class HodtParallelEnv(ParallelEnv):
         rewards = {agent: float(result.reward[0, k]) for k, agent in enumerate(self.possible_agents)}
         done = result.done
         if done:  # the last slot: keep the final observation shape, then every agent leaves
-            observations = {agent: np.zeros(self._observation_space.shape, np.float32) for agent in self.agents}
+            observations = {
+                agent: np.zeros(self._observation_space.shape, np.float32) for agent in self.agents
+            }
         else:
             self._observation = result.observation
             observations = self._observations(self._observation)
@@ -107,7 +110,8 @@ class HodtParallelEnv(ParallelEnv):
         pass
 
 
-def parallel_env(scenario: str = "power", config: Config | None = None, seed: int = 0,
-                 device: str = "cpu") -> HodtParallelEnv:
+def parallel_env(
+    scenario: str = "power", config: Config | None = None, seed: int = 0, device: str = "cpu"
+) -> HodtParallelEnv:
     """The PettingZoo entry point, e.g. ``parallel_env("beam", seed=3)``."""
     return HodtParallelEnv(scenario, config, seed, device)

@@ -7,7 +7,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-
 import torch
 
 from hodt.baselines.policy import act
@@ -66,7 +65,9 @@ def save_delays(delays_ms: dict[str, np.ndarray], path: Path) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.stem + ".tmp.npz")
-    np.savez_compressed(tmp, **{name: np.asarray(values, dtype=np.float64) for name, values in delays_ms.items()})
+    np.savez_compressed(
+        tmp, **{name: np.asarray(values, dtype=np.float64) for name, values in delays_ms.items()}
+    )
     tmp.replace(path)
 
 

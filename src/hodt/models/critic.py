@@ -17,14 +17,20 @@ import torch.nn.functional as F
 
 
 class Critic(nn.Module):
-    def __init__(self, x_dim: int, max_neighbors: int, num_actions: int, hidden: int,
-                 neighbor_actions: bool = True):
+    def __init__(
+        self, x_dim: int, max_neighbors: int, num_actions: int, hidden: int, neighbor_actions: bool = True
+    ):
         super().__init__()
         self.num_actions = num_actions
         self.neighbor_actions = neighbor_actions
         inputs = x_dim + (max_neighbors * num_actions if neighbor_actions else 0)
-        self.net = nn.Sequential(nn.Linear(inputs, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
-                                 nn.Linear(hidden, num_actions))
+        self.net = nn.Sequential(
+            nn.Linear(inputs, hidden),
+            nn.ReLU(),
+            nn.Linear(hidden, hidden),
+            nn.ReLU(),
+            nn.Linear(hidden, num_actions),
+        )
 
     def forward(self, x: torch.Tensor, neighbor_actions: torch.Tensor, neighbor_mask: torch.Tensor):
         """x (..., x_dim), neighbor_actions (..., N) (any value where masked), mask (..., N) -> (..., A)."""
@@ -39,12 +45,20 @@ class TwinCritics(nn.Module):
     """Q_phi1, Q_phi2 and their Polyak-averaged targets. With ``twin=False`` only Q_phi1 exists and
     the bootstrap uses its target alone (the TD3 ablation)."""
 
-    def __init__(self, x_dim: int, max_neighbors: int, num_actions: int, hidden: int,
-                 neighbor_actions: bool = True, twin: bool = True):
+    def __init__(
+        self,
+        x_dim: int,
+        max_neighbors: int,
+        num_actions: int,
+        hidden: int,
+        neighbor_actions: bool = True,
+        twin: bool = True,
+    ):
         super().__init__()
         count = 2 if twin else 1
-        self.online = nn.ModuleList(Critic(x_dim, max_neighbors, num_actions, hidden, neighbor_actions)
-                                    for _ in range(count))
+        self.online = nn.ModuleList(
+            Critic(x_dim, max_neighbors, num_actions, hidden, neighbor_actions) for _ in range(count)
+        )
         self.target = copy.deepcopy(self.online).requires_grad_(False)
 
     def values(self, x, neighbor_actions, neighbor_mask) -> list[torch.Tensor]:

@@ -33,11 +33,18 @@ PAPER_TABLES: dict[str, dict[str, tuple[float, float, float]]] = {
 }
 
 LABELS = {
-    "full_power": "full power", "random_power": "random power", "itlinq": "ITLinQ",
-    "wmmse": "ideal WMMSE (Expert)", "delayed_wmmse": "delayed WMMSE (Medium)", "random": "random",
-    "max_gain": "max-gain (Medium)", "coordinate_descent": "coordinate descent (Expert)",
-    "exhaustive": "exhaustive search", "dt_pretrained_expert": "DT pretrained (Expert)",
-    "dt_finetuned_expert": "DT fine-tuned (Expert)", "dt_pretrained_medium": "DT pretrained (Medium)",
+    "full_power": "full power",
+    "random_power": "random power",
+    "itlinq": "ITLinQ",
+    "wmmse": "ideal WMMSE (Expert)",
+    "delayed_wmmse": "delayed WMMSE (Medium)",
+    "random": "random",
+    "max_gain": "max-gain (Medium)",
+    "coordinate_descent": "coordinate descent (Expert)",
+    "exhaustive": "exhaustive search",
+    "dt_pretrained_expert": "DT pretrained (Expert)",
+    "dt_finetuned_expert": "DT fine-tuned (Expert)",
+    "dt_pretrained_medium": "DT pretrained (Medium)",
     "dt_finetuned_medium": "DT fine-tuned (Medium)",
 }
 
@@ -55,8 +62,9 @@ class Claim:
     def relative(self, means: dict[str, float | None]) -> float | None:
         method = self.method
         values = [means.get(m) for m in (DT_METHODS if method == "worst_dt" else (method,))]
-        references = [means.get(r) for r in (self.reference if isinstance(self.reference, tuple)
-                                             else (self.reference,))]
+        references = [
+            means.get(r) for r in (self.reference if isinstance(self.reference, tuple) else (self.reference,))
+        ]
         if any(v is None for v in values + references):
             return None
         return max(values) / min(references) - 1.0
@@ -69,28 +77,77 @@ class Claim:
 
 CLAIMS: dict[str, list[Claim]] = {
     "power": [
-        Claim("DT pretrained (Expert) within 10% of ideal WMMSE", "dt_pretrained_expert", "wmmse", "<=", 0.10),
-        Claim("DT pretrained (Medium) within 10% of delayed WMMSE", "dt_pretrained_medium", "delayed_wmmse",
-              "<=", 0.10),
-        Claim("fine-tuning does not degrade the expert policy (within 3%)", "dt_finetuned_expert",
-              "dt_pretrained_expert", "<=", 0.03),
-        Claim("fine-tuning improves the medium policy beyond its teacher (at least 10% below delayed WMMSE)",
-              "dt_finetuned_medium", "delayed_wmmse", "<=", -0.10),
-        Claim("fine-tuned (Medium) below pretrained (Medium)", "dt_finetuned_medium", "dt_pretrained_medium",
-              "<=", 0.0),
-        Claim("every DT variant beats full power, ITLinQ and random power", "worst_dt",
-              ("full_power", "itlinq", "random_power"), "<=", 0.0),
+        Claim(
+            "DT pretrained (Expert) within 10% of ideal WMMSE", "dt_pretrained_expert", "wmmse", "<=", 0.10
+        ),
+        Claim(
+            "DT pretrained (Medium) within 10% of delayed WMMSE",
+            "dt_pretrained_medium",
+            "delayed_wmmse",
+            "<=",
+            0.10,
+        ),
+        Claim(
+            "fine-tuning does not degrade the expert policy (within 3%)",
+            "dt_finetuned_expert",
+            "dt_pretrained_expert",
+            "<=",
+            0.03,
+        ),
+        Claim(
+            "fine-tuning improves the medium policy beyond its teacher (at least 10% below delayed WMMSE)",
+            "dt_finetuned_medium",
+            "delayed_wmmse",
+            "<=",
+            -0.10,
+        ),
+        Claim(
+            "fine-tuned (Medium) below pretrained (Medium)",
+            "dt_finetuned_medium",
+            "dt_pretrained_medium",
+            "<=",
+            0.0,
+        ),
+        Claim(
+            "every DT variant beats full power, ITLinQ and random power",
+            "worst_dt",
+            ("full_power", "itlinq", "random_power"),
+            "<=",
+            0.0,
+        ),
     ],
     "beam": [
-        Claim("DT pretrained (Medium) within 15% of max-gain", "dt_pretrained_medium", "max_gain", "<=", 0.15),
-        Claim("fine-tuning improves the medium policy beyond its teacher (at least 25% below max-gain)",
-              "dt_finetuned_medium", "max_gain", "<=", -0.25),
-        Claim("fine-tuning does not degrade the expert policy (within 3%)", "dt_finetuned_expert",
-              "dt_pretrained_expert", "<=", 0.03),
-        Claim("fine-tuned (Medium) below pretrained (Medium)", "dt_finetuned_medium", "dt_pretrained_medium",
-              "<=", 0.0),
-        Claim("DT pretrained (Expert) stays above the centralized expert (the partial-information gap)",
-              "dt_pretrained_expert", "coordinate_descent", ">=", 0.0),
+        Claim(
+            "DT pretrained (Medium) within 15% of max-gain", "dt_pretrained_medium", "max_gain", "<=", 0.15
+        ),
+        Claim(
+            "fine-tuning improves the medium policy beyond its teacher (at least 25% below max-gain)",
+            "dt_finetuned_medium",
+            "max_gain",
+            "<=",
+            -0.25,
+        ),
+        Claim(
+            "fine-tuning does not degrade the expert policy (within 3%)",
+            "dt_finetuned_expert",
+            "dt_pretrained_expert",
+            "<=",
+            0.03,
+        ),
+        Claim(
+            "fine-tuned (Medium) below pretrained (Medium)",
+            "dt_finetuned_medium",
+            "dt_pretrained_medium",
+            "<=",
+            0.0,
+        ),
+        Claim(
+            "DT pretrained (Expert) stays above the centralized expert (the partial-information gap)",
+            "dt_pretrained_expert",
+            "coordinate_descent",
+            ">=",
+            0.0,
+        ),
     ],
 }
 
@@ -106,7 +163,9 @@ def check_claims(scenario: str, methods: dict[str, dict]) -> list[dict]:
     out = []
     for claim in CLAIMS[scenario]:
         ours = claim.relative(ours_means)
-        out.append({"text": claim.text, "ours": ours, "paper": claim.relative(paper), "holds": claim.holds(ours)})
+        out.append(
+            {"text": claim.text, "ours": ours, "paper": claim.relative(paper), "holds": claim.holds(ours)}
+        )
     return out
 
 

@@ -19,21 +19,27 @@ def _ms(value) -> str:
 
 def _table(results: dict) -> list[str]:
     paper = PAPER_TABLES[results["scenario"]]
-    lines = ["| method | mean (ms) | p90 (ms) | p99 (ms) | delivered | paper mean | paper p90 | paper p99 |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    lines = [
+        "| method | mean (ms) | p90 (ms) | p99 (ms) | delivered | paper mean | paper p90 | paper p99 |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
     for name, stats in results["methods"].items():
         row = paper.get(name)
         theirs = [f"{v:.1f}" for v in row] if row else ["—"] * 3
-        lines.append(f"| {LABELS.get(name, name)} | {_ms(stats['mean_ms'])} | {_ms(stats['p90_ms'])} | "
-                     f"{_ms(stats['p99_ms'])} | {stats['delivered']} | " + " | ".join(theirs) + " |")
+        lines.append(
+            f"| {LABELS.get(name, name)} | {_ms(stats['mean_ms'])} | {_ms(stats['p90_ms'])} | "
+            f"{_ms(stats['p99_ms'])} | {stats['delivered']} | " + " | ".join(theirs) + " |"
+        )
     return lines
 
 
 def _claims(claims: list[dict]) -> list[str]:
     lines = ["| claim | ours | paper | holds |", "|---|---:|---:|:---:|"]
     for claim in claims:
-        lines.append(f"| {claim['text']} | {percent(claim['ours'])} | {percent(claim['paper'])} | "
-                     f"{'yes' if claim['holds'] else 'no'} |")
+        lines.append(
+            f"| {claim['text']} | {percent(claim['ours'])} | {percent(claim['paper'])} | "
+            f"{'yes' if claim['holds'] else 'no'} |"
+        )
     return lines
 
 
@@ -43,8 +49,12 @@ def write_report(results: dict, config, stages: dict, delays: dict[str, np.ndarr
     figures.mkdir(parents=True, exist_ok=True)
     kind = "ccdf" if scenario.complementary_delay_plot else "cdf"
     named = {LABELS.get(name, name): delays[name] for name in results["methods"] if name in delays}
-    delay_distribution(named, figures / f"delay_{kind}.png", complementary=scenario.complementary_delay_plot,
-                       title=f"{scenario.name}: packet delay {kind.upper()}, common evaluation episode")
+    delay_distribution(
+        named,
+        figures / f"delay_{kind}.png",
+        complementary=scenario.complementary_delay_plot,
+        title=f"{scenario.name}: packet delay {kind.upper()}, common evaluation episode",
+    )
     curves = []
     for quality in ("expert", "medium"):
         for step, phase in (("pretrain", "offline"), ("finetune", "online")):
@@ -85,8 +95,10 @@ def write_report(results: dict, config, stages: dict, delays: dict[str, np.ndarr
         "",
         "| stage | seconds | |",
         "|---|---:|---|",
-        *[f"| {stage} | {seconds:.0f} | {'cached' if stage in results['cached_stages'] else ''} |"
-          for stage, seconds in wall.items()],
+        *[
+            f"| {stage} | {seconds:.0f} | {'cached' if stage in results['cached_stages'] else ''} |"
+            for stage, seconds in wall.items()
+        ],
         "",
     ]
     (out / "report.md").write_text("\n".join(lines))
@@ -96,22 +108,37 @@ def write_report(results: dict, config, stages: dict, delays: dict[str, np.ndarr
 def write_sweep_report(summary: dict, out: Path) -> None:
     scenario = summary["scenario"]
     paper = PAPER_TABLES[scenario]
-    lines = [f"# hodt sweep: {scenario}", "",
-             f"{summary['seeds']} independent reproductions (training seeds {summary['seed_list']}), preset "
-             f"`{summary['preset']}`; mean ± 95% confidence interval (Student t) over seeds.", "",
-             "| method | mean (ms) | p90 (ms) | p99 (ms) | paper mean |", "|---|---:|---:|---:|---:|"]
+    lines = [
+        f"# hodt sweep: {scenario}",
+        "",
+        f"{summary['seeds']} independent reproductions (training seeds {summary['seed_list']}), preset "
+        f"`{summary['preset']}`; mean ± 95% confidence interval (Student t) over seeds.",
+        "",
+        "| method | mean (ms) | p90 (ms) | p99 (ms) | paper mean |",
+        "|---|---:|---:|---:|---:|",
+    ]
     for name, stats in summary["methods"].items():
         cells = [_interval(stats[key]) for key in ("mean_ms", "p90_ms", "p99_ms")]
         theirs = f"{paper[name][0]:.1f}" if name in paper else "—"
         lines.append(f"| {LABELS.get(name, name)} | {' | '.join(cells)} | {theirs} |")
-    lines += ["", "## Claims (judged on the mean; 'robust' when the whole interval agrees)", "",
-              "| claim | ours | paper | holds | robust |", "|---|---:|---:|:---:|:---:|"]
+    lines += [
+        "",
+        "## Claims (judged on the mean; 'robust' when the whole interval agrees)",
+        "",
+        "| claim | ours | paper | holds | robust |",
+        "|---|---:|---:|:---:|:---:|",
+    ]
     for claim in summary["claims"]:
         ours = claim["ours"]
-        text = "n/a" if ours["mean"] is None else (
-            f"{100 * ours['mean']:+.1f}% ± {100 * ours['half_width']:.1f}%")
-        lines.append(f"| {claim['text']} | {text} | {percent(claim['paper'])} | "
-                     f"{'yes' if claim['holds'] else 'no'} | {'yes' if claim['robust'] else 'no'} |")
+        text = (
+            "n/a"
+            if ours["mean"] is None
+            else (f"{100 * ours['mean']:+.1f}% ± {100 * ours['half_width']:.1f}%")
+        )
+        lines.append(
+            f"| {claim['text']} | {text} | {percent(claim['paper'])} | "
+            f"{'yes' if claim['holds'] else 'no'} | {'yes' if claim['robust'] else 'no'} |"
+        )
     (out / "sweep.md").write_text("\n".join(lines) + "\n")
     checkpoint.write_json(summary, out / "sweep.json")
 

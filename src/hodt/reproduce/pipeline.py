@@ -49,8 +49,10 @@ def _key(inputs: dict) -> str:
 def seeded(config: Config, seed: int) -> Config:
     """The config with every training-side seed set to ``seed``."""
     return dataclasses.replace(
-        config, pretrain=dataclasses.replace(config.pretrain, seed=seed),
-        finetune=dataclasses.replace(config.finetune, seed=seed))
+        config,
+        pretrain=dataclasses.replace(config.pretrain, seed=seed),
+        finetune=dataclasses.replace(config.finetune, seed=seed),
+    )
 
 
 @dataclass
@@ -69,9 +71,16 @@ class Stage:
         return (self.folder / "stage.json").is_file()
 
     def finish(self, wall_seconds: float, outputs: dict | None = None) -> None:
-        checkpoint.write_json({"stage": self.name, "key": self.key, "inputs": self.inputs,
-                               "wall_seconds": wall_seconds, "outputs": outputs or {}},
-                              self.folder / "stage.json")
+        checkpoint.write_json(
+            {
+                "stage": self.name,
+                "key": self.key,
+                "inputs": self.inputs,
+                "wall_seconds": wall_seconds,
+                "outputs": outputs or {},
+            },
+            self.folder / "stage.json",
+        )
 
     def record(self) -> dict:
         return json.loads((self.folder / "stage.json").read_text())
@@ -84,24 +93,59 @@ def plan(config: Config, scenario_name: str, seed: int, root: Path) -> dict[str,
     evaluation = configuration.to_dict(config.evaluation)
     baselines_cfg = configuration.to_dict(config.baselines)
     r = config.reproduce
-    stages = {"baselines": Stage("baselines", {"scenario": scenario_name, "section": section,
-                                               "baselines": baselines_cfg, "evaluation": evaluation})}
+    stages = {
+        "baselines": Stage(
+            "baselines",
+            {
+                "scenario": scenario_name,
+                "section": section,
+                "baselines": baselines_cfg,
+                "evaluation": evaluation,
+            },
+        )
+    }
     for quality in QUALITIES:
         policy = getattr(r, f"{scenario_name}_{quality}")
         if policy not in scenario.methods:
-            raise UserError(f"config reproduce.{scenario_name}_{quality}={policy!r} must be one of "
-                            f"{', '.join(scenario.methods)}")
-        collect_stage = Stage(f"collect-{quality}", {
-            "scenario": scenario_name, "section": section, "baselines": baselines_cfg, "policy": policy,
-            "episodes": getattr(r, f"{scenario_name}_episodes"), "seed": seed}).place(root)
-        pretrain_stage = Stage(f"pretrain-{quality}", {
-            "dataset": collect_stage.key, "model": configuration.to_dict(config.model),
-            "pretrain": configuration.to_dict(config.pretrain), "evaluation": evaluation}).place(root)
-        finetune_stage = Stage(f"finetune-{quality}", {
-            "pretrained": pretrain_stage.key, "finetune": configuration.to_dict(config.finetune),
-            "evaluation": evaluation}).place(root)
-        stages.update({collect_stage.name: collect_stage, pretrain_stage.name: pretrain_stage,
-                       finetune_stage.name: finetune_stage})
+            raise UserError(
+                f"config reproduce.{scenario_name}_{quality}={policy!r} must be one of "
+                f"{', '.join(scenario.methods)}"
+            )
+        collect_stage = Stage(
+            f"collect-{quality}",
+            {
+                "scenario": scenario_name,
+                "section": section,
+                "baselines": baselines_cfg,
+                "policy": policy,
+                "episodes": getattr(r, f"{scenario_name}_episodes"),
+                "seed": seed,
+            },
+        ).place(root)
+        pretrain_stage = Stage(
+            f"pretrain-{quality}",
+            {
+                "dataset": collect_stage.key,
+                "model": configuration.to_dict(config.model),
+                "pretrain": configuration.to_dict(config.pretrain),
+                "evaluation": evaluation,
+            },
+        ).place(root)
+        finetune_stage = Stage(
+            f"finetune-{quality}",
+            {
+                "pretrained": pretrain_stage.key,
+                "finetune": configuration.to_dict(config.finetune),
+                "evaluation": evaluation,
+            },
+        ).place(root)
+        stages.update(
+            {
+                collect_stage.name: collect_stage,
+                pretrain_stage.name: pretrain_stage,
+                finetune_stage.name: finetune_stage,
+            }
+        )
     stages["baselines"].place(root)
     return stages
 
@@ -110,14 +154,23 @@ def evaluate_run(run_dir: Path, config: Config, device) -> tuple[dict, list]:
     """A trained DT on the common evaluation episode: delay statistics, per-packet delays (ms)."""
     model, state = load_policy(run_dir / "model.pt")
     scenario = SCENARIOS[state["scenario"]]
-    env = scenario.make_env(config, "evaluation", config.evaluation.seed, range(config.evaluation.episodes),
-                            device)
+    env = scenario.make_env(
+        config, "evaluation", config.evaluation.seed, range(config.evaluation.episodes), device
+    )
     result = rollout(env, DecisionTransformerPolicy(model.to(device), state["target_return"]))
     return delay_stats(result.delays), (result.delays.delay_s.double() * 1e3).cpu().numpy()
 
 
-def reproduce(scenario_name: str, config: Config, seed: int, out: Path, device, preset: str = "custom",
-              console: Console | None = None, show_progress: bool = True) -> dict:
+def reproduce(
+    scenario_name: str,
+    config: Config,
+    seed: int,
+    out: Path,
+    device,
+    preset: str = "custom",
+    console: Console | None = None,
+    show_progress: bool = True,
+) -> dict:
     """Run (or resume) every stage and write OUT/report.md and OUT/results.json."""
     if scenario_name not in SCENARIOS:
         raise UserError(f"unknown scenario {scenario_name!r}; expected one of {', '.join(SCENARIOS)}")
@@ -132,7 +185,9 @@ def reproduce(scenario_name: str, config: Config, seed: int, out: Path, device, 
     progress = new_progress(console) if show_progress else None
     context = progress if progress is not None else _Quiet()
     with context:
-        overall = progress.add_task("reproduce", total=len(order) + 1, status=scenario_name) if progress else None
+        overall = (
+            progress.add_task("reproduce", total=len(order) + 1, status=scenario_name) if progress else None
+        )
         for name in order:
             stage = stages[name]
             if progress:
@@ -167,9 +222,15 @@ def reproduce(scenario_name: str, config: Config, seed: int, out: Path, device, 
 
     from hodt.report.markdown import write_report
 
-    results = {"scenario": scenario_name, "preset": preset, "seed": seed,
-               "methods": {name: _four(methods[name]) for name in list(scenario.methods) + list(DT_METHODS)},
-               "claims": check_claims(scenario_name, methods), "wall_seconds": wall, "cached_stages": cached}
+    results = {
+        "scenario": scenario_name,
+        "preset": preset,
+        "seed": seed,
+        "methods": {name: _four(methods[name]) for name in list(scenario.methods) + list(DT_METHODS)},
+        "claims": check_claims(scenario_name, methods),
+        "wall_seconds": wall,
+        "cached_stages": cached,
+    }
     write_report(results, config, stages, delays, out)
     return results
 
@@ -186,8 +247,16 @@ class _Quiet:
         return False
 
 
-def _run_stage(stage: Stage, stages: dict[str, Stage], config: Config, scenario, seed: int, device,
-               console: Console, progress: Progress | None) -> None:
+def _run_stage(
+    stage: Stage,
+    stages: dict[str, Stage],
+    config: Config,
+    scenario,
+    seed: int,
+    device,
+    console: Console,
+    progress: Progress | None,
+) -> None:
     kind, _, quality = stage.name.partition("-")
     folder = stage.folder
     if kind == "baselines":
@@ -196,10 +265,22 @@ def _run_stage(stage: Stage, stages: dict[str, Stage], config: Config, scenario,
         policy = stage.inputs["policy"]
         episodes = stage.inputs["episodes"]
         folder.mkdir(parents=True, exist_ok=True)
-        task = progress.add_task(f"collect {quality}", total=getattr(config, scenario.section).traffic.slots,
-                                 status=policy) if progress else None
-        dataset = collect(config, scenario, policy, episodes, seed, device,
-                          on_slot=(lambda slot: progress.update(task, completed=slot)) if progress else None)
+        task = (
+            progress.add_task(
+                f"collect {quality}", total=getattr(config, scenario.section).traffic.slots, status=policy
+            )
+            if progress
+            else None
+        )
+        dataset = collect(
+            config,
+            scenario,
+            policy,
+            episodes,
+            seed,
+            device,
+            on_slot=(lambda slot: progress.update(task, completed=slot)) if progress else None,
+        )
         save(dataset, folder / "dataset.h5")
         if progress:
             progress.remove_task(task)
@@ -213,8 +294,15 @@ def _run_stage(stage: Stage, stages: dict[str, Stage], config: Config, scenario,
         resume = (folder / "checkpoint.pt").is_file()
         if folder.exists() and not resume:
             shutil.rmtree(folder)
-        finetune(config, folder, device, pretrained=stages[f"pretrain-{quality}"].folder,
-                 dataset_path=stages[f"collect-{quality}"].folder / "dataset.h5", resume=resume,
-                 console=console, progress=progress)
+        finetune(
+            config,
+            folder,
+            device,
+            pretrained=stages[f"pretrain-{quality}"].folder,
+            dataset_path=stages[f"collect-{quality}"].folder / "dataset.h5",
+            resume=resume,
+            console=console,
+            progress=progress,
+        )
     else:  # a plan/stage-name mismatch is a bug, not a user error
         raise AssertionError(stage.name)

@@ -37,8 +37,10 @@ def interval(values: list[float | None]) -> dict:
 def aggregate(scenario: str, preset: str, seeds: list[int], results: list[dict]) -> dict:
     methods = {}
     for name in results[0]["methods"]:
-        methods[name] = {key: interval([r["methods"][name][key] for r in results])
-                         for key in ("mean_ms", "p90_ms", "p99_ms", "delivered")}
+        methods[name] = {
+            key: interval([r["methods"][name][key] for r in results])
+            for key in ("mean_ms", "p90_ms", "p99_ms", "delivered")
+        }
     means = {name: {"mean_ms": stat["mean_ms"]["mean"]} for name, stat in methods.items()}
     on_means = check_claims(scenario, means)
     claims = []
@@ -47,11 +49,25 @@ def aggregate(scenario: str, preset: str, seeds: list[int], results: list[dict])
         robust = False
         if ours["mean"] is not None and math.isfinite(ours["half_width"]):
             robust = all(claim.holds(ours["mean"] + sign * ours["half_width"]) for sign in (-1, 1))
-        claims.append({"text": claim.text, "ours": ours, "ours_on_means": on_means[index]["ours"],
-                       "paper": on_means[index]["paper"], "holds": claim.holds(ours["mean"]), "robust": robust})
+        claims.append(
+            {
+                "text": claim.text,
+                "ours": ours,
+                "ours_on_means": on_means[index]["ours"],
+                "paper": on_means[index]["paper"],
+                "holds": claim.holds(ours["mean"]),
+                "robust": robust,
+            }
+        )
     json_safe = _finite(methods), [_finite(c) for c in claims]
-    return {"scenario": scenario, "preset": preset, "seeds": len(seeds), "seed_list": seeds,
-            "methods": json_safe[0], "claims": json_safe[1]}
+    return {
+        "scenario": scenario,
+        "preset": preset,
+        "seeds": len(seeds),
+        "seed_list": seeds,
+        "methods": json_safe[0],
+        "claims": json_safe[1],
+    }
 
 
 def _finite(node):
@@ -73,8 +89,16 @@ def _task(scenario: str, preset: str, overrides: dict, seed: int, out: str, devi
     return reproduce(scenario, config, seed, Path(out), device, preset=preset, show_progress=False)
 
 
-def sweep(scenario: str, seeds: int, preset: str, overrides: dict, out: Path, device: str = "cpu",
-          address: str | None = None, on_result=None) -> dict:
+def sweep(
+    scenario: str,
+    seeds: int,
+    preset: str,
+    overrides: dict,
+    out: Path,
+    device: str = "cpu",
+    address: str | None = None,
+    on_result=None,
+) -> dict:
     import ray
 
     if seeds < 1:
@@ -90,12 +114,15 @@ def sweep(scenario: str, seeds: int, preset: str, overrides: dict, out: Path, de
             else:
                 ray.init(num_cpus=os.cpu_count(), include_dashboard=False, log_to_driver=False)
         except (ConnectionError, RuntimeError, ValueError) as error:
-            raise UserError(f"cannot start or reach Ray ({address or 'local'}): {error}".splitlines()[0]) from None
+            raise UserError(
+                f"cannot start or reach Ray ({address or 'local'}): {error}".splitlines()[0]
+            ) from None
     try:
         task = ray.remote(num_cpus=1)(_task)
         seed_list = list(range(seeds))
-        pending = {task.remote(scenario, preset, overrides, s, str(out / f"seed_{s}"), device): s
-                   for s in seed_list}
+        pending = {
+            task.remote(scenario, preset, overrides, s, str(out / f"seed_{s}"), device): s for s in seed_list
+        }
         results = {}
         while pending:
             done, _ = ray.wait(list(pending), num_returns=1)

@@ -44,26 +44,26 @@ from hodt.baselines.policy import LocalPolicy, UniformRandom
 from hodt.config import Config
 from hodt.data.dataset import Dataset
 from hodt.data.dataset import load as load_dataset
+from hodt.data.replay import Batch, Episode, ReplayBuffer
 from hodt.envs.seeding import stream_seed
 from hodt.envs.traffic import PacketDelays
 from hodt.errors import UserError
 from hodt.evaluate.rollout import delay_stats
+from hodt.models.critic import TwinCritics, polyak_update
 from hodt.models.decision_transformer import DecisionTransformer, DTConfig
 from hodt.models.dt_policy import DecisionTransformerPolicy
 from hodt.progress import stage_progress
 from hodt.scenarios import SCENARIOS
 from hodt.train import checkpoint
-from hodt.models.critic import TwinCritics, polyak_update
 from hodt.train.exploration import NeighborhoodExploration
 from hodt.train.losses import critic_regression, hybrid_actor_loss, td_target
 from hodt.train.pretrain import evaluate_model, load_policy, save_policy
-from hodt.data.replay import Batch, Episode, ReplayBuffer
 
 
 def top_quartile(returns: np.ndarray) -> float:
     """Mean of the top quarter of per-agent episode returns: the return target statistic."""
     values = np.sort(np.asarray(returns, dtype=np.float64).reshape(-1))
-    return float(values[int(np.floor(0.75 * values.size)):].mean())
+    return float(values[int(np.floor(0.75 * values.size)) :].mean())
 
 
 class ExploringPolicy(LocalPolicy):
@@ -84,7 +84,7 @@ class ExploringPolicy(LocalPolicy):
         if self.exploration is not None and self.explore_rows:
             rows = slice(0, self.explore_rows)
             explored, exploring = self.exploration(actions[rows])
-            actions = torch.cat([explored, actions[self.explore_rows:]])
+            actions = torch.cat([explored, actions[self.explore_rows :]])
             self.explored += int(exploring.sum())
             self.actor.played(actions)
         return actions
@@ -93,8 +93,17 @@ class ExploringPolicy(LocalPolicy):
         self.actor.record(reward)
 
 
-def make_episode(model: DecisionTransformer, own, neighbors, neighbor_mask, neighbor_index, actions,
-                 rewards, reward_scale: float) -> Episode:
+def make_episode(
+    model: DecisionTransformer,
+    own,
+    neighbors,
+    neighbor_mask,
+    neighbor_index,
+    actions,
+    rewards,
+    reward_scale: float,
+    critic_reward: str = "linear",
+) -> Episode:
     """own (T, K, F), neighbors (T, K, N, F_s), neighbor_mask/index (K, N), actions/rewards (T, K)."""
     own, neighbors = torch.as_tensor(own), torch.as_tensor(neighbors)
     mask = torch.as_tensor(neighbor_mask).bool()
@@ -104,16 +113,35 @@ def make_episode(model: DecisionTransformer, own, neighbors, neighbor_mask, neig
     with torch.no_grad():
         x = model.scaler(own, neighbors, mask[None].expand(T, K, -1)).cpu()
         returns = model.scaler.returns(rtg.to(model.scaler.return_scale.device)).cpu()
-    return Episode(x=x, returns=returns, actions=torch.as_tensor(actions).long(),
-                   rewards=(rewards / reward_scale).float(), neighbor_index=torch.as_tensor(neighbor_index).long(),
-                   neighbor_mask=mask, episode_return=float(rtg[0].mean()))
+    return Episode(
+        x=x,
+        returns=returns,
+        actions=torch.as_tensor(actions).long(),
+        rewards=critic_rewards(rewards, reward_scale, critic_reward),
+        neighbor_index=torch.as_tensor(neighbor_index).long(),
+        neighbor_mask=mask,
+        episode_return=float(rtg[0].mean()),
+    )
+
+
+def critic_rewards(rewards: torch.Tensor, scale: float, transform: str) -> torch.Tensor:
+    """What the critics regress on: r / s, or sign(r) log1p(|r| / s) to tame the heavy tail of
+    episodes whose queues explode (s: the dataset's mean per-slot |r|)."""
+    scaled = rewards / scale
+    if transform == "log":
+        scaled = torch.sign(scaled) * torch.log1p(scaled.abs())
+    return scaled.float()
 
 
 def _episode_arrays(record: dict, row: int) -> dict:
-    return {"own": record["own"][:, row].contiguous(), "neighbors": record["neighbors"][:, row].contiguous(),
-            "neighbor_mask": record["neighbor_mask"][row].contiguous(),
-            "neighbor_index": record["neighbor_index"][row].contiguous(),
-            "actions": record["actions"][:, row].contiguous(), "rewards": record["rewards"][:, row].contiguous()}
+    return {
+        "own": record["own"][:, row].contiguous(),
+        "neighbors": record["neighbors"][:, row].contiguous(),
+        "neighbor_mask": record["neighbor_mask"][row].contiguous(),
+        "neighbor_index": record["neighbor_index"][row].contiguous(),
+        "actions": record["actions"][:, row].contiguous(),
+        "rewards": record["rewards"][:, row].contiguous(),
+    }
 
 
 def run_episodes(env, policy, record_rows: int) -> dict:
@@ -131,16 +159,27 @@ def run_episodes(env, policy, record_rows: int) -> dict:
         rewards.append(step.reward.cpu())
         observation, done = step.observation, step.done
     rewards_t = torch.stack(rewards)  # (T, E, K)
-    return {"own": torch.stack(own), "neighbors": torch.stack(neighbors),
-            "neighbor_mask": env.neighbor_mask.cpu(), "neighbor_index": env.neighbor_index.cpu(),
-            "actions": torch.stack(actions), "rewards": rewards_t, "returns": rewards_t.sum(0),
-            "delays": env.delays()}
+    return {
+        "own": torch.stack(own),
+        "neighbors": torch.stack(neighbors),
+        "neighbor_mask": env.neighbor_mask.cpu(),
+        "neighbor_index": env.neighbor_index.cpu(),
+        "actions": torch.stack(actions),
+        "rewards": rewards_t,
+        "returns": rewards_t.sum(0),
+        "delays": env.delays(),
+    }
 
 
 def _select(delays: PacketDelays, rows: list[int]) -> PacketDelays:
     keep = torch.isin(delays.episode, torch.tensor(rows, device=delays.episode.device))
-    return PacketDelays(delays.delay_s[keep], delays.episode[keep], delays.link[keep],
-                        delays.arrival_slot[keep], delays.undelivered[rows])
+    return PacketDelays(
+        delays.delay_s[keep],
+        delays.episode[keep],
+        delays.link[keep],
+        delays.arrival_slot[keep],
+        delays.undelivered[rows],
+    )
 
 
 class FineTuner:
@@ -152,11 +191,17 @@ class FineTuner:
         self.actor = model
         self.target_actor = copy.deepcopy(model).requires_grad_(False).eval()
         c = model.config
-        self.critics = TwinCritics(c.x_dim, c.max_neighbors, c.num_actions, f.critic_hidden,
-                                   neighbor_actions=f.neighbor_actions, twin=f.twin_critics).to(
-                                       next(model.parameters()).device)
-        self.actor_optimizer = torch.optim.AdamW(model.parameters(), lr=f.actor_learning_rate,
-                                                 weight_decay=config.pretrain.weight_decay)
+        self.critics = TwinCritics(
+            c.x_dim,
+            c.max_neighbors,
+            c.num_actions,
+            f.critic_hidden,
+            neighbor_actions=f.neighbor_actions,
+            twin=f.twin_critics,
+        ).to(next(model.parameters()).device)
+        self.actor_optimizer = torch.optim.AdamW(
+            model.parameters(), lr=f.actor_learning_rate, weight_decay=config.pretrain.weight_decay
+        )
         self.critic_optimizer = torch.optim.Adam(self.critics.online.parameters(), lr=f.critic_learning_rate)
 
     def _to(self, batch: Batch) -> Batch:
@@ -170,13 +215,20 @@ class FineTuner:
         with torch.no_grad():
             probs = torch.softmax(self.target_actor(batch.returns, batch.x, batch.actions, batch.slots), -1)
             next_slot = (batch.slots[:, -1] + batch.has_next.long())[:, None]
-            first = torch.softmax(self.target_actor(batch.next_returns[:, None], batch.next_x[:, None],
-                                                    batch.actions[:, :1], next_slot), -1)
+            first = torch.softmax(
+                self.target_actor(
+                    batch.next_returns[:, None], batch.next_x[:, None], batch.actions[:, :1], next_slot
+                ),
+                -1,
+            )
             next_probs = torch.cat([probs[:, 1:], first], dim=1)
             next_x = torch.cat([batch.x[:, 1:], batch.next_x[:, None]], dim=1)
-            next_neighbors = torch.cat([batch.neighbor_actions[:, 1:], batch.next_neighbor_actions[:, None]], 1)
-            has_next = torch.cat([torch.ones(B, L - 1, dtype=torch.bool, device=mask.device),
-                                  batch.has_next[:, None]], dim=1)
+            next_neighbors = torch.cat(
+                [batch.neighbor_actions[:, 1:], batch.next_neighbor_actions[:, None]], 1
+            )
+            has_next = torch.cat(
+                [torch.ones(B, L - 1, dtype=torch.bool, device=mask.device), batch.has_next[:, None]], dim=1
+            )
             min_q = self.critics.target_minimum(next_x, next_neighbors, mask)
             targets = td_target(batch.rewards, next_probs, min_q, has_next, self.f.critic_gamma)
         q_values = self.critics.values(batch.x, batch.neighbor_actions, mask)
@@ -207,9 +259,13 @@ class FineTuner:
         return info
 
     def state_dict(self) -> dict:
-        return {"actor": self.actor.state_dict(), "target_actor": self.target_actor.state_dict(),
-                "critics": self.critics.state_dict(), "actor_optimizer": self.actor_optimizer.state_dict(),
-                "critic_optimizer": self.critic_optimizer.state_dict()}
+        return {
+            "actor": self.actor.state_dict(),
+            "target_actor": self.target_actor.state_dict(),
+            "critics": self.critics.state_dict(),
+            "actor_optimizer": self.actor_optimizer.state_dict(),
+            "critic_optimizer": self.critic_optimizer.state_dict(),
+        }
 
     def load_state_dict(self, state: dict) -> None:
         self.actor.load_state_dict(state["actor"])
@@ -240,9 +296,18 @@ def _model_from_env(config: Config, scenario_name: str) -> tuple[DecisionTransfo
     record = run_episodes(env, _Recorded(UniformRandom(env, config.finetune.seed)), 1)
     m = config.model
     T, _, K, F = record["own"].shape
-    dt_config = DTConfig(num_actions=env.num_actions, own_features=F, shared_features=record["neighbors"].shape[-1],
-                         max_neighbors=record["neighbors"].shape[-2], context=m.context, max_slots=T,
-                         d_model=m.d_model, n_layer=m.n_layer, n_head=m.n_head, dropout=m.dropout)
+    dt_config = DTConfig(
+        num_actions=env.num_actions,
+        own_features=F,
+        shared_features=record["neighbors"].shape[-1],
+        max_neighbors=record["neighbors"].shape[-2],
+        context=m.context,
+        max_slots=T,
+        d_model=m.d_model,
+        n_layer=m.n_layer,
+        n_head=m.n_head,
+        dropout=m.dropout,
+    )
     torch.manual_seed(config.pretrain.seed)
     model = DecisionTransformer(dt_config)
     arrays = _episode_arrays(record, 0)
@@ -265,16 +330,35 @@ class _Recorded(LocalPolicy):
         pass
 
 
-def _anchors(dataset: Dataset, model, count: int, reward_scale: float) -> list[Episode]:
+def _anchors(dataset: Dataset, model, count: int, reward_scale: float, critic_reward: str) -> list[Episode]:
     order = np.argsort(-dataset.episode_returns.mean(axis=1), kind="stable")[:count]
-    return [make_episode(model, dataset.own[n], dataset.neighbors[n], dataset.neighbor_mask[n],
-                         dataset.neighbor_index[n], dataset.actions[n].astype(np.int64), dataset.rewards[n],
-                         reward_scale) for n in sorted(order.tolist())]
+    return [
+        make_episode(
+            model,
+            dataset.own[n],
+            dataset.neighbors[n],
+            dataset.neighbor_mask[n],
+            dataset.neighbor_index[n],
+            dataset.actions[n].astype(np.int64),
+            dataset.rewards[n],
+            reward_scale,
+            critic_reward,
+        )
+        for n in sorted(order.tolist())
+    ]
 
 
-def finetune(config: Config, run_dir: Path, device, pretrained: Path | None = None,
-             scratch_scenario: str | None = None, dataset_path: Path | None = None, resume: bool = False,
-             console: Console | None = None, progress: Progress | None = None) -> dict:
+def finetune(
+    config: Config,
+    run_dir: Path,
+    device,
+    pretrained: Path | None = None,
+    scratch_scenario: str | None = None,
+    dataset_path: Path | None = None,
+    resume: bool = False,
+    console: Console | None = None,
+    progress: Progress | None = None,
+) -> dict:
     """Fine-tune the policy of ``pretrained`` (a ``hodt pretrain`` run folder), or train from
     scratch on ``scratch_scenario`` when ``pretrained`` is None."""
     console = console or Console(stderr=True)
@@ -289,18 +373,24 @@ def finetune(config: Config, run_dir: Path, device, pretrained: Path | None = No
         scenario_name = state["scenario"]
         section = SCENARIOS[scenario_name].section
         # the network and the scenario are the pretrained run's; everything else comes from here
-        config = dataclasses.replace(config, model=saved.model, pretrain=saved.pretrain,
-                                     **{section: getattr(saved, section)})
-        source = {"pretrained": str(pretrained), "pretrained_model_sha256": _file_digest(Path(pretrained) / "model.pt"),
-                  "dataset_policy": state["dataset_policy"]}
+        config = dataclasses.replace(
+            config, model=saved.model, pretrain=saved.pretrain, **{section: getattr(saved, section)}
+        )
+        source = {
+            "pretrained": str(pretrained),
+            "pretrained_model_sha256": _file_digest(Path(pretrained) / "model.pt"),
+            "dataset_policy": state["dataset_policy"],
+        }
         initial_target = float(state["target_return"])
         if f.anchor_episodes > 0:
             if dataset_path is None:
                 identity = json.loads((Path(pretrained) / "config.json").read_text())
                 dataset_path = Path(identity["dataset"])
             if not Path(dataset_path).is_file():
-                raise UserError(f"anchor episodes need the offline dataset; {dataset_path} does not exist "
-                                "(pass --dataset, or --set finetune.anchor_episodes=0)")
+                raise UserError(
+                    f"anchor episodes need the offline dataset; {dataset_path} does not exist "
+                    "(pass --dataset, or --set finetune.anchor_episodes=0)"
+                )
             dataset = load_dataset(Path(dataset_path), scenario_name)
             source["dataset_checksum"] = dataset.checksum
         dataset_return = float(state.get("dataset_average_return", np.nan))
@@ -335,10 +425,11 @@ def finetune(config: Config, run_dir: Path, device, pretrained: Path | None = No
 
     torch.manual_seed(f.seed)  # critic initialization
     tuner = FineTuner(model, config)
-    replay = ReplayBuffer(model.config.context, f.replay_episodes, f.anchor_fraction, f.return_weighted,
-                          f.return_temperature)
+    replay = ReplayBuffer(
+        model.config.context, f.replay_episodes, f.anchor_fraction, f.return_weighted, f.return_temperature
+    )
     if dataset is not None:
-        for episode in _anchors(dataset, model, f.anchor_episodes, reward_scale):
+        for episode in _anchors(dataset, model, f.anchor_episodes, reward_scale, f.critic_reward):
             replay.add_anchor(episode)
     replay_dir = run_dir / "replay"
     generator = torch.Generator().manual_seed(stream_seed("exploration", f.seed, 0, "actions"))
@@ -352,17 +443,28 @@ def finetune(config: Config, run_dir: Path, device, pretrained: Path | None = No
         torch.set_rng_state(saved_state["torch_rng"])
         target = saved_state["target_return"]
         first_iteration = saved_state["iteration"] + 1
-        metrics = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()
-                   if line.strip() and json.loads(line)["iteration"] < first_iteration]
+        metrics = [
+            json.loads(line)
+            for line in (run_dir / "metrics.jsonl").read_text().splitlines()
+            if line.strip() and json.loads(line)["iteration"] < first_iteration
+        ]
         stored = [0] if scratch_scenario else []
         stored += list(range(max(1, first_iteration - f.replay_episodes), first_iteration))
-        for index in stored[-f.replay_episodes:]:
-            replay.add(make_episode(model, **checkpoint.load(replay_dir / f"episode_{index:04d}.pt"),
-                                    reward_scale=reward_scale))
+        for index in stored[-f.replay_episodes :]:
+            replay.add(
+                make_episode(
+                    model,
+                    **checkpoint.load(replay_dir / f"episode_{index:04d}.pt"),
+                    reward_scale=reward_scale,
+                    critic_reward=f.critic_reward,
+                )
+            )
     else:
         if scratch_scenario:
             checkpoint.save(first_episode, replay_dir / "episode_0000.pt")
-            replay.add(make_episode(model, **first_episode, reward_scale=reward_scale))
+            replay.add(
+                make_episode(model, **first_episode, reward_scale=reward_scale, critic_reward=f.critic_reward)
+            )
     (run_dir / "metrics.jsonl").write_text("".join(json.dumps(m) + "\n" for m in metrics))
 
     started = time.perf_counter() - (metrics[-1]["wall_seconds"] if metrics else 0.0)
@@ -370,15 +472,24 @@ def finetune(config: Config, run_dir: Path, device, pretrained: Path | None = No
     with stage_progress(console, progress) as progress:
         task = progress.add_task("fine-tune", total=f.iterations, completed=first_iteration - 1, status="")
         for iteration in range(first_iteration, f.iterations + 1):
-            keys = [("exploration", f.seed, iteration)] + [("evaluation", config.evaluation.seed, j)
-                                                          for j in range(config.evaluation.episodes)]
+            keys = [("exploration", f.seed, iteration)] + [
+                ("evaluation", config.evaluation.seed, j) for j in range(config.evaluation.episodes)
+            ]
             env = scenario.make_env(config, "exploration", f.seed, keys, device)
-            explore_rng = torch.Generator().manual_seed(stream_seed("exploration", f.seed, iteration, "actions"))
+            explore_rng = torch.Generator().manual_seed(
+                stream_seed("exploration", f.seed, iteration, "actions")
+            )
 
             def exploration(env=env, explore_rng=explore_rng):
-                return NeighborhoodExploration(env.neighbor_index[:1], env.neighbor_mask[:1], env.num_actions,
-                                               f.exploration_epsilon, f.exploration_hold_slots,
-                                               f.exploration_correlated, explore_rng)
+                return NeighborhoodExploration(
+                    env.neighbor_index[:1],
+                    env.neighbor_mask[:1],
+                    env.num_actions,
+                    f.exploration_epsilon,
+                    f.exploration_hold_slots,
+                    f.exploration_correlated,
+                    explore_rng,
+                )
 
             policy = ExploringPolicy(DecisionTransformerPolicy(model, target), 1, exploration)
             record = run_episodes(env, policy, 1)
@@ -387,7 +498,8 @@ def finetune(config: Config, run_dir: Path, device, pretrained: Path | None = No
             stale = replay_dir / f"episode_{iteration - f.replay_episodes:04d}.pt"
             if iteration - f.replay_episodes >= 1 and stale.exists():
                 stale.unlink()
-            replay.add(make_episode(model, **arrays, reward_scale=reward_scale))
+            episode = make_episode(model, **arrays, reward_scale=reward_scale, critic_reward=f.critic_reward)
+            replay.add(episode)
             explored_return = record["returns"][0].double()
             evaluation = delay_stats(_select(record["delays"], eval_rows))
             eval_return = float(record["returns"][eval_rows].double().mean())
@@ -403,47 +515,93 @@ def finetune(config: Config, run_dir: Path, device, pretrained: Path | None = No
                 if not frozen:
                     actor_infos.append(tuner.actor_step(replay.sample(f.batch_size, generator), lambda_rl))
 
-            def mean(key):
-                return float(np.mean([info[key] for info in actor_infos])) if actor_infos else None
+            def mean(key, infos=actor_infos):
+                return float(np.mean([info[key] for info in infos])) if infos else None
 
-            row = {"iteration": iteration, "policy_iteration": iteration - 1,
-                   "exploratory_return": float(explored_return.mean()), "eval_return": eval_return,
-                   "eval_mean_delay_ms": evaluation["mean_ms"], "eval_p90_ms": evaluation["p90_ms"],
-                   "eval_p99_ms": evaluation["p99_ms"], "eval_delivered": evaluation["delivered"],
-                   "critic_loss": float(np.mean(critic_losses)) if critic_losses else None,
-                   "ce": mean("ce"), "rl_loss": mean("rl_loss"), "entropy": mean("entropy"),
-                   "sigma_a": mean("sigma_a"), "max_advantage": mean("max_advantage"),
-                   "lambda_rl": lambda_rl, "actor_frozen": frozen,
-                   "target_return": target, "explored_fraction": policy.explored / record["actions"][:, 0].numel(),
-                   "wall_seconds": time.perf_counter() - started}
+            row = {
+                "iteration": iteration,
+                "policy_iteration": iteration - 1,
+                "exploratory_return": float(explored_return.mean()),
+                "eval_return": eval_return,
+                "eval_mean_delay_ms": evaluation["mean_ms"],
+                "eval_p90_ms": evaluation["p90_ms"],
+                "eval_p99_ms": evaluation["p99_ms"],
+                "eval_delivered": evaluation["delivered"],
+                "critic_loss": float(np.mean(critic_losses)) if critic_losses else None,
+                "ce": mean("ce"),
+                "rl_loss": mean("rl_loss"),
+                "entropy": mean("entropy"),
+                "sigma_a": mean("sigma_a"),
+                "max_advantage": mean("max_advantage"),
+                "lambda_rl": lambda_rl,
+                "actor_frozen": frozen,
+                "target_return": target,
+                "explored_fraction": policy.explored / record["actions"][:, 0].numel(),
+                "wall_seconds": time.perf_counter() - started,
+            }
             metrics.append(row)
             with (run_dir / "metrics.jsonl").open("a") as handle:
                 handle.write(json.dumps(row) + "\n")
             if iteration % f.checkpoint_every == 0 or iteration == f.iterations:
-                checkpoint.save({"tuner": tuner.state_dict(), "sampler_rng": generator.get_state(),
-                                 "torch_rng": torch.get_rng_state(), "target_return": target,
-                                 "iteration": iteration}, checkpoint_path)
+                checkpoint.save(
+                    {
+                        "tuner": tuner.state_dict(),
+                        "sampler_rng": generator.get_state(),
+                        "torch_rng": torch.get_rng_state(),
+                        "target_return": target,
+                        "iteration": iteration,
+                    },
+                    checkpoint_path,
+                )
             delay = evaluation["mean_ms"]
-            progress.update(task, advance=1, status=f"eval delay {delay if delay is not None else float('nan'):.1f} ms")
+            progress.update(
+                task, advance=1, status=f"eval delay {delay if delay is not None else float('nan'):.1f} ms"
+            )
 
     final = evaluate_model(model, config, scenario_name, target, device)
     stage = "finetuned" if pretrained is not None else "scratch"
     policy_name = source["dataset_policy"]
-    save_policy(model, run_dir / "model.pt", target, scenario_name, policy_name, config, stage=stage,
-                dataset_average_return=dataset_return)
+    save_policy(
+        model,
+        run_dir / "model.pt",
+        target,
+        scenario_name,
+        policy_name,
+        config,
+        stage=stage,
+        dataset_average_return=dataset_return,
+    )
     from hodt.report.figures import learning_curve
 
     # row i was played by the policy after i - 1 iterations; the final policy gets its own point
     curve = [{**row, "iteration": row["policy_iteration"]} for row in metrics]
-    curve.append({"iteration": f.iterations, "exploratory_return": float("nan"), "eval_return": final["return"],
-                  "eval_mean_delay_ms": final["mean_ms"]})
-    learning_curve(curve, dataset_return, run_dir / "learning_curve.png",
-                   title=f"online {stage} on {scenario_name} / {policy_name}", x_label="iteration",
-                   exploratory_key="exploratory_return")
-    summary = {"scenario": scenario_name, "stage": stage, "dataset_policy": policy_name,
-               "iterations": f.iterations, "final": final, "target_return": target,
-               "initial_target_return": initial_target, "dataset_average_return": dataset_return,
-               "interaction_episodes": f.iterations + (1 if scratch_scenario else 0),
-               "wall_seconds": time.perf_counter() - started}
+    curve.append(
+        {
+            "iteration": f.iterations,
+            "exploratory_return": float("nan"),
+            "eval_return": final["return"],
+            "eval_mean_delay_ms": final["mean_ms"],
+        }
+    )
+    learning_curve(
+        curve,
+        dataset_return,
+        run_dir / "learning_curve.png",
+        title=f"online {stage} on {scenario_name} / {policy_name}",
+        x_label="iteration",
+        exploratory_key="exploratory_return",
+    )
+    summary = {
+        "scenario": scenario_name,
+        "stage": stage,
+        "dataset_policy": policy_name,
+        "iterations": f.iterations,
+        "final": final,
+        "target_return": target,
+        "initial_target_return": initial_target,
+        "dataset_average_return": dataset_return,
+        "interaction_episodes": f.iterations + (1 if scratch_scenario else 0),
+        "wall_seconds": time.perf_counter() - started,
+    }
     checkpoint.write_json(summary, run_dir / "summary.json")
     return summary

@@ -9,8 +9,13 @@ import torch
 import torch.nn.functional as F
 
 
-def hybrid_actor_loss(logits: torch.Tensor, actions: torch.Tensor, q_values: torch.Tensor | None,
-                      lambda_rl: float, lambda_entropy: float) -> tuple[torch.Tensor, dict]:
+def hybrid_actor_loss(
+    logits: torch.Tensor,
+    actions: torch.Tensor,
+    q_values: torch.Tensor | None,
+    lambda_rl: float,
+    lambda_entropy: float,
+) -> tuple[torch.Tensor, dict]:
     """L_online = L_CE + lambda_RL L_RL - lambda_ent H (Eq. online loss).
 
     logits (..., A) of the actor, actions (...) taken in the data, q_values (..., A) from Q_phi1
@@ -34,20 +39,28 @@ def hybrid_actor_loss(logits: torch.Tensor, actions: torch.Tensor, q_values: tor
         sigma = advantage.std().clamp(min=1e-8)
         rl = -(probs * advantage).sum(-1).mean() / sigma
         loss = loss + lambda_rl * rl
-        info.update(rl_loss=rl.item(), sigma_a=sigma.item(),
-                    max_advantage=(advantage.amax(-1) / sigma).mean().item())
+        info.update(
+            rl_loss=rl.item(), sigma_a=sigma.item(), max_advantage=(advantage.amax(-1) / sigma).mean().item()
+        )
     return loss, info
 
 
-def td_target(rewards: torch.Tensor, next_probs: torch.Tensor, next_min_q: torch.Tensor,
-              has_next: torch.Tensor, gamma: float) -> torch.Tensor:
+def td_target(
+    rewards: torch.Tensor,
+    next_probs: torch.Tensor,
+    next_min_q: torch.Tensor,
+    has_next: torch.Tensor,
+    gamma: float,
+) -> torch.Tensor:
     """y = r + gamma_c sum_a' pi_bar(a'|h_{t+1}) min_i Q_bar_i(X_{t+1}, a'); no bootstrap at the
     episode's last slot. rewards (...), next_probs and next_min_q (..., A), has_next (...)."""
     bootstrap = (next_probs * next_min_q).sum(-1)
     return rewards + gamma * has_next.to(rewards.dtype) * bootstrap
 
 
-def critic_regression(q_values: list[torch.Tensor], actions: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+def critic_regression(
+    q_values: list[torch.Tensor], actions: torch.Tensor, targets: torch.Tensor
+) -> torch.Tensor:
     """Eq. (critic loss): sum over the critics of the mean squared TD error at the taken action."""
     taken = actions.unsqueeze(-1)
     return sum(((q.gather(-1, taken).squeeze(-1) - targets) ** 2).mean() for q in q_values)

@@ -1,0 +1,184 @@
+"""``hodt reproduce`` and ``hodt sweep`` end to end on a tiny preset: artifacts, caching, resume."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+import hodt.reproduce.pipeline as pipeline
+from hodt.cli import main
+from hodt.config import load as load_config
+from hodt.report.claims import CLAIMS, PAPER_TABLES, check_claims
+from hodt.reproduce.pipeline import reproduce
+from hodt.reproduce.sweep import aggregate, interval
+
+TINY = {
+    "power.rings": 1,
+    "power.traffic.slots": 24,
+    "beam.traffic.slots": 24,
+    "pretrain.epochs": 2,
+    "pretrain.steps_per_epoch": 3,
+    "pretrain.batch_size": 8,
+    "pretrain.warmup_steps": 2,
+    "model.d_model": 16,
+    "model.n_layer": 1,
+    "model.n_head": 2,
+    "model.context": 4,
+    "finetune.iterations": 3,
+    "finetune.actor_steps": 2,
+    "finetune.batch_size": 4,
+    "finetune.critic_warmup_iterations": 1,
+    "finetune.lambda_rl_ramp_iterations": 2,
+    "finetune.anchor_episodes": 1,
+    "finetune.critic_hidden": 16,
+    "reproduce.power_episodes": 2,
+    "reproduce.beam_episodes": 2,
+    "baselines.wmmse_max_iters": 10,
+    "baselines.descent_max_sweeps": 3,
+}
+STAGES = [
+    "baselines",
+    "collect-expert",
+    "collect-medium",
+    "pretrain-expert",
+    "pretrain-medium",
+    "finetune-expert",
+    "finetune-medium",
+]
+
+
+def tiny(**extra):
+    return load_config("quick", {**TINY, **extra})
+
+
+@pytest.fixture(scope="module")
+def power_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("reproduce") / "power"
+    return out, reproduce("power", tiny(), 0, out, "cpu", preset="tiny", show_progress=False)
+
+
+def test_every_artifact_and_the_results_shape(power_run):
+    out, results = power_run
+    for name in (
+        "report.md",
+        "results.json",
+        "figures/delay_ccdf.png",
+        "figures/offline_expert.png",
+        "figures/offline_medium.png",
+        "figures/online_expert.png",
+        "figures/online_medium.png",
+    ):
+        assert (out / name).is_file(), name
+    saved = json.loads((out / "results.json").read_text())
+    assert saved == json.loads(json.dumps(results))
+    assert list(saved["methods"]) == [
+        "full_power",
+        "random_power",
+        "itlinq",
+        "wmmse",
+        "delayed_wmmse",
+        "dt_pretrained_expert",
+        "dt_finetuned_expert",
+        "dt_pretrained_medium",
+        "dt_finetuned_medium",
+    ]
+    for stats in saved["methods"].values():
+        assert set(stats) == {"mean_ms", "p90_ms", "p99_ms", "delivered"}
+    assert [c["text"] for c in saved["claims"]] == [c.text for c in CLAIMS["power"]]
+    assert set(saved["wall_seconds"]) == {*STAGES, "evaluate"} and saved["cached_stages"] == []
+    report = (out / "report.md").read_text()
+    assert "DT fine-tuned (Medium)" in report and "figures/delay_ccdf.png" in report
+
+
+def test_dt_rows_equal_hodt_evaluate_on_the_stage_runs(power_run, capsys):
+    out, results = power_run
+    folder = next((out / "stages").glob("finetune-medium-*"))
+    assert main(["evaluate", "--run", str(folder), "--out", str(out / "check")]) == 0
+    row = json.loads((out / "check" / "evaluation.json").read_text())["methods"]["dt_finetuned_delayed_wmmse"]
+    assert row["mean_ms"] == pytest.approx(results["methods"]["dt_finetuned_medium"]["mean_ms"], rel=1e-12)
+
+
+def test_a_second_run_skips_every_stage_and_a_change_reruns_only_downstream(power_run):
+    out, first = power_run
+    again = reproduce("power", tiny(), 0, out, "cpu", preset="tiny", show_progress=False)
+    assert again["cached_stages"] == STAGES
+    assert again["methods"] == first["methods"]
+    changed = reproduce(
+        "power", tiny(**{"finetune.lambda_rl": 0.5}), 0, out, "cpu", preset="tiny", show_progress=False
+    )
+    assert changed["cached_stages"] == STAGES[:5]  # baselines, datasets and pretraining reused
+    assert changed["methods"]["dt_pretrained_medium"] == first["methods"]["dt_pretrained_medium"]
+
+
+def test_resume_after_a_kill_between_stages(power_run, tmp_path, monkeypatch):
+    _, uninterrupted = power_run
+    real = pipeline._run_stage
+    calls = []
+
+    def killed_at_pretraining(stage, *args, **kwargs):
+        calls.append(stage.name)
+        if stage.name == "pretrain-medium":
+            raise KeyboardInterrupt
+        return real(stage, *args, **kwargs)
+
+    monkeypatch.setattr(pipeline, "_run_stage", killed_at_pretraining)
+    with pytest.raises(KeyboardInterrupt):
+        reproduce("power", tiny(), 0, tmp_path, "cpu", preset="tiny", show_progress=False)
+    monkeypatch.setattr(pipeline, "_run_stage", real)
+    resumed = reproduce("power", tiny(), 0, tmp_path, "cpu", preset="tiny", show_progress=False)
+    assert resumed["cached_stages"] == STAGES[:4]
+    assert resumed["methods"] == uninterrupted["methods"]
+
+
+def test_beam_reproduction_and_cli(tmp_path, capsys):
+    sets = [arg for key, value in TINY.items() for arg in ("--set", f"{key}={value}")]
+    assert main(["reproduce", "beam", "--out", str(tmp_path), *sets]) == 0
+    results = json.loads((tmp_path / "results.json").read_text())
+    assert list(results["methods"])[:4] == ["random", "max_gain", "coordinate_descent", "exhaustive"]
+    assert (tmp_path / "figures" / "delay_cdf.png").is_file()
+    assert "fine-tuning improves the medium policy" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["reproduce", "power", "--preset", "nope"], "preset"),
+        (["reproduce", "power", "--seed", "-1"], "--seed"),
+        (["reproduce", "power", "--set", "reproduce.power_expert=max_gain"], "reproduce.power_expert"),
+        (["sweep", "power", "--seeds", "0"], "--seeds"),
+    ],
+)
+def test_bad_inputs_exit_2(args, needle, tmp_path, capsys):
+    assert main([*args, "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert needle in err and len(err.splitlines()) == 1, err
+
+
+def test_claims_on_the_papers_own_table_hold():
+    for scenario, table in PAPER_TABLES.items():
+        methods = {name: {"mean_ms": row[0]} for name, row in table.items()}
+        methods.setdefault("random_power", {"mean_ms": 468.2})
+        assert all(claim["holds"] for claim in check_claims(scenario, methods)), scenario
+
+
+def test_interval_is_the_student_t_half_width():
+    stats = interval([1.0, 2.0, 3.0])
+    assert stats["mean"] == 2.0 and stats["half_width"] == pytest.approx(4.302653 * 1.0 / 3**0.5, rel=1e-6)
+    assert interval([None, None])["mean"] is None
+
+
+def test_sweep_on_a_local_ray(tmp_path):
+    pytest.importorskip("ray")
+    from hodt.reproduce.sweep import sweep
+
+    summary = sweep("power", 2, "quick", TINY, tmp_path, "cpu")
+    assert summary["seeds"] == 2 and (tmp_path / "sweep.md").is_file()
+    assert {"seed_0", "seed_1"} <= {p.name for p in tmp_path.iterdir()}
+    mean = summary["methods"]["dt_finetuned_medium"]["mean_ms"]
+    assert mean["n"] == 2 and mean["half_width"] is not None
+    seeds = [json.loads((tmp_path / f"seed_{s}" / "results.json").read_text()) for s in (0, 1)]
+    # the baselines share the evaluation episode: no spread over training seeds
+    assert summary["methods"]["wmmse"]["mean_ms"]["half_width"] == pytest.approx(0.0, abs=1e-9)
+    assert aggregate("power", "quick", [0, 1], seeds) == summary
+    assert "±" in (tmp_path / "sweep.md").read_text()

@@ -88,7 +88,7 @@ def test_returns_to_go_and_episode_returns(recorded):
     np.testing.assert_array_equal(d.returns_to_go[:, -1], d.rewards[:, -1])
     np.testing.assert_array_equal(d.episode_returns, d.returns_to_go[:, 0])
     assert (np.diff(d.returns_to_go, axis=1) >= 0).all()  # rewards are <= 0: the tail only shrinks
-    top = np.sort(d.episode_returns.ravel())
+    top = np.sort(d.episode_returns.mean(axis=1))  # one return per episode: the mean over agents
     assert d.top_quartile_return() == pytest.approx(top[int(np.floor(0.75 * top.size)):].mean())
     assert d.top_quartile_return() >= d.episode_returns.mean()
 

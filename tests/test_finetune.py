@@ -18,7 +18,7 @@ from hodt.envs.seeding import generators
 from hodt.models.critic import Critic, TwinCritics, polyak_update
 from hodt.scenarios import SCENARIOS
 from hodt.train import checkpoint
-from hodt.train.finetune import finetune, top_quartile
+from hodt.train.finetune import finetune
 from hodt.train.losses import critic_regression, hybrid_actor_loss, td_target
 from hodt.train.pretrain import evaluate_model, load_policy, pretrain
 
@@ -264,7 +264,7 @@ def test_running_max_target_follows_the_exploratory_episodes(pretrained, finishe
     best = summary["initial_target_return"]
     for row in rows(run):
         episode = checkpoint.load(run / "replay" / f"episode_{row['iteration']:04d}.pt")
-        best = max(best, top_quartile(episode["rewards"].sum(0).numpy()))
+        best = max(best, float(episode["rewards"].sum(0).double().mean()))
         assert row["target_return"] == pytest.approx(best)
     fixed = finetune(
         tiny_config(**{"finetune.running_max_target": False}),

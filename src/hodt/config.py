@@ -150,7 +150,7 @@ class FinetuneConfig:
     critic_gamma: float = param(0.9, "bootstrapping discount gamma_c of the critic", low=0.0, high=0.999)
     polyak: float = param(0.005, "kappa: target networks move this fraction per step (1: no targets)",
                           low=0.0, low_open=True, high=1.0)
-    critic_reward: str = param("linear", "critic's reward: r / s (linear) or sign(r) log1p(|r| / s) (log), "
+    critic_reward: str = param("log", "critic's reward: r / s (linear) or sign(r) log1p(|r| / s) (log), "
                                "s the offline data's mean per-slot |r|", choices=("linear", "log"))
     critic_hidden: int = param(256, "hidden width of the two-layer critic MLPs", low=1)
     twin_critics: bool = param(True, "bootstrap on the minimum of two critics (False: one critic)")

@@ -66,8 +66,14 @@ class Dataset:
         return self.actions.shape
 
     def top_quartile_return(self) -> float:
-        """Mean of the top quartile of per-agent episode returns (the DT's initial target)."""
-        returns = np.sort(self.episode_returns.reshape(-1))
+        """Mean of the top quartile of the dataset's episode returns: the DT's initial target.
+
+        An episode's return is the mean over its agents of R_k(0), the quantity the learning
+        curves plot. (Pooling the N K per-agent returns instead gave a target 10x above what most
+        agents ever collect in power allocation, so their conditioning return-to-go left the data's
+        range early in the episode: 48.2 vs 42.6 ms for the medium DT, docs/finetuning-results.md.)
+        """
+        returns = np.sort(self.episode_returns.mean(axis=1))
         return float(returns[int(np.floor(0.75 * returns.size)):].mean())
 
 

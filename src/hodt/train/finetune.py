@@ -15,9 +15,9 @@ Row i of metrics.jsonl holds the collection of iteration i and the evaluation of
 collected it (after i - 1 iterations of updates); summary.json holds the evaluation of the final
 policy. The evaluation episode never enters the replay buffer, the return target or any update.
 
-The return target starts at the dataset's top-quartile per-agent return (Sec. II-B) and, with
-``running_max_target``, becomes the running maximum of the same statistic over every exploratory
-episode observed.
+The return target starts at the pretrained policy's (the dataset's top-quartile episode return,
+Sec. II-B) and, with ``running_max_target``, becomes the running maximum of the exploratory
+episodes' returns; an episode's return is the mean over its agents of R_k(0) throughout.
 
 Run folder: config.json, metrics.jsonl, checkpoint.pt (networks, target networks, optimizers,
 target, RNG; every ``checkpoint_every`` iterations and at the end), replay/ (the online episodes of
@@ -58,12 +58,6 @@ from hodt.train import checkpoint
 from hodt.train.exploration import NeighborhoodExploration
 from hodt.train.losses import critic_regression, hybrid_actor_loss, td_target
 from hodt.train.pretrain import evaluate_model, load_policy, save_policy
-
-
-def top_quartile(returns: np.ndarray) -> float:
-    """Mean of the top quarter of per-agent episode returns: the return target statistic."""
-    values = np.sort(np.asarray(returns, dtype=np.float64).reshape(-1))
-    return float(values[int(np.floor(0.75 * values.size)) :].mean())
 
 
 class ExploringPolicy(LocalPolicy):
@@ -400,7 +394,7 @@ def finetune(
             raise UserError(f"unknown scenario {scenario_name!r}; expected one of {', '.join(SCENARIOS)}")
         model, first_episode = _model_from_env(config, scenario_name)
         source = {"scratch": scenario_name, "dataset_policy": "scratch"}
-        initial_target = top_quartile(first_episode["rewards"].sum(0).numpy())
+        initial_target = float(first_episode["rewards"].sum(0).double().mean())
         dataset_return = None
     if dataset is not None:
         dataset_return = float(dataset.episode_returns.mean())
@@ -504,7 +498,7 @@ def finetune(
             evaluation = delay_stats(_select(record["delays"], eval_rows))
             eval_return = float(record["returns"][eval_rows].double().mean())
             if f.running_max_target:
-                target = max(target, top_quartile(explored_return.numpy()))
+                target = max(target, float(explored_return.mean()))
 
             lambda_rl = lambda_rl_at(f, iteration)
             frozen = iteration <= f.critic_warmup_iterations

@@ -363,7 +363,7 @@ def finetune(
     dataset = None
     if pretrained is not None:
         model, state = load_policy(Path(pretrained) / "model.pt")
-        saved = configuration.from_dict(Config, json.loads(state["config"]))
+        saved = configuration.from_dict(type(config), json.loads(state["config"]))
         scenario_name = state["scenario"]
         section = SCENARIOS[scenario_name].section
         # the network and the scenario are the pretrained run's; everything else comes from here

@@ -1,0 +1,58 @@
+"""The generality claim, checked: a problem defined by its observation, action and reward alone
+(examples/channel_selection.py) runs through hodt's unchanged pipeline."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+
+from hodt import config as configuration
+from hodt.data.dataset import collect, load, save
+from hodt.scenarios import SCENARIOS
+from hodt.train.finetune import finetune
+from hodt.train.pretrain import evaluate_model, load_policy, pretrain
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
+import channel_selection  # noqa: E402
+
+TINY = {
+    "channel.links": 4, "channel.traffic.slots": 24, "pretrain.epochs": 2, "pretrain.steps_per_epoch": 3,
+    "pretrain.batch_size": 8, "pretrain.warmup_steps": 2, "model.d_model": 16, "model.n_layer": 1,
+    "model.n_head": 2, "model.context": 4, "finetune.iterations": 3, "finetune.actor_steps": 2,
+    "finetune.batch_size": 4, "finetune.critic_warmup_iterations": 1, "finetune.anchor_episodes": 1,
+    "finetune.critic_hidden": 16,
+}
+
+
+@pytest.fixture
+def channel_config():
+    config = channel_selection.register()
+    for key, value in TINY.items():
+        config = configuration.override(config, key, value)
+    configuration.validate(config)
+    yield config
+    del SCENARIOS["channel"]
+
+
+def test_collect_pretrain_finetune_evaluate(channel_config, tmp_path):
+    scenario = SCENARIOS["channel"]
+    save(collect(channel_config, scenario, "round_robin", 2, 0, "cpu"), tmp_path / "rr.h5")
+    dataset = load(tmp_path / "rr.h5", "channel")
+    assert dataset.num_actions == 4 and dataset.shape == (2, 24, 4)
+    pretrain(channel_config, tmp_path / "rr.h5", tmp_path / "pt", "cpu")
+    summary = finetune(channel_config, tmp_path / "ft", "cpu", pretrained=tmp_path / "pt")
+    assert summary["scenario"] == "channel" and summary["final"]["delivered"] > 0
+    model, state = load_policy(tmp_path / "ft" / "model.pt")
+    again = evaluate_model(model, channel_config, "channel", state["target_return"], "cpu")
+    assert again["mean_ms"] == pytest.approx(summary["final"]["mean_ms"])
+
+
+def test_round_robin_never_collides_with_a_neighbor(channel_config):
+    env = SCENARIOS["channel"].make_env(channel_config, "evaluation", 0, [0], "cpu")
+    observation = env.reset()
+    bands = channel_selection.RoundRobin(env).act(observation)[0]
+    index, mask = env.neighbor_index[0], env.neighbor_mask[0]
+    assert mask.any()
+    assert (bands[index[mask]] != bands.repeat_interleave(mask.sum(1))).all()

@@ -104,6 +104,16 @@ def test_hybrid_actor_loss_matches_a_hand_computation():
     assert loss.item() == pytest.approx(ce + 2.0 * rl - 0.5 * entropy, abs=1e-6)
 
 
+def test_cross_entropy_skips_unmarked_samples():
+    logits = torch.log(torch.tensor([[0.5, 0.5], [0.9, 0.1]]))
+    actions = torch.tensor([0, 1])
+    _, everything = hybrid_actor_loss(logits, actions, None, 0.0, 0.0)
+    _, imitated = hybrid_actor_loss(logits, actions, None, 0.0, 0.0, imitate=torch.tensor([True, False]))
+    assert everything["ce"] == pytest.approx(-(math.log(0.5) + math.log(0.1)) / 2, rel=1e-6)
+    assert imitated["ce"] == pytest.approx(-math.log(0.5), rel=1e-6)
+    assert imitated["entropy"] == everything["entropy"]  # the entropy still covers every sample
+
+
 def test_rl_gradient_moves_probability_toward_the_better_action():
     logits = torch.zeros(1, 2, requires_grad=True)
     q = torch.tensor([[0.0, 1.0]])
@@ -239,6 +249,9 @@ def test_run_folder_and_metrics(finished):
     assert [m["lambda_rl"] for m in metrics] == [0.0, 0.5, 1.0, 1.0]
     assert summary["interaction_episodes"] == 4
     assert sorted(p.name for p in (run / "replay").iterdir()) == [f"episode_{i:04d}.pt" for i in range(1, 5)]
+    explored = [checkpoint.load(run / "replay" / f"episode_{i:04d}.pt")["explored"] for i in range(1, 5)]
+    fractions = [float(e.float().mean()) for e in explored]
+    assert fractions == pytest.approx([m["explored_fraction"] for m in metrics])
 
 
 def test_first_evaluation_is_the_pretrained_policy_on_the_common_episode(pretrained, finished):
@@ -327,6 +340,7 @@ SWITCHES = {
     "finetune.lambda_rl": 0.0,
     "finetune.lambda_entropy": 0.0,
     "finetune.exploration_epsilon": 0.0,
+    "finetune.imitate_exploration": True,
 }
 
 

@@ -170,6 +170,9 @@ class FinetuneConfig:
     exploration_epsilon: float = param(0.01, "per-slot probability an agent is an exploration centre",
                                        low=0.0, high=1.0)
     exploration_hold_slots: int = param(4, "slots an exploratory action is held (1: no extension)", low=1)
+    # Measured: 10 CE steps on batches holding exploratory actions took the medium PA policy from
+    # 42.6 to 78 ms, on the same episodes collected without exploration to 48 (docs/finetuning-results.md).
+    imitate_exploration: bool = param(False, "CE also imitates exploratory actions (critics always see them)")
     exploration_correlated: bool = param(True, "a trigger reaches the centre's whole neighborhood")
     checkpoint_every: int = param(10, "iterations between checkpoints (replay is saved every iteration)",
                                   low=1)

@@ -31,8 +31,11 @@ class Episode:
     neighbor_mask: torch.Tensor  # (K, N) bool
     episode_return: float  # mean over agents of the raw return R_k(0)
     neighbor_actions: torch.Tensor | None = None  # (T, K, N) each neighbor's action, 0 where padded
+    explored: torch.Tensor | None = None  # (T, K) bool: an exploratory action (never in offline data)
 
     def __post_init__(self):
+        if self.explored is None:
+            self.explored = torch.zeros(self.actions.shape, dtype=torch.bool)
         if self.neighbor_actions is None:
             safe = self.neighbor_index.clamp(min=0)
             self.neighbor_actions = self.actions[:, safe] * self.neighbor_mask
@@ -52,6 +55,7 @@ class Batch:
     next_neighbor_actions: torch.Tensor  # (B, N)
     has_next: torch.Tensor  # (B,) False when the block ends the episode
     anchor: torch.Tensor  # (B,) bool, drawn from the anchor pool
+    explored: torch.Tensor  # (B, L) bool, exploratory actions
 
 
 class ReplayBuffer:
@@ -137,4 +141,5 @@ class ReplayBuffer:
             fields["next_neighbor_actions"].append(neighbor_actions[following])
             fields["has_next"].append(torch.tensor(start + L < T))
             fields["anchor"].append(torch.tensor(is_anchor))
+            fields["explored"].append(episode.explored[rows, agent])
         return Batch(**{name: torch.stack(values) for name, values in fields.items()})

@@ -70,15 +70,18 @@ class ExploringPolicy(LocalPolicy):
         self.make_exploration = make_exploration  # (observation-free) called after reset
         self.exploration: NeighborhoodExploration | None = None
         self.explored = 0
+        self.last_exploring: torch.Tensor | None = None  # (E, K) who played an exploratory action
 
     def act(self, observation):
         actions = self.actor.act(observation)
         if observation.slot == 0:
             self.exploration = self.make_exploration()
+        self.last_exploring = torch.zeros(actions.shape, dtype=torch.bool, device=actions.device)
         if self.exploration is not None and self.explore_rows:
             rows = slice(0, self.explore_rows)
             explored, exploring = self.exploration(actions[rows])
             actions = torch.cat([explored, actions[self.explore_rows :]])
+            self.last_exploring[rows] = exploring
             self.explored += int(exploring.sum())
             self.actor.played(actions)
         return actions
@@ -97,8 +100,10 @@ def make_episode(
     rewards,
     reward_scale: float,
     critic_reward: str = "linear",
+    explored=None,
 ) -> Episode:
-    """own (T, K, F), neighbors (T, K, N, F_s), neighbor_mask/index (K, N), actions/rewards (T, K)."""
+    """own (T, K, F), neighbors (T, K, N, F_s), neighbor_mask/index (K, N), actions/rewards (T, K);
+    ``explored`` (T, K) marks exploratory actions (none in offline data)."""
     own, neighbors = torch.as_tensor(own), torch.as_tensor(neighbors)
     mask = torch.as_tensor(neighbor_mask).bool()
     rewards = torch.as_tensor(rewards, dtype=torch.float64)
@@ -115,6 +120,9 @@ def make_episode(
         neighbor_index=torch.as_tensor(neighbor_index).long(),
         neighbor_mask=mask,
         episode_return=float(rtg[0].mean()),
+        explored=torch.zeros(T, K, dtype=torch.bool)
+        if explored is None
+        else torch.as_tensor(explored).bool(),
     )
 
 
@@ -135,16 +143,19 @@ def _episode_arrays(record: dict, row: int) -> dict:
         "neighbor_index": record["neighbor_index"][row].contiguous(),
         "actions": record["actions"][:, row].contiguous(),
         "rewards": record["rewards"][:, row].contiguous(),
+        "explored": record["explored"][:, row].contiguous(),
     }
 
 
 def run_episodes(env, policy, record_rows: int) -> dict:
     """One batched episode; records the first ``record_rows`` rows' observations, actions, rewards."""
     observation = env.reset()
-    own, neighbors, actions, rewards = [], [], [], []
+    own, neighbors, actions, rewards, explored = [], [], [], [], []
     done = False
     while not done:
         action = policy.act(observation)
+        exploring = getattr(policy, "last_exploring", None)
+        explored.append(torch.zeros(action.shape, dtype=torch.bool) if exploring is None else exploring.cpu())
         own.append(observation.own[:record_rows].float().cpu())
         neighbors.append(observation.neighbors[:record_rows].float().cpu())
         step = env.step(action)
@@ -158,6 +169,7 @@ def run_episodes(env, policy, record_rows: int) -> dict:
         "neighbors": torch.stack(neighbors),
         "neighbor_mask": env.neighbor_mask.cpu(),
         "neighbor_index": env.neighbor_index.cpu(),
+        "explored": torch.stack(explored),
         "actions": torch.stack(actions),
         "rewards": rewards_t,
         "returns": rewards_t.sum(0),
@@ -244,7 +256,10 @@ class FineTuner:
             with torch.no_grad():
                 mask = batch.neighbor_mask[:, None].expand(B, L, -1)
                 q_values = self.critics.values(batch.x, batch.neighbor_actions, mask)[0]
-        loss, info = hybrid_actor_loss(logits, batch.actions, q_values, lambda_rl, self.f.lambda_entropy)
+        imitate = None if self.f.imitate_exploration else ~batch.explored
+        loss, info = hybrid_actor_loss(
+            logits, batch.actions, q_values, lambda_rl, self.f.lambda_entropy, imitate
+        )
         self.actor_optimizer.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(self.actor.parameters(), self.f.grad_clip)

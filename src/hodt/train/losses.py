@@ -15,6 +15,7 @@ def hybrid_actor_loss(
     q_values: torch.Tensor | None,
     lambda_rl: float,
     lambda_entropy: float,
+    imitate: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, dict]:
     """L_online = L_CE + lambda_RL L_RL - lambda_ent H (Eq. online loss).
 
@@ -25,11 +26,17 @@ def hybrid_actor_loss(
     constant, so the RL gradient's scale does not depend on the reward's. With the baseline taken
     under the same policy, L_RL's *value* is zero by construction (its gradient is not), so the info
     also reports ``max_advantage``: the mean over samples of max_a A(a) / sigma_A, the improvement
-    the critic still sees over the current policy.
+    the critic still sees over the current policy. ``imitate`` (...) bool restricts L_CE to the
+    marked samples (the others still enter L_RL and the entropy).
     """
     log_probs = F.log_softmax(logits, dim=-1)
     probs = log_probs.exp()
-    ce = F.nll_loss(log_probs.reshape(-1, log_probs.shape[-1]), actions.reshape(-1))
+    nll = F.nll_loss(log_probs.reshape(-1, log_probs.shape[-1]), actions.reshape(-1), reduction="none")
+    if imitate is None:
+        ce = nll.mean()
+    else:
+        keep = imitate.reshape(-1).to(nll.dtype)
+        ce = (nll * keep).sum() / keep.sum().clamp(min=1.0)
     entropy = -(probs * log_probs).sum(-1).mean()
     info = {"ce": ce.item(), "entropy": entropy.item(), "rl_loss": 0.0, "sigma_a": 0.0, "max_advantage": 0.0}
     loss = ce - lambda_entropy * entropy

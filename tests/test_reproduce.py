@@ -137,7 +137,8 @@ def test_beam_reproduction_and_cli(tmp_path, capsys):
     results = json.loads((tmp_path / "results.json").read_text())
     assert list(results["methods"])[:4] == ["random", "max_gain", "coordinate_descent", "exhaustive"]
     assert (tmp_path / "figures" / "delay_cdf.png").is_file()
-    assert "fine-tuning improves the medium policy" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "fine-tuning improves the medium policy" in out and ("[yes]" in out or "[no ]" in out)
 
 
 @pytest.mark.parametrize(

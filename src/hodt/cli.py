@@ -301,7 +301,8 @@ def reproduce(
     for claim in results["claims"]:
         mark = "yes" if claim["holds"] else "no "
         Console().print(
-            f"[{mark}] {claim['text']}: {percent(claim['ours'])} (paper {percent(claim['paper'])})"
+            f"[{mark}] {claim['text']}: {percent(claim['ours'])} (paper {percent(claim['paper'])})",
+            markup=False,
         )
     Console(stderr=True).print(f"wrote {out / 'report.md'} and {out / 'results.json'}")
 

@@ -160,6 +160,12 @@ def test_resume_with_another_config_is_refused(datasets, finished_run):
         pretrain(tiny_config(**{"pretrain.learning_rate": 1e-3}), datasets["power"], run, "cpu", resume=True)
 
 
+def test_resume_ignores_settings_of_later_stages(datasets, finished_run):
+    run, summary = finished_run
+    again = pretrain(tiny_config(**{"finetune.lambda_rl": 0.5}), datasets["power"], run, "cpu", resume=True)
+    assert again["final"] == summary["final"]
+
+
 def test_beam_pretraining(datasets, tmp_path):
     run = tmp_path / "beam"
     summary = pretrain(tiny_config(**{"pretrain.epochs": 1}), datasets["beam"], run, "cpu")

@@ -426,7 +426,11 @@ def finetune(
         raise UserError(f"--resume: no checkpoint in {run_dir}")
     if resume:
         saved_identity = json.loads((run_dir / "config.json").read_text())
-        if saved_identity != json.loads(json.dumps(identity)):
+        current = json.loads(json.dumps(identity))
+        # the reproduction's dataset list is not an input of fine-tuning
+        for entry in (saved_identity, current):
+            entry["config"].pop("reproduce", None)
+        if saved_identity != current:
             raise UserError(f"--resume: {run_dir} was started with a different config or source")
     else:
         run_dir.mkdir(parents=True, exist_ok=True)

@@ -135,7 +135,10 @@ def pretrain(config: Config, dataset_path: Path, run_dir: Path, device, resume: 
         raise UserError(f"--resume: no checkpoint in {run_dir}")
     if resume:
         saved = json.loads((run_dir / "config.json").read_text())
-        same = all(saved.get(key) == identity[key] for key in ("config", "dataset_shape", "dataset_checksum"))
+        same = all(saved.get(key) == identity[key] for key in ("dataset_shape", "dataset_checksum"))
+        # only the sections pretraining reads must match: a later stage's settings may change
+        sections = (SCENARIOS[dataset.scenario].section, "model", "pretrain", "evaluation")
+        same = same and all(saved["config"].get(name) == identity["config"][name] for name in sections)
         if not same:
             raise UserError(f"--resume: {run_dir} was started with a different config or dataset")
 

@@ -9,6 +9,7 @@ import pytest
 import hodt.reproduce.pipeline as pipeline
 from hodt.cli import main
 from hodt.config import load as load_config
+from hodt.errors import UserError
 from hodt.report.claims import CLAIMS, PAPER_TABLES, check_claims
 from hodt.reproduce.pipeline import reproduce
 from hodt.reproduce.sweep import aggregate, interval
@@ -173,7 +174,12 @@ def test_sweep_on_a_local_ray(tmp_path):
     pytest.importorskip("ray")
     from hodt.reproduce.sweep import sweep
 
-    summary = sweep("power", 2, "quick", TINY, tmp_path, "cpu")
+    try:
+        summary = sweep("power", 2, "quick", TINY, tmp_path, "cpu")
+    except UserError as error:  # a sandbox that cannot host Ray's local processes
+        if "cannot start or reach Ray" not in str(error):
+            raise
+        pytest.skip(str(error))
     assert summary["seeds"] == 2 and (tmp_path / "sweep.md").is_file()
     assert {"seed_0", "seed_1"} <= {p.name for p in tmp_path.iterdir()}
     mean = summary["methods"]["dt_finetuned_medium"]["mean_ms"]

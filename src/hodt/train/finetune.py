@@ -9,7 +9,9 @@ One iteration:
   3. ``actor_steps`` times: ``critic_steps_per_actor_step`` critic updates (TD onto the target
      critics and the target actor), then one actor update with the hybrid loss; every update is
      followed by a Polyak step of its target network. During the critic warm-up the actor is
-     frozen, and lambda_RL then ramps linearly from 0.
+     frozen, and lambda_RL then ramps linearly from 0. The cross-entropy imitates the actions the
+     policy chose and the anchors' actions, not the exploratory ones (``imitate_exploration``);
+     the critics learn from every action.
 
 Row i of metrics.jsonl holds the collection of iteration i and the evaluation of the policy that
 collected it (after i - 1 iterations of updates); summary.json holds the evaluation of the final

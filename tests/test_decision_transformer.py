@@ -61,7 +61,7 @@ def test_context_start_restarts_every_L_slots():
     assert context_start(0, 1) == 0 and context_start(7, 1) == 7
 
 
-@pytest.mark.parametrize("n_layer", [1, 2])
+@pytest.mark.parametrize("n_layer", [1, 2, 3])
 def test_kv_cache_equals_full_context(n_layer):
     model = tiny_model(n_layer=n_layer).eval()
     sharpen(model, std=0.3)
@@ -84,7 +84,7 @@ def test_kv_cache_equals_full_context(n_layer):
             assert step_logits.shape == (B, model.config.num_actions)
             torch.testing.assert_close(step_logits, full[:, -1], atol=1e-5, rtol=0)
             # the cache holds exactly the tokens of the current context: 3 per slot, minus a_t
-            assert cache[0][0].shape[2] == 3 * (t - start + 1) - 1
+            assert all(layer.length == 3 * (t - start + 1) - 1 for layer in cache)
     assert restarts > 2
 
 

@@ -132,6 +132,17 @@ def test_resume_after_a_kill_between_stages(power_run, tmp_path, monkeypatch):
     assert resumed["methods"] == uninterrupted["methods"]
 
 
+def test_chains_run_apart_then_a_last_call_writes_the_same_report(power_run, tmp_path):
+    _, whole = power_run
+    for quality in ("medium", "expert"):  # as two processes would, in either order
+        chain = reproduce("power", tiny(), 0, tmp_path, "cpu", preset="tiny", show_progress=False, only=quality)
+        assert list(chain["wall_seconds"]) == [f"{step}-{quality}" for step in ("collect", "pretrain", "finetune")]
+    assert not (tmp_path / "report.md").exists()
+    final = reproduce("power", tiny(), 0, tmp_path, "cpu", preset="tiny", show_progress=False)
+    assert final["cached_stages"] == STAGES[1:]  # only the baselines were left
+    assert final["methods"] == whole["methods"]
+
+
 def test_beam_reproduction_and_cli(tmp_path, capsys):
     sets = [arg for key, value in TINY.items() for arg in ("--set", f"{key}={value}")]
     assert main(["reproduce", "beam", "--out", str(tmp_path), *sets]) == 0
@@ -149,6 +160,7 @@ def test_beam_reproduction_and_cli(tmp_path, capsys):
         (["reproduce", "power", "--seed", "-1"], "--seed"),
         (["reproduce", "power", "--set", "reproduce.power_expert=max_gain"], "reproduce.power_expert"),
         (["sweep", "power", "--seeds", "0"], "--seeds"),
+        (["reproduce", "power", "--only", "novice"], "--only"),
     ],
 )
 def test_bad_inputs_exit_2(args, needle, tmp_path, capsys):

@@ -273,6 +273,13 @@ def reproduce(
     seed: Annotated[int, typer.Option(help="training seed: datasets, initialization, exploration")] = 0,
     out: Annotated[Path | None, typer.Option(help="output folder (default results/reproduce-...)")] = None,
     device: Annotated[str, typer.Option(help="cpu, cuda or cuda:N")] = "cpu",
+    only: Annotated[
+        str | None,
+        typer.Option(
+            help="run only the expert or the medium chain (collect, pretrain, fine-tune), no report: "
+            "two such processes fill one --out in parallel; a last call without --only writes the report"
+        ),
+    ] = None,
     set_: Sets = None,
 ) -> None:
     """The whole pipeline: baselines, datasets, pretraining, fine-tuning, evaluation, report."""
@@ -284,7 +291,10 @@ def reproduce(
     config = configuration.load(preset, configuration.parse_assignments(set_ or []))
     torch_device = resolve_device(device)
     out = out or Path("results") / f"reproduce-{scenario.value}-{preset}-seed{seed}"
-    results = run_reproduce(scenario.value, config, seed, out, torch_device, preset=preset)
+    results = run_reproduce(scenario.value, config, seed, out, torch_device, preset=preset, only=only)
+    if only is not None:
+        Console(stderr=True).print(f"{only} chain done in {out}: {results['wall_seconds']}", markup=False)
+        return
     from hodt.evaluate.baselines import print_table
 
     section = getattr(config, SCENARIOS[scenario.value].section)

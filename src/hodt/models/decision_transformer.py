@@ -98,6 +98,33 @@ class FeatureScaler(nn.Module):
         return (returns_to_go / self.return_scale).float()
 
 
+class LayerCache:
+    """One layer's keys and values for one context, preallocated for its 3 L tokens.
+
+    Appending writes in place; a growing ``torch.cat`` would copy the whole cache at every slot.
+    """
+
+    def __init__(self, capacity: int):
+        self.capacity = capacity
+        self.keys: torch.Tensor | None = None
+        self.values: torch.Tensor | None = None
+        self.length = 0
+
+    def append(self, k: torch.Tensor, v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """k, v (B, H, S, hd) -> every cached key and value so far, (B, H, length, hd) views."""
+        B, H, S, hd = k.shape
+        if self.keys is None:
+            self.keys = k.new_empty(B, H, self.capacity, hd)
+            self.values = v.new_empty(B, H, self.capacity, hd)
+        end = self.length + S
+        if end > self.capacity:
+            raise RuntimeError(f"the context holds {self.capacity} tokens; restart it (context_start)")
+        self.keys[:, :, self.length : end] = k
+        self.values[:, :, self.length : end] = v
+        self.length = end
+        return self.keys[:, :, :end], self.values[:, :, :end]
+
+
 class CausalSelfAttention(nn.Module):
     def __init__(self, config: DTConfig):
         super().__init__()
@@ -107,24 +134,36 @@ class CausalSelfAttention(nn.Module):
         self.proj = nn.Linear(config.d_model, config.d_model)
         self.dropout = config.dropout
 
-    def forward(self, x: torch.Tensor, cache: list | None = None) -> torch.Tensor:
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
         B, S, C = x.shape
         q, k, v = self.qkv(x).split(C, dim=2)
         heads = (B, S, self.n_head, C // self.n_head)
         q, k, v = (t.view(heads).transpose(1, 2) for t in (q, k, v))  # (B, H, S, hd)
         dropout = self.dropout if self.training else 0.0
-        if cache is None:
-            y = F.scaled_dot_product_attention(q, k, v, is_causal=True, dropout_p=dropout)
-        else:
-            if cache[0] is not None:  # attend to every cached token and causally among the new ones
-                k = torch.cat([cache[0], k], dim=2)
-                v = torch.cat([cache[1], v], dim=2)
-            cache[0], cache[1] = k, v
-            past = k.shape[2] - S
-            allowed = torch.ones(S, past + S, dtype=torch.bool, device=x.device).tril(diagonal=past)
-            y = F.scaled_dot_product_attention(q, k, v, attn_mask=allowed)
+        y = F.scaled_dot_product_attention(q, k, v, is_causal=True, dropout_p=dropout)
         y = y.transpose(1, 2).contiguous().view(B, S, C)  # (B, S, C)
         return F.dropout(self.proj(y), dropout, self.training)
+
+    def incremental(
+        self, x: torch.Tensor, cache: LayerCache, bias: torch.Tensor | None, last_only: bool
+    ) -> torch.Tensor:
+        """The new tokens x (B, S, C) attend to every cached token and causally among themselves
+        (``bias`` (S, past + S): 0 where allowed, -inf elsewhere; None when S = 1). With
+        ``last_only`` only the last token's output is computed (the top layer needs no other)."""
+        B, S, C = x.shape
+        hd = C // self.n_head
+        q, k, v = self.qkv(x).split(C, dim=2)
+        k, v = (t.view(B, S, self.n_head, hd).transpose(1, 2) for t in (k, v))
+        keys, values = cache.append(k, v)
+        if last_only:
+            q, S, bias = q[:, -1:], 1, None  # the last token may attend to everything
+        q = q.view(B, S, self.n_head, hd).transpose(1, 2)
+        # explicit softmax attention: for a handful of queries it is cheaper than the fused kernel
+        scores = torch.matmul(q, keys.transpose(-2, -1)) * (hd**-0.5)
+        if bias is not None:
+            scores = scores + bias
+        y = torch.matmul(torch.softmax(scores, dim=-1), values)
+        return self.proj(y.transpose(1, 2).reshape(B, S, C))
 
 
 class Block(nn.Module):
@@ -140,8 +179,13 @@ class Block(nn.Module):
             nn.Dropout(config.dropout),
         )
 
-    def forward(self, x, cache=None):
-        x = x + self.attn(self.ln1(x), cache)
+    def forward(self, x):
+        x = x + self.attn(self.ln1(x))
+        return x + self.mlp(self.ln2(x))
+
+    def incremental(self, x, cache: LayerCache, bias, last_only: bool = False):
+        attended = self.attn.incremental(self.ln1(x), cache, bias, last_only)
+        x = (x[:, -1:] if last_only else x) + attended
         return x + self.mlp(self.ln2(x))
 
 
@@ -185,27 +229,31 @@ class DecisionTransformer(nn.Module):
             h = block(h)
         return self.head(self.ln_f(h[:, 1::3]))  # outputs at the X_t tokens
 
-    def new_cache(self) -> list:
-        return [[None, None] for _ in self.blocks]
+    def new_cache(self) -> list[LayerCache]:
+        """An empty key/value cache for one context (every layer, up to 3 L tokens)."""
+        return [LayerCache(3 * self.config.context) for _ in self.blocks]
 
-    def step(self, cache: list, returns, x, slot: int, previous_action=None) -> torch.Tensor:
+    def step(self, cache: list[LayerCache], returns, x, slot: int, previous_action=None) -> torch.Tensor:
         """Incremental path: feed slot ``slot`` (and the action of the slot before it, unless the
         context restarts here) into ``cache``; returns logits (B, A) for a_slot.
 
         returns (B,), x (B, x_dim), previous_action (B,) or None at a context start.
         """
         B = x.shape[0]
-        device = x.device
-        t = torch.full((B, 1), slot, dtype=torch.long, device=device)
-        r = self.embed_return(returns.view(B, 1, 1)) + self.embed_slot(t)
-        o = self.embed_x(x.view(B, 1, -1)) + self.embed_slot(t)
+        slot_embedding = self.embed_slot.weight[slot]
+        r = self.embed_return(returns.view(B, 1, 1)) + slot_embedding
+        o = self.embed_x(x.view(B, 1, -1)) + slot_embedding
         tokens = [r, o]
         if previous_action is not None:
-            a = self.embed_action(previous_action.view(B, 1)) + self.embed_slot(t - 1)
+            a = self.embed_action(previous_action.view(B, 1)) + self.embed_slot.weight[slot - 1]
             tokens.insert(0, a)
         h = torch.cat(tokens, dim=1)  # (B, 2 or 3, d)
-        for block, layer_cache in zip(self.blocks, cache, strict=True):
-            h = block(h, layer_cache)
+        S, past = h.shape[1], cache[0].length
+        allowed = torch.ones(S, past + S, dtype=torch.bool, device=x.device).tril(diagonal=past)
+        bias = torch.zeros(S, past + S, device=x.device).masked_fill_(~allowed, float("-inf"))
+        last = len(self.blocks) - 1
+        for depth, (block, layer_cache) in enumerate(zip(self.blocks, cache, strict=True)):
+            h = block.incremental(h, layer_cache, bias, last_only=depth == last)
         return self.head(self.ln_f(h[:, -1]))
 
     def num_parameters(self) -> int:

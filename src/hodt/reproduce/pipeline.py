@@ -170,23 +170,34 @@ def reproduce(
     preset: str = "custom",
     console: Console | None = None,
     show_progress: bool = True,
+    only: str | None = None,
 ) -> dict:
-    """Run (or resume) every stage and write OUT/report.md and OUT/results.json."""
+    """Run (or resume) every stage and write OUT/report.md and OUT/results.json.
+
+    ``only="expert"`` (or ``"medium"``) runs just that dataset's collect, pretrain and fine-tune
+    stages and writes no report: two such processes fill one OUT in parallel (they touch disjoint
+    stage folders), and a final call without ``only`` finds them cached and writes the report.
+    """
     if scenario_name not in SCENARIOS:
         raise UserError(f"unknown scenario {scenario_name!r}; expected one of {', '.join(SCENARIOS)}")
+    if only is not None and only not in QUALITIES:
+        raise UserError(f"--only must be one of {', '.join(QUALITIES)}, got {only!r}")
     console = console or Console(stderr=True)
     config = seeded(config, seed)
     scenario = SCENARIOS[scenario_name]
     out = Path(out)
     stages = plan(config, scenario_name, seed, out)
-    order = ["baselines"] + [f"{step}-{q}" for step in ("collect", "pretrain", "finetune") for q in QUALITIES]
+    qualities = QUALITIES if only is None else (only,)
+    order = ([] if only else ["baselines"]) + [
+        f"{step}-{q}" for step in ("collect", "pretrain", "finetune") for q in qualities
+    ]
     wall: dict[str, float] = {}
     cached: list[str] = []
     progress = new_progress(console) if show_progress else None
     context = progress if progress is not None else _Quiet()
     with context:
         overall = (
-            progress.add_task("reproduce", total=len(order) + 1, status=scenario_name) if progress else None
+            progress.add_task("reproduce", total=len(order) + (0 if only else 1), status=scenario_name) if progress else None
         )
         for name in order:
             stage = stages[name]
@@ -201,6 +212,8 @@ def reproduce(
             wall[name] = stage.record()["wall_seconds"]
             if progress:
                 progress.advance(overall)
+        if only is not None:
+            return {"scenario": scenario_name, "only": only, "wall_seconds": wall, "cached_stages": cached}
         if progress:
             progress.update(overall, status="evaluate")
         started = time.perf_counter()

@@ -16,7 +16,7 @@ from hodt.envs.beam import BeamEnv
 from hodt.envs.power import PowerEnv
 from hodt.evaluate.rollout import rollout
 from hodt.models.decision_transformer import DecisionTransformer, DTConfig, FeatureScaler, context_start
-from hodt.models.dt_policy import DecisionTransformerPolicy
+from hodt.models.dt_policy import DecisionTransformerPolicy, rollout_threads
 from hodt.scenarios import SCENARIOS
 
 
@@ -300,3 +300,13 @@ def test_scaler_without_any_real_neighbor_stays_finite():
     scaler.fit(torch.rand(20, 2) + 1, torch.zeros(0, 2), -torch.ones(3))
     out = scaler(torch.rand(4, 2) + 1, torch.zeros(4, 3, 2), torch.zeros(4, 3, dtype=torch.bool))
     assert torch.isfinite(out).all()
+
+
+def test_rollout_threads_limits_a_cpu_rollout_to_one_thread_and_restores():
+    before = torch.get_num_threads()
+    with rollout_threads("cpu"):
+        assert torch.get_num_threads() == 1
+    assert torch.get_num_threads() == before
+    with pytest.raises(KeyError), rollout_threads(torch.device("cpu")):
+        raise KeyError("an error inside still restores")
+    assert torch.get_num_threads() == before

@@ -2,11 +2,36 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
+
 import torch
 
 from hodt.baselines.policy import LocalPolicy
 from hodt.envs.base import Observation
 from hodt.models.decision_transformer import DecisionTransformer, context_start
+
+
+@contextmanager
+def rollout_threads(device) -> Iterator[None]:
+    """One intra-op thread while the DT decides slot by slot on a CPU; torch's default afterwards.
+
+    A decision is a few small matmuls (E K agents x 3 tokens), where PyTorch's thread pool costs
+    more than it returns. Measured with ``benchmarks/dt_rollout.py`` on the 2-core development
+    machine, per slot with the key/value cache: 19 agents 3.9 ms with one thread against 12.0 ms
+    with two; 38 agents 7.3 against 23.9; 304 agents 37.5 against 55.6. Training batches are large
+    enough to gain from threads (``dt_train_throughput``: 42 against 38 GFLOP/s), so only rollouts
+    run under this.
+    """
+    if torch.device(device).type != "cpu":
+        yield
+        return
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
 
 
 class DecisionTransformerPolicy(LocalPolicy):

@@ -31,7 +31,7 @@ from hodt.data.dataset import collect, save
 from hodt.errors import UserError
 from hodt.evaluate.baselines import run_baselines
 from hodt.evaluate.rollout import delay_stats, load_delays, rollout, save_delays
-from hodt.models.dt_policy import DecisionTransformerPolicy
+from hodt.models.dt_policy import DecisionTransformerPolicy, rollout_threads
 from hodt.progress import new_progress
 from hodt.report.claims import DT_METHODS, check_claims
 from hodt.scenarios import SCENARIOS
@@ -157,7 +157,8 @@ def evaluate_run(run_dir: Path, config: Config, device) -> tuple[dict, list]:
     env = scenario.make_env(
         config, "evaluation", config.evaluation.seed, range(config.evaluation.episodes), device
     )
-    result = rollout(env, DecisionTransformerPolicy(model.to(device), state["target_return"]))
+    with rollout_threads(device):
+        result = rollout(env, DecisionTransformerPolicy(model.to(device), state["target_return"]))
     return delay_stats(result.delays), (result.delays.delay_s.double() * 1e3).cpu().numpy()
 
 

@@ -53,7 +53,7 @@ from hodt.errors import UserError
 from hodt.evaluate.rollout import delay_stats
 from hodt.models.critic import TwinCritics, polyak_update
 from hodt.models.decision_transformer import DecisionTransformer, DTConfig
-from hodt.models.dt_policy import DecisionTransformerPolicy
+from hodt.models.dt_policy import DecisionTransformerPolicy, rollout_threads
 from hodt.progress import stage_progress
 from hodt.scenarios import SCENARIOS
 from hodt.train import checkpoint
@@ -507,7 +507,8 @@ def finetune(
                 )
 
             policy = ExploringPolicy(DecisionTransformerPolicy(model, target), 1, exploration)
-            record = run_episodes(env, policy, 1)
+            with rollout_threads(device):
+                record = run_episodes(env, policy, 1)
             arrays = _episode_arrays(record, 0)
             checkpoint.save(arrays, replay_dir / f"episode_{iteration:04d}.pt")
             stale = replay_dir / f"episode_{iteration - f.replay_episodes:04d}.pt"

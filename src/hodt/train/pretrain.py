@@ -31,7 +31,7 @@ from hodt.data.dataset import load as load_dataset
 from hodt.errors import UserError
 from hodt.evaluate.rollout import delay_stats, rollout
 from hodt.models.decision_transformer import DecisionTransformer, DTConfig
-from hodt.models.dt_policy import DecisionTransformerPolicy
+from hodt.models.dt_policy import DecisionTransformerPolicy, rollout_threads
 from hodt.progress import stage_progress
 from hodt.scenarios import SCENARIOS
 from hodt.train import checkpoint
@@ -97,7 +97,8 @@ def evaluate_model(model: DecisionTransformer, config: Config, scenario_name: st
     env = scenario.make_env(config, "evaluation", config.evaluation.seed,
                             range(config.evaluation.episodes), device)
     was_training = model.training
-    result = rollout(env, DecisionTransformerPolicy(model, target_return, use_cache=use_cache))
+    with rollout_threads(device):
+        result = rollout(env, DecisionTransformerPolicy(model, target_return, use_cache=use_cache))
     model.train(was_training)
     return {"return": float(result.returns.mean()), **delay_stats(result.delays)}
 

@@ -8,6 +8,9 @@ whatever integer seeds the user picks: disjointness holds by construction, not b
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
+
 import numpy as np
 import torch
 
@@ -56,6 +59,16 @@ class ChunkedDraws:
     depends only on its own seed: the same episode gives the same numbers alone or in any batch.
     """
 
+    # Episodes' generators are independent, so their chunks can be drawn concurrently: PyTorch
+    # releases the GIL inside each draw, and a CPU generator's draw is single-threaded.
+    _pool: ThreadPoolExecutor | None = None
+
+    @classmethod
+    def _draw_pool(cls) -> ThreadPoolExecutor:
+        if cls._pool is None:
+            cls._pool = ThreadPoolExecutor(max_workers=max(1, min(8, os.cpu_count() or 1)))
+        return cls._pool
+
     def __init__(self, gens: list, draw, chunk: int, device: torch.device, transform=None):
         self._gens = gens
         self._draw = draw  # draw(generator, chunk) -> tensor (chunk, ...)
@@ -68,7 +81,11 @@ class ChunkedDraws:
     def next(self) -> torch.Tensor:
         """The next slot's draw, stacked over episodes: (E, ...)."""
         if self._position == self._chunk:
-            stacked = torch.stack([self._draw(g, self._chunk) for g in self._gens], dim=1)
+            if len(self._gens) > 1:
+                draws = list(self._draw_pool().map(lambda g: self._draw(g, self._chunk), self._gens))
+            else:
+                draws = [self._draw(g, self._chunk) for g in self._gens]
+            stacked = torch.stack(draws, dim=1)
             self._buffer = stacked.to(self._device)  # (chunk, E, ...)
             self._position = 0
         value = self._buffer[self._position]

@@ -203,6 +203,7 @@ class DecisionTransformer(nn.Module):
         self.blocks = nn.ModuleList(Block(config) for _ in range(config.n_layer))
         self.ln_f = nn.LayerNorm(d)
         self.head = nn.Linear(d, config.num_actions)
+        self._biases: dict = {}
         self.apply(self._init)
 
     @staticmethod
@@ -248,13 +249,22 @@ class DecisionTransformer(nn.Module):
             a = self.embed_action(previous_action.view(B, 1)) + self.embed_slot.weight[slot - 1]
             tokens.insert(0, a)
         h = torch.cat(tokens, dim=1)  # (B, 2 or 3, d)
-        S, past = h.shape[1], cache[0].length
-        allowed = torch.ones(S, past + S, dtype=torch.bool, device=x.device).tril(diagonal=past)
-        bias = torch.zeros(S, past + S, device=x.device).masked_fill_(~allowed, float("-inf"))
+        bias = self._causal_bias(h.shape[1], cache[0].length, x.device)
         last = len(self.blocks) - 1
         for depth, (block, layer_cache) in enumerate(zip(self.blocks, cache, strict=True)):
             h = block.incremental(h, layer_cache, bias, last_only=depth == last)
         return self.head(self.ln_f(h[:, -1]))
+
+    def _causal_bias(self, new: int, past: int, device) -> torch.Tensor:
+        """(new, past + new) additive mask: 0 where a new token may attend, -inf elsewhere; built
+        once per shape (a context has 3 L of them) instead of at every slot."""
+        key = (new, past, str(device))
+        bias = self._biases.get(key)
+        if bias is None:
+            allowed = torch.ones(new, past + new, dtype=torch.bool, device=device).tril(diagonal=past)
+            bias = torch.zeros(new, past + new, device=device).masked_fill_(~allowed, float("-inf"))
+            self._biases[key] = bias
+        return bias
 
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())

@@ -35,3 +35,14 @@ def write_json(data, path: Path) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(data, indent=2, allow_nan=False) + "\n")
     tmp.replace(path)
+
+
+def check_run_folder(run_dir: Path, resume: bool) -> Path:
+    """The checkpoint path of a training run folder, after refusing a start over an existing run
+    and a ``--resume`` with nothing to resume."""
+    path = Path(run_dir) / "checkpoint.pt"
+    if path.exists() and not resume:
+        raise UserError(f"run folder {run_dir} already holds a run; pass --resume or choose another --out")
+    if resume and not path.exists():
+        raise UserError(f"--resume: no checkpoint in {run_dir}")
+    return path

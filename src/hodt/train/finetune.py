@@ -421,11 +421,7 @@ def finetune(
     reward_scale = float(model.scaler.return_scale) / slots
     identity = {"config": configuration.to_dict(config), "source": source, "scenario": scenario_name}
 
-    checkpoint_path = run_dir / "checkpoint.pt"
-    if checkpoint_path.exists() and not resume:
-        raise UserError(f"run folder {run_dir} already holds a run; pass --resume or choose another --out")
-    if resume and not checkpoint_path.exists():
-        raise UserError(f"--resume: no checkpoint in {run_dir}")
+    checkpoint_path = checkpoint.check_run_folder(run_dir, resume)
     if resume:
         saved_identity = json.loads((run_dir / "config.json").read_text())
         current = json.loads(json.dumps(identity))

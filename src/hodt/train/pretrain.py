@@ -129,11 +129,7 @@ def pretrain(config: Config, dataset_path: Path, run_dir: Path, device, resume: 
     config = scenario_config(dataset, config)
     run_dir = Path(run_dir)
     identity = _identity(config, dataset_path, dataset)
-    checkpoint_path = run_dir / "checkpoint.pt"
-    if checkpoint_path.exists() and not resume:
-        raise UserError(f"run folder {run_dir} already holds a run; pass --resume or choose another --out")
-    if resume and not checkpoint_path.exists():
-        raise UserError(f"--resume: no checkpoint in {run_dir}")
+    checkpoint_path = checkpoint.check_run_folder(run_dir, resume)
     if resume:
         saved = json.loads((run_dir / "config.json").read_text())
         same = all(saved.get(key) == identity[key] for key in ("dataset_shape", "dataset_checksum"))

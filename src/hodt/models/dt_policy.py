@@ -16,12 +16,15 @@ from hodt.models.decision_transformer import DecisionTransformer, context_start
 def rollout_threads(device) -> Iterator[None]:
     """One intra-op thread while the DT decides slot by slot on a CPU; torch's default afterwards.
 
-    A decision is a few small matmuls (E K agents x 3 tokens), where PyTorch's thread pool costs
-    more than it returns. Measured with ``benchmarks/dt_rollout.py`` on the 2-core development
-    machine, per slot with the key/value cache: 19 agents 3.9 ms with one thread against 12.0 ms
-    with two; 38 agents 7.3 against 23.9; 304 agents 37.5 against 55.6. Training batches are large
-    enough to gain from threads (``dt_train_throughput``: 42 against 38 GFLOP/s), so only rollouts
-    run under this.
+    A decision is a few small matmuls (E K agents x 3 tokens). For those, PyTorch's thread pool
+    gains nothing on an idle machine, and it loses badly as soon as anything else wants a core.
+    Measured with ``benchmarks/dt_rollout.py`` on the 2-core development machine, per slot with the
+    key/value cache:
+    - idle: 19 agents 4.1 ms with one thread, 3.9 ms with two;
+    - other processes contending: 19 agents 3.9 ms against 12.0 ms; 38 agents 7.3 against 23.9;
+      304 agents 37.5 against 55.6.
+    Training batches are large enough to gain from threads (``dt_train_throughput``: 42 against
+    38 GFLOP/s), so only rollouts run under this.
     """
     if torch.device(device).type != "cpu":
         yield

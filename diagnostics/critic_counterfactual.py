@@ -52,19 +52,19 @@ def main() -> None:
               "max_power_is_a_true_best": 0, "critic_best_is_max_power": 0}
     spearman = []
     for t0 in (int(s) for s in args.slots.split(",")):
-        env = probe = None
+        key = ("exploration", f.seed, args.episode)
         with rollout_threads("cpu"):
-            K = scenario.make_env(config, "exploration", f.seed, [("exploration", f.seed, args.episode)], "cpu").num_agents
+            K = scenario.make_env(config, "exploration", f.seed, [key], "cpu").num_agents
             E = 1 + K * A
-            env = scenario.make_env(config, "exploration", f.seed, [("exploration", f.seed, args.episode)] * E, "cpu")
+            env = scenario.make_env(config, "exploration", f.seed, [key] * E, "cpu")
             policy = DecisionTransformerPolicy(model, state["target_return"])
             observation = env.reset()
             returns = torch.zeros(E, K, dtype=torch.float64)
             for t in range(t0 + args.horizon):
                 action = policy.act(observation)
                 if t == t0:
-                    probe = (model.scaler(observation.own, observation.neighbors, observation.neighbor_mask)[0],
-                             action[0].clone(), observation.own[0, :, 2].clone())
+                    x = model.scaler(observation.own, observation.neighbors, observation.neighbor_mask)
+                    probe = (x[0], action[0].clone(), observation.own[0, :, 2].clone())
                     for i in range(K):
                         action[1 + i * A : 1 + (i + 1) * A, i] = torch.arange(A)
                     policy.played(action)

@@ -135,8 +135,11 @@ def test_resume_after_a_kill_between_stages(power_run, tmp_path, monkeypatch):
 def test_chains_run_apart_then_a_last_call_writes_the_same_report(power_run, tmp_path):
     _, whole = power_run
     for quality in ("medium", "expert"):  # as two processes would, in either order
-        chain = reproduce("power", tiny(), 0, tmp_path, "cpu", preset="tiny", show_progress=False, only=quality)
-        assert list(chain["wall_seconds"]) == [f"{step}-{quality}" for step in ("collect", "pretrain", "finetune")]
+        chain = reproduce(
+            "power", tiny(), 0, tmp_path, "cpu", preset="tiny", show_progress=False, only=quality
+        )
+        stages = [f"{step}-{quality}" for step in ("collect", "pretrain", "finetune")]
+        assert list(chain["wall_seconds"]) == stages
     assert not (tmp_path / "report.md").exists()
     final = reproduce("power", tiny(), 0, tmp_path, "cpu", preset="tiny", show_progress=False)
     assert final["cached_stages"] == STAGES[1:]  # only the baselines were left

@@ -197,9 +197,8 @@ def reproduce(
     progress = new_progress(console) if show_progress else None
     context = progress if progress is not None else _Quiet()
     with context:
-        overall = (
-            progress.add_task("reproduce", total=len(order) + (0 if only else 1), status=scenario_name) if progress else None
-        )
+        total = len(order) + (0 if only else 1)  # the evaluation is a step of its own
+        overall = progress.add_task("reproduce", total=total, status=scenario_name) if progress else None
         for name in order:
             stage = stages[name]
             if progress:

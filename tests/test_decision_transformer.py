@@ -303,6 +303,8 @@ def test_scaler_without_any_real_neighbor_stays_finite():
 
 
 def test_rollout_threads_limits_a_cpu_rollout_to_one_thread_and_restores():
+    original = torch.get_num_threads()
+    torch.set_num_threads(2)  # so that "one thread inside" is not true by default
     before = torch.get_num_threads()
     with rollout_threads("cpu"):
         assert torch.get_num_threads() == 1
@@ -310,3 +312,4 @@ def test_rollout_threads_limits_a_cpu_rollout_to_one_thread_and_restores():
     with pytest.raises(KeyError), rollout_threads(torch.device("cpu")):
         raise KeyError("an error inside still restores")
     assert torch.get_num_threads() == before
+    torch.set_num_threads(original)

@@ -81,11 +81,8 @@ class ChunkedDraws:
     def next(self) -> torch.Tensor:
         """The next slot's draw, stacked over episodes: (E, ...)."""
         if self._position == self._chunk:
-            if len(self._gens) > 1:
-                draws = list(self._draw_pool().map(lambda g: self._draw(g, self._chunk), self._gens))
-            else:
-                draws = [self._draw(g, self._chunk) for g in self._gens]
-            stacked = torch.stack(draws, dim=1)
+            draws = self._draw_pool().map(lambda g: self._draw(g, self._chunk), self._gens)
+            stacked = torch.stack(list(draws), dim=1)
             self._buffer = stacked.to(self._device)  # (chunk, E, ...)
             self._position = 0
         value = self._buffer[self._position]

@@ -44,6 +44,9 @@ OVERRIDES = {
     "finetune.checkpoint_every": 2,
     "finetune.critic_hidden": 16,
     "finetune.exploration_epsilon": 0.2,
+    # the kept policy is the last one, so every switch below shows in model.pt; selection has its test
+    "finetune.validation_episodes": 1,
+    "finetune.select_on_validation": False,
 }
 SETS = [arg for key, value in OVERRIDES.items() for arg in ("--set", f"{key}={value}")]
 
@@ -102,6 +105,21 @@ def test_hybrid_actor_loss_matches_a_hand_computation():
     assert info["rl_loss"] == pytest.approx(rl, abs=1e-6)
     assert info["max_advantage"] == pytest.approx(0.5 / sigma)
     assert loss.item() == pytest.approx(ce + 2.0 * rl - 0.5 * entropy, abs=1e-6)
+
+
+def test_kl_to_the_reference_policy_by_hand():
+    logits = torch.tensor([[0.0, math.log(3.0)]], requires_grad=True)  # pi = (1/4, 3/4)
+    reference = torch.tensor([[0.0, 0.0]])  # pi_ref = (1/2, 1/2)
+    actions = torch.tensor([1])
+    plain, _ = hybrid_actor_loss(logits, actions, None, 0.0, 0.0)
+    loss, info = hybrid_actor_loss(logits, actions, None, 0.0, 0.0, reference_logits=reference, lambda_kl=3.0)
+    kl = 0.5 * math.log(0.5 / 0.25) + 0.5 * math.log(0.5 / 0.75)
+    assert info["kl"] == pytest.approx(kl, rel=1e-6)
+    assert (loss - plain).item() == pytest.approx(3.0 * kl, rel=1e-5)
+    (grad,) = torch.autograd.grad(loss - plain, logits)
+    assert grad[0, 1] > 0 > grad[0, 0]  # pulled back toward the uniform reference
+    _, off = hybrid_actor_loss(logits, actions, None, 0.0, 0.0, reference_logits=reference, lambda_kl=0.0)
+    assert off["kl"] == 0.0
 
 
 def test_cross_entropy_skips_unmarked_samples():
@@ -341,6 +359,7 @@ SWITCHES = {
     "finetune.lambda_entropy": 0.0,
     "finetune.exploration_epsilon": 0.0,
     "finetune.imitate_exploration": True,
+    "finetune.lambda_kl": 1.0,
 }
 
 
@@ -351,6 +370,36 @@ def test_every_ablation_switch_changes_the_result(pretrained, finished, tmp_path
     finetune(tiny_config(**{field: SWITCHES[field]}), other, "cpu", pretrained=pretrained["power"])
     a, b = actor_weights(run), actor_weights(other)
     assert any(not torch.equal(a[name], b[name]) for name in a), f"{field} changed nothing"
+
+
+def test_selection_keeps_the_policy_with_the_best_validation_return(pretrained, finished, tmp_path):
+    from hodt.train.finetune import _validation_return
+
+    run = tmp_path / "selected"
+    config = tiny_config(**{"finetune.select_on_validation": True, "finetune.validation_episodes": 2})
+    summary = finetune(config, run, "cpu", pretrained=pretrained["power"])
+    metrics = rows(run)
+    played = [m["validation_return"] for m in metrics] + [summary["last"]["validation_return"]]
+    selected = summary["selected"]
+    assert selected["validation_return"] == max(played)
+    assert played.index(max(played)) == selected["policy_iteration"]
+    assert all(m["validation_return"] != m["eval_return"] for m in metrics)  # other episodes
+    model, state = load_policy(run / "model.pt")
+    assert state["target_return"] == selected["target_return"]
+    again = evaluate_model(model, config, "power", state["target_return"], "cpu")
+    assert again["mean_ms"] == pytest.approx(summary["final"]["mean_ms"], rel=1e-9)
+    keys = [("validation", 0, j) for j in range(2)]
+    assert _validation_return(model, config, "power", state["target_return"], keys, "cpu") == pytest.approx(
+        selected["validation_return"], rel=1e-9
+    )
+    if selected["policy_iteration"] == 0:  # nothing beat the pretrained policy: it is kept unchanged
+        start, _ = load_policy(pretrained["power"] / "model.pt")
+        assert all(torch.equal(v, model.state_dict()[k]) for k, v in start.state_dict().items())
+
+
+def test_selection_without_validation_episodes_is_refused():
+    with pytest.raises(Exception, match="validation_episodes"):
+        tiny_config(**{"finetune.select_on_validation": True, "finetune.validation_episodes": 0})
 
 
 def test_beam_finetuning_and_training_from_scratch(pretrained, tmp_path):

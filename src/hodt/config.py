@@ -174,6 +174,14 @@ class FinetuneConfig:
     # 42.6 to 78 ms, on the same episodes collected without exploration to 48 (docs/finetuning-results.md).
     imitate_exploration: bool = param(False, "CE also imitates exploratory actions (critics always see them)")
     exploration_correlated: bool = param(True, "a trigger reaches the centre's whole neighborhood")
+    # Not in the paper. The measured failure they address, and what each bought:
+    # docs/finetuning-results.md.
+    lambda_kl: float = param(0.0, "weight of KL(pi_initial || pi), a trust region around the pretrained "
+                             "policy (0: off)", low=0.0)
+    validation_episodes: int = param(2, "greedy validation episodes rolled out with every iteration, "
+                                     "disjoint from the evaluation and exploration episodes (0: none)", low=0)
+    select_on_validation: bool = param(True, "model.pt is the policy with the best mean validation return "
+                                       "seen, the pretrained one included (False: the last policy)")
     checkpoint_every: int = param(10, "iterations between checkpoints (replay is saved every iteration)",
                                   low=1)
 
@@ -268,6 +276,11 @@ def validate(node, prefix: str = "") -> None:
                 f"config {prefix}band_half_width_deg={node.band_half_width_deg} must be <= half of "
                 f"{prefix}sector_width_deg ({node.sector_width_deg / 2:g}): users stay in their sector"
             )
+    if isinstance(node, FinetuneConfig) and node.select_on_validation and node.validation_episodes == 0:
+        raise UserError(
+            f"config {prefix}select_on_validation=True needs {prefix}validation_episodes >= 1 "
+            f"(or set {prefix}select_on_validation=False)"
+        )
     if isinstance(node, ModelConfig) and node.d_model % node.n_head:
         raise UserError(f"config {prefix}n_head={node.n_head} must divide {prefix}d_model={node.d_model}")
     if isinstance(node, PowerConfig) and node.max_power_dbm < node.min_power_dbm:

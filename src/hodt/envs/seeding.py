@@ -16,7 +16,8 @@ import torch
 
 from hodt.errors import UserError
 
-PURPOSES = ("evaluation", "dataset", "exploration", "policy")
+# appended, never reordered: a purpose's index is part of every derived seed
+PURPOSES = ("evaluation", "dataset", "exploration", "policy", "validation")
 STREAMS = ("layout", "fading", "arrivals", "mobility", "actions")
 
 

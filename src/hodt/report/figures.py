@@ -92,8 +92,9 @@ def beam_deployment(config, seed: int, path: Path) -> None:
 
 
 def learning_curve(metrics: list[dict], dataset_return: float | None, path: Path, *, title: str,
-                   x_label: str, exploratory_key: str | None = None) -> None:
-    """Return on the left axis, mean delay on an inverted right axis; dataset average dashed."""
+                   x_label: str, exploratory_key: str | None = None, selected: float | None = None) -> None:
+    """Return on the left axis, mean delay on an inverted right axis; dataset average dashed;
+    ``selected`` marks the x of the policy kept by validation."""
     x = [m[x_label] if x_label in m else m.get("epoch") for m in metrics]
     fig, left = plt.subplots(figsize=(6.4, 4.0))
     if exploratory_key:
@@ -103,6 +104,8 @@ def learning_curve(metrics: list[dict], dataset_return: float | None, path: Path
               label="evaluation return")
     if dataset_return is not None and np.isfinite(dataset_return):  # none when trained from scratch
         left.axhline(dataset_return, color="k", ls="--", lw=1.2, label="dataset average return")
+    if selected is not None:
+        left.axvline(selected, color="C2", ls="-.", lw=1.2, label="kept (best validation return)")
     left.set_xlabel(x_label)
     left.set_ylabel("average episode return (per agent)")
     right = left.twinx()

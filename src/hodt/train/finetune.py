@@ -14,8 +14,14 @@ One iteration:
      the critics learn from every action.
 
 Row i of metrics.jsonl holds the collection of iteration i and the evaluation of the policy that
-collected it (after i - 1 iterations of updates); summary.json holds the evaluation of the final
-policy. The evaluation episode never enters the replay buffer, the return target or any update.
+collected it (after i - 1 iterations of updates). The evaluation episode never enters the replay
+buffer, the return target, any update or the model selection.
+
+Model selection: the same rollout plays ``validation_episodes`` greedy episodes of their own seed
+purpose (disjoint from evaluation and exploration by construction). With
+``select_on_validation``, model.pt is the policy with the best mean validation return over every
+policy the run played (the pretrained one first) and the last one; summary.json holds the scores
+of the kept policy ("final"), of the last policy ("last") and which was kept ("selected").
 
 The return target starts at the pretrained policy's (the dataset's top-quartile episode return,
 Sec. II-B) and, with ``running_max_target``, becomes the running maximum of the exploratory
@@ -23,7 +29,7 @@ episodes' returns; an episode's return is the mean over its agents of R_k(0) thr
 
 Run folder: config.json, metrics.jsonl, checkpoint.pt (networks, target networks, optimizers,
 target, RNG; every ``checkpoint_every`` iterations and at the end), replay/ (the online episodes of
-the buffer, one file per iteration), model.pt (the final actor, loadable by ``hodt evaluate``),
+the buffer, one file per iteration), model.pt (the kept actor, loadable by ``hodt evaluate``),
 learning_curve.png, summary.json.
 """
 
@@ -50,7 +56,7 @@ from hodt.data.replay import Batch, Episode, ReplayBuffer
 from hodt.envs.seeding import stream_seed
 from hodt.envs.traffic import PacketDelays
 from hodt.errors import UserError
-from hodt.evaluate.rollout import delay_stats
+from hodt.evaluate.rollout import delay_stats, rollout
 from hodt.models.critic import TwinCritics, polyak_update
 from hodt.models.decision_transformer import DecisionTransformer, DTConfig
 from hodt.models.dt_policy import DecisionTransformerPolicy, rollout_threads
@@ -198,6 +204,9 @@ class FineTuner:
         self.f = f
         self.actor = model
         self.target_actor = copy.deepcopy(model).requires_grad_(False).eval()
+        # the policy the run started from; not checkpointed, since a resumed run rebuilds it from
+        # the same source before loading the tuner's state
+        self.reference_actor = copy.deepcopy(model).requires_grad_(False).eval() if f.lambda_kl > 0 else None
         c = model.config
         self.critics = TwinCritics(
             c.x_dim,
@@ -258,9 +267,14 @@ class FineTuner:
             with torch.no_grad():
                 mask = batch.neighbor_mask[:, None].expand(B, L, -1)
                 q_values = self.critics.values(batch.x, batch.neighbor_actions, mask)[0]
+        reference_logits = None
+        if self.reference_actor is not None:
+            with torch.no_grad():
+                reference_logits = self.reference_actor(batch.returns, batch.x, batch.actions, batch.slots)
         imitate = None if self.f.imitate_exploration else ~batch.explored
         loss, info = hybrid_actor_loss(
-            logits, batch.actions, q_values, lambda_rl, self.f.lambda_entropy, imitate
+            logits, batch.actions, q_values, lambda_rl, self.f.lambda_entropy, imitate,
+            reference_logits, self.f.lambda_kl,
         )
         self.actor_optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -284,6 +298,16 @@ class FineTuner:
         self.critics.load_state_dict(state["critics"])
         self.actor_optimizer.load_state_dict(state["actor_optimizer"])
         self.critic_optimizer.load_state_dict(state["critic_optimizer"])
+
+
+def _validation_return(model, config: Config, scenario_name: str, target: float, keys, device) -> float:
+    """Mean per-agent return of the greedy policy on the validation episodes."""
+    env = SCENARIOS[scenario_name].make_env(config, "validation", config.finetune.seed, keys, device)
+    was_training = model.training
+    with rollout_threads(device):
+        result = rollout(env, DecisionTransformerPolicy(model, target))
+    model.train(was_training)
+    return float(result.returns.double().mean())
 
 
 def lambda_rl_at(f, iteration: int) -> float:
@@ -447,6 +471,9 @@ def finetune(
     target = initial_target
     metrics: list[dict] = []
     first_iteration = 1
+    # the policy with the best mean validation return so far: which one, its scores, its weights
+    selected: dict | None = None
+    selected_weights: dict | None = None
     if resume:
         saved_state = checkpoint.load(checkpoint_path)
         tuner.load_state_dict(saved_state["tuner"])
@@ -454,6 +481,7 @@ def finetune(
         torch.set_rng_state(saved_state["torch_rng"])
         target = saved_state["target_return"]
         first_iteration = saved_state["iteration"] + 1
+        selected, selected_weights = saved_state["selected"], saved_state["selected_weights"]
         metrics = [
             json.loads(line)
             for line in (run_dir / "metrics.jsonl").read_text().splitlines()
@@ -480,12 +508,14 @@ def finetune(
 
     started = time.perf_counter() - (metrics[-1]["wall_seconds"] if metrics else 0.0)
     eval_rows = list(range(1, 1 + config.evaluation.episodes))
+    validation_keys = [("validation", f.seed, j) for j in range(f.validation_episodes)]
+    validation_rows = list(range(1 + len(eval_rows), 1 + len(eval_rows) + len(validation_keys)))
     with stage_progress(console, progress) as progress:
         task = progress.add_task("fine-tune", total=f.iterations, completed=first_iteration - 1, status="")
         for iteration in range(first_iteration, f.iterations + 1):
             keys = [("exploration", f.seed, iteration)] + [
                 ("evaluation", config.evaluation.seed, j) for j in range(config.evaluation.episodes)
-            ]
+            ] + validation_keys
             env = scenario.make_env(config, "exploration", f.seed, keys, device)
             explore_rng = torch.Generator().manual_seed(
                 stream_seed("exploration", f.seed, iteration, "actions")
@@ -503,6 +533,7 @@ def finetune(
                 )
 
             policy = ExploringPolicy(DecisionTransformerPolicy(model, target), 1, exploration)
+            playing = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()} if validation_keys else None
             with rollout_threads(device):
                 record = run_episodes(env, policy, 1)
             arrays = _episode_arrays(record, 0)
@@ -515,6 +546,13 @@ def finetune(
             explored_return = record["returns"][0].double()
             evaluation = delay_stats(_select(record["delays"], eval_rows))
             eval_return = float(record["returns"][eval_rows].double().mean())
+            validation_return = (
+                float(record["returns"][validation_rows].double().mean()) if validation_rows else None
+            )
+            if validation_return is not None and (selected is None or validation_return > selected["validation_return"]):
+                selected = {"policy_iteration": iteration - 1, "validation_return": validation_return,
+                            "target_return": target, "eval": {"return": eval_return, **evaluation}}
+                selected_weights = playing
             if f.running_max_target:
                 target = max(target, float(explored_return.mean()))
 
@@ -539,12 +577,14 @@ def finetune(
                 "eval_p90_ms": evaluation["p90_ms"],
                 "eval_p99_ms": evaluation["p99_ms"],
                 "eval_delivered": evaluation["delivered"],
+                "validation_return": validation_return,
                 "critic_loss": float(np.mean(critic_losses)) if critic_losses else None,
                 "ce": mean("ce"),
                 "rl_loss": mean("rl_loss"),
                 "entropy": mean("entropy"),
                 "sigma_a": mean("sigma_a"),
                 "max_advantage": mean("max_advantage"),
+                "kl": mean("kl"),
                 "lambda_rl": lambda_rl,
                 "actor_frozen": frozen,
                 "target_return": target,
@@ -562,6 +602,8 @@ def finetune(
                         "torch_rng": torch.get_rng_state(),
                         "target_return": target,
                         "iteration": iteration,
+                        "selected": selected,
+                        "selected_weights": selected_weights,
                     },
                     checkpoint_path,
                 )
@@ -572,11 +614,22 @@ def finetune(
 
     final = evaluate_model(model, config, scenario_name, target, device)
     stage = "finetuned" if pretrained is not None else "scratch"
+    if validation_keys:
+        final_validation = _validation_return(model, config, scenario_name, target, validation_keys, device)
+        final["validation_return"] = final_validation
+        if selected is None or final_validation > selected["validation_return"]:
+            selected = {"policy_iteration": f.iterations, "validation_return": final_validation,
+                        "target_return": target, "eval": final}
+            selected_weights = None
+    last, saved_target = final, target
+    if f.select_on_validation and selected_weights is not None:
+        model.load_state_dict(selected_weights)
+        final, saved_target = selected["eval"], selected["target_return"]
     policy_name = source["dataset_policy"]
     save_policy(
         model,
         run_dir / "model.pt",
-        target,
+        saved_target,
         scenario_name,
         policy_name,
         config,
@@ -591,8 +644,8 @@ def finetune(
         {
             "iteration": f.iterations,
             "exploratory_return": float("nan"),
-            "eval_return": final["return"],
-            "eval_mean_delay_ms": final["mean_ms"],
+            "eval_return": last["return"],
+            "eval_mean_delay_ms": last["mean_ms"],
         }
     )
     learning_curve(
@@ -602,6 +655,7 @@ def finetune(
         title=f"online {stage} on {scenario_name} / {policy_name}",
         x_label="iteration",
         exploratory_key="exploratory_return",
+        selected=selected["policy_iteration"] if f.select_on_validation and selected else None,
     )
     summary = {
         "scenario": scenario_name,
@@ -609,6 +663,9 @@ def finetune(
         "dataset_policy": policy_name,
         "iterations": f.iterations,
         "final": final,
+        "last": last,
+        "selected": selected,
+        "model": "selected" if f.select_on_validation else "last",
         "target_return": target,
         "initial_target_return": initial_target,
         "dataset_average_return": dataset_return,

@@ -16,8 +16,11 @@ def hybrid_actor_loss(
     lambda_rl: float,
     lambda_entropy: float,
     imitate: torch.Tensor | None = None,
+    reference_logits: torch.Tensor | None = None,
+    lambda_kl: float = 0.0,
 ) -> tuple[torch.Tensor, dict]:
-    """L_online = L_CE + lambda_RL L_RL - lambda_ent H (Eq. online loss).
+    """L_online = L_CE + lambda_RL L_RL - lambda_ent H (Eq. online loss), plus lambda_KL times
+    KL(pi_ref || pi) when ``reference_logits`` (..., A) of a frozen reference policy are given.
 
     logits (..., A) of the actor, actions (...) taken in the data, q_values (..., A) from Q_phi1
     (treated as constants). The advantage A(a) = Q(a) - sum_a' pi(a') Q(a') uses the policy as a
@@ -38,8 +41,14 @@ def hybrid_actor_loss(
         keep = imitate.reshape(-1).to(nll.dtype)
         ce = (nll * keep).sum() / keep.sum().clamp(min=1.0)
     entropy = -(probs * log_probs).sum(-1).mean()
-    info = {"ce": ce.item(), "entropy": entropy.item(), "rl_loss": 0.0, "sigma_a": 0.0, "max_advantage": 0.0}
+    info = {"ce": ce.item(), "entropy": entropy.item(), "rl_loss": 0.0, "sigma_a": 0.0, "max_advantage": 0.0,
+            "kl": 0.0}
     loss = ce - lambda_entropy * entropy
+    if reference_logits is not None and lambda_kl > 0:
+        reference = F.log_softmax(reference_logits.detach(), dim=-1)
+        kl = (reference.exp() * (reference - log_probs)).sum(-1).mean()
+        loss = loss + lambda_kl * kl
+        info["kl"] = kl.item()
     if q_values is not None and lambda_rl > 0:
         q = q_values.detach()
         advantage = q - (probs.detach() * q).sum(-1, keepdim=True)

@@ -90,6 +90,11 @@ def test_every_artifact_and_the_results_shape(power_run):
     assert set(saved["wall_seconds"]) == {*STAGES, "evaluate"} and saved["cached_stages"] == []
     report = (out / "report.md").read_text()
     assert "DT fine-tuned (Medium)" in report and "figures/delay_ccdf.png" in report
+    for quality, kept in saved["finetuned_policies"].items():
+        summary = json.loads(next((out / "stages").glob(f"finetune-{quality}-*/summary.json")).read_text())
+        assert kept["model"] == "selected" and kept["policy_iteration"] == summary["selected"]["policy_iteration"]
+        assert saved["methods"][f"dt_finetuned_{quality}"]["mean_ms"] == pytest.approx(summary["final"]["mean_ms"])
+        assert f"after {kept['policy_iteration']} of 3 iterations" in report
 
 
 def test_dt_rows_equal_hodt_evaluate_on_the_stage_runs(power_run, capsys):

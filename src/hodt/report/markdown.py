@@ -33,6 +33,20 @@ def _table(results: dict) -> list[str]:
     return lines
 
 
+def _kept(policies: dict) -> list[str]:
+    lines = []
+    for quality, kept in policies.items():
+        if kept["model"] == "selected":
+            lines.append(
+                f"- Fine-tuned {quality}: the policy with the best validation return, after "
+                f"{kept['policy_iteration']} of {kept['iterations']} iterations (0: the pretrained policy); "
+                f"the last policy scores {_ms(kept['last_mean_ms'])} ms on the evaluation episode."
+            )
+        else:
+            lines.append(f"- Fine-tuned {quality}: the last policy, after {kept['iterations']} iterations.")
+    return lines + [""] if lines else []
+
+
 def _claims(claims: list[dict]) -> list[str]:
     lines = ["| claim | ours | paper | holds |", "|---|---:|---:|:---:|"]
     for claim in claims:
@@ -76,6 +90,7 @@ def write_report(results: dict, config, stages: dict, delays: dict[str, np.ndarr
         "",
         *_table(results),
         "",
+        *_kept(results.get("finetuned_policies", {})),
         f"![delay {kind}](figures/delay_{kind}.png)",
         "",
         "## Claims",

@@ -241,11 +241,25 @@ def reproduce(
         "seed": seed,
         "methods": {name: _four(methods[name]) for name in list(scenario.methods) + list(DT_METHODS)},
         "claims": check_claims(scenario_name, methods),
+        "finetuned_policies": {q: kept_policy(stages[f"finetune-{q}"].folder) for q in QUALITIES},
         "wall_seconds": wall,
         "cached_stages": cached,
     }
     write_report(results, config, stages, delays, out)
     return results
+
+
+def kept_policy(run_dir: Path) -> dict:
+    """Which policy of a fine-tuning run its model.pt holds, and how the last one scored."""
+    summary = json.loads((Path(run_dir) / "summary.json").read_text())
+    selected = summary.get("selected")
+    kept_selected = summary.get("model") == "selected" and selected is not None
+    return {
+        "model": "selected" if kept_selected else "last",
+        "policy_iteration": selected["policy_iteration"] if kept_selected else summary["iterations"],
+        "iterations": summary["iterations"],
+        "last_mean_ms": summary.get("last", summary["final"])["mean_ms"],
+    }
 
 
 def _four(stats: dict) -> dict:

@@ -458,3 +458,25 @@ def test_cli_finetune_then_evaluate(pretrained, tmp_path, capsys):
     assert evaluation["methods"]["dt_finetuned_max_gain"]["mean_ms"] == pytest.approx(
         summary["final"]["mean_ms"]
     )
+
+
+def test_held_out_diagnostic_scores_every_method_on_the_same_episodes(pretrained, finished, capsys, monkeypatch):
+    import runpy
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).parents[1] / "diagnostics" / "held_out_episodes.py"
+    run, _ = finished
+    argv = [str(script), "--seed", "7", "--episodes", "3", "--run", f"pt={pretrained['power']}",
+            "--run", f"again={pretrained['power']}", "--run", f"ft={run}", "--baselines", "full_power"]
+    monkeypatch.setattr(sys, "argv", argv)
+    runpy.run_path(str(script), run_name="__main__")
+    result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    methods = result["methods"]
+    assert list(methods) == ["pt", "again", "ft", "full_power"]
+    assert methods["again"]["episodes"] == methods["pt"]["episodes"] and methods["pt"]["median_change"] == 0.0
+    model, state = load_policy(pretrained["power"] / "model.pt")
+    config = tiny_config(**{"evaluation.seed": 7, "evaluation.episodes": 3})
+    pooled = evaluate_model(model, config, "power", state["target_return"], "cpu")["mean_ms"]
+    assert methods["pt"]["pooled"] == pytest.approx(pooled, rel=1e-9)
+    assert all(len(row["episodes"]) == 3 for row in methods.values())

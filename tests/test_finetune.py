@@ -405,6 +405,11 @@ def test_selection_without_validation_episodes_is_refused():
 def test_beam_finetuning_and_training_from_scratch(pretrained, tmp_path):
     beam = finetune(tiny_config(), tmp_path / "beam", "cpu", pretrained=pretrained["beam"])
     assert beam["scenario"] == "beam" and beam["final"]["delivered"] > 0
+    resolved = json.loads((tmp_path / "beam" / "config.json").read_text())["config"]["finetune"]
+    assert resolved["lambda_rl"] == SCENARIOS["beam"].finetune_defaults["lambda_rl"] != 1.0
+    explicit = SCENARIOS["beam"].resolve_finetune(tiny_config(**{"finetune.lambda_rl": 2.0}))
+    assert explicit.finetune.lambda_rl == 2.0  # a value the user set wins
+    assert SCENARIOS["power"].resolve_finetune(tiny_config()).finetune == tiny_config().finetune
     scratch = finetune(tiny_config(), tmp_path / "scratch", "cpu", scratch_scenario="power")
     assert scratch["stage"] == "scratch" and scratch["interaction_episodes"] == 5
     assert (tmp_path / "scratch" / "replay" / "episode_0000.pt").is_file()

@@ -145,7 +145,8 @@ class FinetuneConfig:
     actor_learning_rate: float = param(1e-4, "actor AdamW learning rate", low=0.0, low_open=True)
     critic_learning_rate: float = param(3e-4, "critic Adam learning rate", low=0.0, low_open=True)
     grad_clip: float = param(1.0, "gradient-norm clip (actor and critics)", low=0.0, low_open=True)
-    lambda_rl: float = param(1.0, "weight of the critic-guided RL term (0: supervised only, ODT)", low=0.0)
+    lambda_rl: float = param(1.0, "weight of the critic-guided RL term (0: supervised only, ODT); the beam "
+                             "scenario's default is 5 (hodt.scenarios)", low=0.0)
     lambda_entropy: float = param(0.01, "weight of the entropy bonus", low=0.0)
     critic_gamma: float = param(0.9, "bootstrapping discount gamma_c of the critic", low=0.0, high=0.999)
     polyak: float = param(0.005, "kappa: target networks move this fraction per step (1: no targets)",

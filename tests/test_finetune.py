@@ -405,14 +405,18 @@ def test_selection_without_validation_episodes_is_refused():
 def test_beam_finetuning_and_training_from_scratch(pretrained, tmp_path):
     beam = finetune(tiny_config(), tmp_path / "beam", "cpu", pretrained=pretrained["beam"])
     assert beam["scenario"] == "beam" and beam["final"]["delivered"] > 0
-    resolved = json.loads((tmp_path / "beam" / "config.json").read_text())["config"]["finetune"]
-    assert resolved["lambda_rl"] == SCENARIOS["beam"].finetune_defaults["lambda_rl"] != 1.0
-    explicit = SCENARIOS["beam"].resolve_finetune(tiny_config(**{"finetune.lambda_rl": 2.0}))
-    assert explicit.finetune.lambda_rl == 2.0  # a value the user set wins
-    assert SCENARIOS["power"].resolve_finetune(tiny_config()).finetune == tiny_config().finetune
     scratch = finetune(tiny_config(), tmp_path / "scratch", "cpu", scratch_scenario="power")
     assert scratch["stage"] == "scratch" and scratch["interaction_episodes"] == 5
     assert (tmp_path / "scratch" / "replay" / "episode_0000.pt").is_file()
+
+
+def test_scenario_defaults_sit_between_the_preset_and_the_user():
+    assert load_config("paper", scenario="beam").finetune.lambda_rl == 5.0
+    assert load_config("paper", scenario="power").finetune.lambda_rl == 1.0 == load_config("paper").finetune.lambda_rl
+    # a value the user sets wins, the global default included
+    assert load_config("paper", {"finetune.lambda_rl": 1.0}, scenario="beam").finetune.lambda_rl == 1.0
+    with pytest.raises(Exception, match="unknown scenario"):
+        load_config("paper", scenario="radar")
 
 
 def test_mixed_batch_episode_draws_what_it_draws_alone():
@@ -457,6 +461,8 @@ def test_cli_finetune_then_evaluate(pretrained, tmp_path, capsys):
     args = ["finetune", "--from", str(pretrained["beam"]), "--out", str(run), "--preset", "quick", *SETS]
     assert main(args) == 0
     assert main(["evaluate", "--run", str(run)]) == 0
+    resolved = json.loads((run / "config.json").read_text())["config"]["finetune"]
+    assert resolved["lambda_rl"] == 5.0  # the beam scenario's default, read from the pretrained run
     evaluation = json.loads((run / "evaluation.json").read_text())
     assert list(evaluation["methods"]) == ["dt_finetuned_max_gain"]
     summary = json.loads((run / "summary.json").read_text())

@@ -75,7 +75,7 @@ def baselines(
         overrides["evaluation.episodes"] = episodes
     if slots is not None:
         overrides[spec.slots_field] = slots
-    config = configuration.load(preset, overrides)
+    config = configuration.load(preset, overrides, scenario.value)
     methods = method or list(spec.methods)
     unknown = [m for m in methods if m not in spec.methods]
     if unknown:
@@ -126,7 +126,7 @@ def collect(
         raise UserError(f"--episodes must be >= 1, got {episodes}")
     if seed < 0:
         raise UserError(f"--seed must be >= 0, got {seed}")
-    config = configuration.load(preset, overrides)
+    config = configuration.load(preset, overrides, scenario.value)
     if policy not in spec.methods:
         expected = ", ".join(spec.methods)
         raise UserError(f"unknown policy {policy!r} for {spec.name}; expected one of {expected}")
@@ -201,7 +201,10 @@ def finetune(
         raise UserError("give exactly one of --from PRETRAINED_RUN and --scratch SCENARIO")
     if from_ is not None and not (from_ / "model.pt").is_file():
         raise UserError(f"--from {from_}: no model.pt there; point it at a finished `hodt pretrain` run")
-    config = configuration.load(preset, configuration.parse_assignments(set_ or []))
+    from hodt.train import checkpoint
+
+    scenario_name = scratch.value if scratch else checkpoint.load(from_ / "model.pt")["scenario"]
+    config = configuration.load(preset, configuration.parse_assignments(set_ or []), scenario_name)
     torch_device = resolve_device(device)
     summary = run_finetune(
         config,
@@ -288,7 +291,7 @@ def reproduce(
 
     if seed < 0:
         raise UserError(f"--seed must be >= 0, got {seed}")
-    config = configuration.load(preset, configuration.parse_assignments(set_ or []))
+    config = configuration.load(preset, configuration.parse_assignments(set_ or []), scenario.value)
     torch_device = resolve_device(device)
     out = out or Path("results") / f"reproduce-{scenario.value}-{preset}-seed{seed}"
     results = run_reproduce(scenario.value, config, seed, out, torch_device, preset=preset, only=only)

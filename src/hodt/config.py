@@ -145,8 +145,8 @@ class FinetuneConfig:
     actor_learning_rate: float = param(1e-4, "actor AdamW learning rate", low=0.0, low_open=True)
     critic_learning_rate: float = param(3e-4, "critic Adam learning rate", low=0.0, low_open=True)
     grad_clip: float = param(1.0, "gradient-norm clip (actor and critics)", low=0.0, low_open=True)
-    lambda_rl: float = param(1.0, "weight of the critic-guided RL term (0: supervised only, ODT); the beam "
-                             "scenario's default is 5 (hodt.scenarios)", low=0.0)
+    lambda_rl: float = param(1.0, "weight of the critic-guided RL term (0: supervised only, ODT); beam: 5 "
+                             "(SCENARIO_DEFAULTS)", low=0.0)
     lambda_entropy: float = param(0.01, "weight of the entropy bonus", low=0.0)
     critic_gamma: float = param(0.9, "bootstrapping discount gamma_c of the critic", low=0.0, high=0.999)
     polyak: float = param(0.005, "kappa: target networks move this fraction per step (1: no targets)",
@@ -243,6 +243,16 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
+# Per-scenario values, applied after the preset and before the user's overrides, by every command
+# that knows its scenario. Beam: max-gain data makes the pretrained policy nearly deterministic
+# (entropy ~0.01 nats), and at lambda_rl = 1 the RL term barely moves it (39.9 -> 38.9 ms in 200
+# iterations); at 5 it reaches 27 ms within 35 (docs/finetuning-results.md, session 4).
+SCENARIO_DEFAULTS: dict[str, dict[str, Any]] = {
+    "power": {},
+    "beam": {"finetune.lambda_rl": 5.0},
+}
+
+
 def _check(path: str, value, meta) -> None:
     if isinstance(value, float) and not math.isfinite(value):
         raise UserError(f"config {path}={value} must be a finite number")
@@ -330,12 +340,16 @@ def override(node, path: str, raw, _prefix: str = ""):
     return dataclasses.replace(node, **{head: _coerce(_prefix + head, field_type, raw)})
 
 
-def load(preset: str = "paper", overrides: dict[str, Any] | None = None) -> Config:
-    """The default tree, with a preset and then explicit overrides applied, validated."""
+def load(preset: str = "paper", overrides: dict[str, Any] | None = None, scenario: str | None = None) -> Config:
+    """The default tree with a preset, then ``scenario``'s defaults (SCENARIO_DEFAULTS), then the
+    explicit overrides applied; validated."""
     if preset not in PRESETS:
         raise UserError(f"unknown preset {preset!r}; expected one of {', '.join(PRESETS)}")
+    if scenario is not None and scenario not in SCENARIO_DEFAULTS:
+        raise UserError(f"unknown scenario {scenario!r}; expected one of {', '.join(SCENARIO_DEFAULTS)}")
     config = Config()
-    for path, value in {**PRESETS[preset], **(overrides or {})}.items():
+    layers = {**PRESETS[preset], **SCENARIO_DEFAULTS.get(scenario, {}), **(overrides or {})}
+    for path, value in layers.items():
         config = override(config, path, value)
     validate(config)
     return config

@@ -2,14 +2,12 @@
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import dataclass
 
 from hodt.baselines.beam import BEAM_METHODS, make_beam_policy
 from hodt.baselines.power import POWER_METHODS, make_power_policy
-from hodt.config import Config, FinetuneConfig
+from hodt.config import Config
 from hodt.envs.beam import SHARED_FEATURES, BeamEnv, own_feature_names
 from hodt.envs.power import OWN_FEATURES, PowerEnv
 
@@ -24,15 +22,6 @@ class Scenario:
     section: str  # the config section of the scenario
     own_features: Callable  # (section config) -> names of O_k's entries
     shared_features: Callable  # (section config) -> names of what a neighbor shares
-    # fine-tuning values of this scenario where the config leaves a field at FinetuneConfig's default
-    finetune_defaults: dict[str, Any] = field(default_factory=dict)
-
-    def resolve_finetune(self, config: Config) -> Config:
-        """``config`` with this scenario's fine-tuning defaults in the fields left at the global
-        default (a value set explicitly to the global default is therefore replaced too)."""
-        f, base = config.finetune, FinetuneConfig()
-        changes = {k: v for k, v in self.finetune_defaults.items() if getattr(f, k) == getattr(base, k)}
-        return dataclasses.replace(config, finetune=dataclasses.replace(f, **changes)) if changes else config
 
     @property
     def slots_field(self) -> str:
@@ -68,9 +57,5 @@ SCENARIOS = {
         section="beam",
         own_features=own_feature_names,
         shared_features=lambda section: SHARED_FEATURES,
-        # Max-gain data makes the pretrained beam policy near-deterministic (entropy ~0.01 nats):
-        # at lambda_rl = 1 the RL term barely moves it (39.9 -> 38.9 ms in 200 iterations), at 5 it
-        # reaches 27 ms within 30 iterations (docs/finetuning-results.md).
-        finetune_defaults={"lambda_rl": 5.0},
     ),
 }

@@ -85,7 +85,7 @@ def _task(scenario: str, preset: str, overrides: dict, seed: int, out: str, devi
     from hodt.reproduce.pipeline import reproduce
 
     torch.set_num_threads(1)  # one core per task; Ray schedules one task per CPU
-    config = configuration.load(preset, overrides)
+    config = configuration.load(preset, overrides, scenario)
     return reproduce(scenario, config, seed, Path(out), device, preset=preset, show_progress=False)
 
 
@@ -103,7 +103,7 @@ def sweep(
 
     if seeds < 1:
         raise UserError(f"--seeds must be >= 1, got {seeds}")
-    configuration.load(preset, overrides)  # fail here, not inside a worker
+    configuration.load(preset, overrides, scenario)  # fail here, not inside a worker
     out = Path(out).resolve()
     out.mkdir(parents=True, exist_ok=True)
     started_here = not ray.is_initialized()

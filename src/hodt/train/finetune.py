@@ -440,8 +440,6 @@ def finetune(
     if dataset is not None:
         dataset_return = float(dataset.episode_returns.mean())
     scenario = SCENARIOS[scenario_name]
-    config = scenario.resolve_finetune(config)
-    f = config.finetune
     model = model.to(device)
     slots = getattr(config, scenario.section).traffic.slots
     reward_scale = float(model.scaler.return_scale) / slots

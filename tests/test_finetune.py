@@ -413,6 +413,9 @@ def test_beam_finetuning_and_training_from_scratch(pretrained, tmp_path):
 def test_scenario_defaults_sit_between_the_preset_and_the_user():
     assert load_config("paper", scenario="beam").finetune.lambda_rl == 5.0
     assert load_config("paper", scenario="power").finetune.lambda_rl == 1.0 == load_config("paper").finetune.lambda_rl
+    assert load_config("paper", scenario="power").finetune.lambda_kl == 1.0
+    assert load_config("paper", scenario="beam").finetune.lambda_kl == 0.0 == load_config("paper").finetune.lambda_kl
+    assert load_config("paper", {"finetune.lambda_kl": 0.0}, scenario="power").finetune.lambda_kl == 0.0
     # a value the user sets wins, the global default included
     assert load_config("paper", {"finetune.lambda_rl": 1.0}, scenario="beam").finetune.lambda_rl == 1.0
     with pytest.raises(Exception, match="unknown scenario"):

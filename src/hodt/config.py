@@ -178,7 +178,7 @@ class FinetuneConfig:
     # Not in the paper. The measured failure they address, and what each bought:
     # docs/finetuning-results.md.
     lambda_kl: float = param(0.0, "weight of KL(pi_initial || pi), a trust region around the pretrained "
-                             "policy (0: off)", low=0.0)
+                             "policy (0: off); power: 1 (SCENARIO_DEFAULTS)", low=0.0)
     validation_episodes: int = param(2, "greedy validation episodes rolled out with every iteration, "
                                      "disjoint from the evaluation and exploration episodes (0: none)", low=0)
     select_on_validation: bool = param(True, "model.pt is the policy with the best mean validation return "
@@ -246,9 +246,11 @@ PRESETS: dict[str, dict[str, Any]] = {
 # Per-scenario values, applied after the preset and before the user's overrides, by every command
 # that knows its scenario. Beam: max-gain data makes the pretrained policy nearly deterministic
 # (entropy ~0.01 nats), and at lambda_rl = 1 the RL term barely moves it (39.9 -> 38.9 ms in 200
-# iterations); at 5 it reaches 27 ms within 35 (docs/finetuning-results.md, session 4).
+# iterations); at 5 it reaches 27 ms within 35. Power: the KL trust region at 1 gave the best
+# fine-tuned policies on 8 held-out episodes, expert 34.1 and medium 41.2 ms pooled, against 37.5
+# and 50.7 without it (docs/finetuning-results.md, session 4).
 SCENARIO_DEFAULTS: dict[str, dict[str, Any]] = {
-    "power": {},
+    "power": {"finetune.lambda_kl": 1.0},
     "beam": {"finetune.lambda_rl": 5.0},
 }
 

@@ -31,13 +31,12 @@ from hodt.scenarios import SCENARIOS
 from hodt.train.pretrain import load_policy
 
 
-def per_episode_ms(delays, episodes: int) -> list[float | None]:
+def scores(delays, episodes: int) -> dict:
+    """Each episode's mean delay (ms; None where nothing was delivered) and the pooled mean."""
     ms = delays.delay_s.double() * 1e3
-    out = []
-    for e in range(episodes):
-        mine = ms[delays.episode == e]
-        out.append(float(mine.mean()) if mine.numel() else None)
-    return out
+    per_episode = [ms[delays.episode == e] for e in range(episodes)]
+    return {"episodes": [float(m.mean()) if m.numel() else None for m in per_episode],
+            "pooled": float(ms.mean())}
 
 
 def main() -> None:
@@ -50,7 +49,7 @@ def main() -> None:
     args = parser.parse_args()
 
     runs = dict(entry.split("=", 1) for entry in args.run)
-    first_model, first_state = load_policy(Path(next(iter(runs.values()))) / "model.pt")
+    _, first_state = load_policy(Path(next(iter(runs.values()))) / "model.pt")
     config = configuration.from_dict(configuration.Config, json.loads(first_state["config"]))
     scenario = SCENARIOS[first_state["scenario"]]
 
@@ -62,13 +61,11 @@ def main() -> None:
         for name, folder in runs.items():
             model, state = load_policy(Path(folder) / "model.pt")
             result = rollout(env(), DecisionTransformerPolicy(model, state["target_return"]))
-            table[name] = {"episodes": per_episode_ms(result.delays, args.episodes),
-                           "pooled": float(result.delays.delay_s.double().mean() * 1e3)}
+            table[name] = scores(result.delays, args.episodes)
         for name in filter(None, args.baselines.split(",")):
             e = env()
             result = rollout(e, scenario.make_policy(name, e, config, args.seed))
-            table[name] = {"episodes": per_episode_ms(result.delays, args.episodes),
-                           "pooled": float(result.delays.delay_s.double().mean() * 1e3)}
+            table[name] = scores(result.delays, args.episodes)
 
     reference = np.array(table[next(iter(runs))]["episodes"], dtype=float)
     for row in table.values():

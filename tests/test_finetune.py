@@ -412,9 +412,10 @@ def test_beam_finetuning_and_training_from_scratch(pretrained, tmp_path):
 
 def test_scenario_defaults_sit_between_the_preset_and_the_user():
     assert load_config("paper", scenario="beam").finetune.lambda_rl == 5.0
-    assert load_config("paper", scenario="power").finetune.lambda_rl == 1.0 == load_config("paper").finetune.lambda_rl
-    assert load_config("paper", scenario="power").finetune.lambda_kl == 1.0
-    assert load_config("paper", scenario="beam").finetune.lambda_kl == 0.0 == load_config("paper").finetune.lambda_kl
+    power, beam, plain = (load_config("paper", scenario=name).finetune for name in ("power", "beam", None))
+    assert power.lambda_rl == 1.0 == plain.lambda_rl
+    assert power.lambda_kl == 1.0
+    assert beam.lambda_kl == 0.0 == plain.lambda_kl
     assert load_config("paper", {"finetune.lambda_kl": 0.0}, scenario="power").finetune.lambda_kl == 0.0
     # a value the user sets wins, the global default included
     assert load_config("paper", {"finetune.lambda_rl": 1.0}, scenario="beam").finetune.lambda_rl == 1.0
@@ -474,7 +475,9 @@ def test_cli_finetune_then_evaluate(pretrained, tmp_path, capsys):
     )
 
 
-def test_held_out_diagnostic_scores_every_method_on_the_same_episodes(pretrained, finished, capsys, monkeypatch):
+def test_held_out_diagnostic_scores_every_method_on_the_same_episodes(
+    pretrained, finished, capsys, monkeypatch
+):
     import runpy
     import sys
     from pathlib import Path

@@ -92,8 +92,10 @@ def test_every_artifact_and_the_results_shape(power_run):
     assert "DT fine-tuned (Medium)" in report and "figures/delay_ccdf.png" in report
     for quality, kept in saved["finetuned_policies"].items():
         summary = json.loads(next((out / "stages").glob(f"finetune-{quality}-*/summary.json")).read_text())
-        assert kept["model"] == "selected" and kept["policy_iteration"] == summary["selected"]["policy_iteration"]
-        assert saved["methods"][f"dt_finetuned_{quality}"]["mean_ms"] == pytest.approx(summary["final"]["mean_ms"])
+        assert kept["model"] == "selected"
+        assert kept["policy_iteration"] == summary["selected"]["policy_iteration"]
+        scored = saved["methods"][f"dt_finetuned_{quality}"]["mean_ms"]
+        assert scored == pytest.approx(summary["final"]["mean_ms"])
         assert f"after {kept['policy_iteration']} of 3 iterations" in report
 
 

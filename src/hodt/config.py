@@ -342,13 +342,17 @@ def override(node, path: str, raw, _prefix: str = ""):
     return dataclasses.replace(node, **{head: _coerce(_prefix + head, field_type, raw)})
 
 
-def load(preset: str = "paper", overrides: dict[str, Any] | None = None, scenario: str | None = None) -> Config:
-    """The default tree with a preset, then ``scenario``'s defaults (SCENARIO_DEFAULTS), then the
-    explicit overrides applied; validated."""
+def load(
+    preset: str = "paper", overrides: dict[str, Any] | None = None, scenario: str | None = None
+) -> Config:
+    """The default tree with a preset, then ``scenario``'s defaults (SCENARIO_DEFAULTS; a scenario
+    without an entry has none), then the explicit overrides applied; validated."""
+    from hodt.scenarios import SCENARIOS  # the registry imports this module
+
     if preset not in PRESETS:
         raise UserError(f"unknown preset {preset!r}; expected one of {', '.join(PRESETS)}")
-    if scenario is not None and scenario not in SCENARIO_DEFAULTS:
-        raise UserError(f"unknown scenario {scenario!r}; expected one of {', '.join(SCENARIO_DEFAULTS)}")
+    if scenario is not None and scenario not in SCENARIOS:
+        raise UserError(f"unknown scenario {scenario!r}; expected one of {', '.join(SCENARIOS)}")
     config = Config()
     layers = {**PRESETS[preset], **SCENARIO_DEFAULTS.get(scenario, {}), **(overrides or {})}
     for path, value in layers.items():

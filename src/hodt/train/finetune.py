@@ -533,7 +533,6 @@ def finetune(
                 )
 
             policy = ExploringPolicy(DecisionTransformerPolicy(model, target), 1, exploration)
-            playing = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()} if validation_keys else None
             with rollout_threads(device):
                 record = run_episodes(env, policy, 1)
             arrays = _episode_arrays(record, 0)
@@ -549,10 +548,13 @@ def finetune(
             validation_return = (
                 float(record["returns"][validation_rows].double().mean()) if validation_rows else None
             )
-            if validation_return is not None and (selected is None or validation_return > selected["validation_return"]):
+            if validation_return is not None and (
+                selected is None or validation_return > selected["validation_return"]
+            ):
+                # the updates of this iteration come below: the weights are still those that played
                 selected = {"policy_iteration": iteration - 1, "validation_return": validation_return,
                             "target_return": target, "eval": {"return": eval_return, **evaluation}}
-                selected_weights = playing
+                selected_weights = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
             if f.running_max_target:
                 target = max(target, float(explored_return.mean()))
 

@@ -13,9 +13,24 @@ problem; problems stop individually once converged, so a result never depends on
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from hodt.errors import UserError
+
+
+def batched_matvec(matrices: torch.Tensor, vectors: torch.Tensor) -> torch.Tensor:
+    """matrices [..., m, n] @ vectors [..., n] -> [..., m].
+
+    On a CPU this goes through NumPy's stacked matmul, which beats PyTorch's batched GEMM on many
+    tiny matrices (256 problems of 19 x 19 in float64, measured on the 2-core development machine:
+    29 against 52 us with one thread, 30 against 30-45 us with two); elsewhere through PyTorch.
+    """
+    if matrices.device.type == "cpu" and not (matrices.requires_grad or vectors.requires_grad) and (
+        matrices.dtype == vectors.dtype and matrices.dtype in (torch.float32, torch.float64)
+    ):
+        return torch.from_numpy(np.matmul(matrices.numpy(), vectors.numpy()[..., None])[..., 0])
+    return matrices.matmul(vectors.unsqueeze(-1)).squeeze(-1)
 
 
 def weighted_sum_rate(gain: torch.Tensor, power: torch.Tensor, weights: torch.Tensor, noise) -> torch.Tensor:
@@ -53,6 +68,7 @@ def wmmse(
     noise = torch.as_tensor(noise, dtype=gain.dtype, device=gain.device)
     tiny = torch.finfo(gain.dtype).tiny
     direct = torch.diagonal(gain, dim1=-2, dim2=-1).sqrt()  # sqrt(g_kk)
+    gain_to = gain.transpose(-2, -1).contiguous()  # [..., k, j] = g_jk: rows sum over transmitters
     weighted_direct = weights * direct
     v_max = p_max.sqrt()
     v = v_max.clone()
@@ -62,7 +78,7 @@ def wmmse(
     active = torch.ones(weights.shape[:-1], dtype=torch.bool, device=gain.device)
     for iteration in range(max_iters + 1):
         # received[..., k] = sum_j g_jk v_j^2 + sigma^2, shared by the rate and the update
-        received = (v * v).unsqueeze(-2).matmul(gain).squeeze(-2) + noise
+        received = batched_matvec(gain_to, v * v) + noise
         amplitude = direct * v  # sqrt(g_kk) v_k
         signal = amplitude * amplitude
         interference = received - signal  # interference plus noise
@@ -84,7 +100,7 @@ def wmmse(
         inverse = interference.reciprocal_()
         numerator = torch.mul(weighted_direct, amplitude).mul_(inverse)
         coefficient = torch.mul(weights, signal).mul_(inverse).div_(received)
-        denominator = gain.matmul(coefficient.unsqueeze(-1)).squeeze(-1)  # sum_j g_kj w_j mu_j u_j^2
+        denominator = batched_matvec(gain, coefficient)  # sum_j g_kj w_j mu_j u_j^2
         update = torch.minimum(numerator.div_(denominator.clamp_(min=tiny)), v_max)
         v = torch.where(active.unsqueeze(-1), update, v) if tol > 0 else update
     if return_history and len(history) < max_iters + 1:  # converged: the value stays

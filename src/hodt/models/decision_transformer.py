@@ -157,12 +157,15 @@ class CausalSelfAttention(nn.Module):
         keys, values = cache.append(k, v)
         if last_only:
             q, S, bias = q[:, -1:], 1, None  # the last token may attend to everything
-        q = q.view(B, S, self.n_head, hd).transpose(1, 2)
-        # explicit softmax attention: for a handful of queries it is cheaper than the fused kernel
-        scores = torch.matmul(q, keys.transpose(-2, -1)) * (hd**-0.5)
-        if bias is not None:
-            scores = scores + bias
-        y = torch.matmul(torch.softmax(scores, dim=-1), values)
+        q = q.view(B, S, self.n_head, hd).transpose(1, 2).reshape(B * self.n_head, S, hd)
+        keys, values = (t.reshape(B * self.n_head, -1, hd) for t in (keys, values))  # views
+        # Explicit softmax attention, scale and mask fused into one baddbmm: for a handful of
+        # queries this is cheaper than the fused attention kernel (measured).
+        if bias is None:
+            scores = torch.bmm(q, keys.transpose(1, 2)).mul_(hd**-0.5)
+        else:
+            scores = torch.baddbmm(bias, q, keys.transpose(1, 2), alpha=hd**-0.5)
+        y = torch.bmm(torch.softmax(scores, dim=-1), values).view(B, self.n_head, S, hd)
         return self.proj(y.transpose(1, 2).reshape(B, S, C))
 
 

@@ -60,8 +60,14 @@ class DecisionTransformerPolicy(LocalPolicy):
         self.previous_action = None
         self.history: dict[str, list] = {"returns": [], "x": [], "actions": []}
 
-    @torch.no_grad()
     def act(self, observation: Observation) -> torch.Tensor:
+        # Inference mode skips autograd's bookkeeping (measured 9% per slot with the cache); the
+        # action is cloned out of it so that callers may use it in training (e.g. embed it).
+        with torch.inference_mode():
+            action = self._decide(observation)
+        return action.clone()
+
+    def _decide(self, observation: Observation) -> torch.Tensor:
         E, K, _ = observation.own.shape
         device = observation.own.device
         if observation.slot == 0:

@@ -372,16 +372,26 @@ def test_every_ablation_switch_changes_the_result(pretrained, finished, tmp_path
     assert any(not torch.equal(a[name], b[name]) for name in a), f"{field} changed nothing"
 
 
-def test_selection_keeps_the_policy_with_the_best_validation_return(pretrained, finished, tmp_path):
-    from hodt.train.finetune import _validation_return
+@pytest.mark.parametrize("criterion", ["mean", "relative"])
+def test_selection_keeps_the_policy_with_the_best_validation_score(pretrained, tmp_path, criterion):
+    from hodt.train.finetune import _validation_returns, validation_score
 
     run = tmp_path / "selected"
-    config = tiny_config(**{"finetune.select_on_validation": True, "finetune.validation_episodes": 2})
+    config = tiny_config(**{"finetune.select_on_validation": True, "finetune.validation_episodes": 2,
+                            "finetune.validation_criterion": criterion})
     summary = finetune(config, run, "cpu", pretrained=pretrained["power"])
     metrics = rows(run)
-    played = [m["validation_return"] for m in metrics] + [summary["last"]["validation_return"]]
+    reference = metrics[0]["validation_returns"]  # the pretrained policy's, episode by episode
+    for m in metrics:  # the logged score is the criterion applied to the logged returns
+        assert m["validation_return"] == pytest.approx(np.mean(m["validation_returns"]), rel=1e-12)
+        by_hand = (np.mean(m["validation_returns"]) if criterion == "mean" else
+                   np.mean([r / abs(q) for r, q in zip(m["validation_returns"], reference)]))
+        assert m["validation_score"] == pytest.approx(by_hand, rel=1e-12)
+    if criterion == "relative":
+        assert metrics[0]["validation_score"] == pytest.approx(-1.0)
+    played = [m["validation_score"] for m in metrics] + [summary["last"]["validation_score"]]
     selected = summary["selected"]
-    assert selected["validation_return"] == max(played)
+    assert selected["validation_score"] == max(played)
     assert played.index(max(played)) == selected["policy_iteration"]
     assert all(m["validation_return"] != m["eval_return"] for m in metrics)  # other episodes
     model, state = load_policy(run / "model.pt")
@@ -389,12 +399,22 @@ def test_selection_keeps_the_policy_with_the_best_validation_return(pretrained, 
     again = evaluate_model(model, config, "power", state["target_return"], "cpu")
     assert again["mean_ms"] == pytest.approx(summary["final"]["mean_ms"], rel=1e-9)
     keys = [("validation", 0, j) for j in range(2)]
-    assert _validation_return(model, config, "power", state["target_return"], keys, "cpu") == pytest.approx(
-        selected["validation_return"], rel=1e-9
-    )
+    returns = _validation_returns(model, config, "power", state["target_return"], keys, "cpu")
+    assert validation_score(returns, reference, criterion) == pytest.approx(selected["validation_score"], rel=1e-9)
     if selected["policy_iteration"] == 0:  # nothing beat the pretrained policy: it is kept unchanged
         start, _ = load_policy(pretrained["power"] / "model.pt")
         assert all(torch.equal(v, model.state_dict()[k]) for k, v in start.state_dict().items())
+
+
+def test_relative_validation_score_weighs_every_episode_alike():
+    from hodt.train.finetune import validation_score
+
+    reference = [-100.0, -10_000.0]  # a light and a heavy drop
+    lighter_heavy = [-100.0, -9_000.0]  # 10% better on the heavy drop only
+    lighter_light = [-50.0, -10_000.0]  # 50% better on the light drop only
+    assert validation_score(lighter_heavy, reference, "mean") > validation_score(lighter_light, reference, "mean")
+    assert validation_score(lighter_light, reference, "relative") == pytest.approx(-0.75)
+    assert validation_score(lighter_heavy, reference, "relative") == pytest.approx(-0.95)
 
 
 def test_selection_without_validation_episodes_is_refused():

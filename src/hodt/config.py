@@ -183,6 +183,12 @@ class FinetuneConfig:
                                      "disjoint from the evaluation and exploration episodes (0: none)", low=0)
     select_on_validation: bool = param(True, "model.pt is the policy with the best mean validation return "
                                        "seen, the pretrained one included (False: the last policy)")
+    # Measured: with 4 validation episodes the mean return was -3525 against -872 with 2; the
+    # heaviest drop decided the selection alone (docs/finetuning-results.md, session 4).
+    validation_criterion: str = param("mean", "score of a policy on the validation episodes: mean return "
+                                      "(mean), or mean over episodes of return / |return of the run's "
+                                      "first policy| (relative: every episode weighs alike)",
+                                      choices=("mean", "relative"))
     checkpoint_every: int = param(10, "iterations between checkpoints (replay is saved every iteration)",
                                   low=1)
 

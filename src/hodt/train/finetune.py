@@ -19,9 +19,11 @@ buffer, the return target, any update or the model selection.
 
 Model selection: the same rollout plays ``validation_episodes`` greedy episodes of their own seed
 purpose (disjoint from evaluation and exploration by construction). With
-``select_on_validation``, model.pt is the policy with the best mean validation return over every
-policy the run played (the pretrained one first) and the last one; summary.json holds the scores
-of the kept policy ("final"), of the last policy ("last") and which was kept ("selected").
+``select_on_validation``, model.pt is the policy with the best validation score over every policy
+the run played (the pretrained one first) and the last one. ``validation_criterion`` scores the
+mean return, or the per-episode return relative to the run's first policy, averaged. summary.json
+holds the scores of the kept policy ("final"), of the last policy ("last") and which was kept
+("selected").
 
 The return target starts at the pretrained policy's (the dataset's top-quartile episode return,
 Sec. II-B) and, with ``running_max_target``, becomes the running maximum of the exploratory
@@ -300,14 +302,23 @@ class FineTuner:
         self.critic_optimizer.load_state_dict(state["critic_optimizer"])
 
 
-def _validation_return(model, config: Config, scenario_name: str, target: float, keys, device) -> float:
-    """Mean per-agent return of the greedy policy on the validation episodes."""
+def _validation_returns(model, config: Config, scenario_name: str, target: float, keys, device) -> list:
+    """Per-agent mean return of the greedy policy on each validation episode."""
     env = SCENARIOS[scenario_name].make_env(config, "validation", config.finetune.seed, keys, device)
     was_training = model.training
     with rollout_threads(device):
         result = rollout(env, DecisionTransformerPolicy(model, target))
     model.train(was_training)
-    return float(result.returns.double().mean())
+    return result.returns.double().mean(dim=-1).tolist()
+
+
+def validation_score(returns: list, reference: list, criterion: str) -> float:
+    """Higher is better. ``mean``: the mean return, dominated by the heaviest episode (returns are
+    negative and scale with the load); ``relative``: the mean over episodes of return / |reference
+    return|, the reference being the run's first policy, so that every episode weighs alike."""
+    if criterion == "mean":
+        return float(np.mean(returns))
+    return float(np.mean([r / max(abs(ref), 1e-12) for r, ref in zip(returns, reference, strict=True)]))
 
 
 def lambda_rl_at(f, iteration: int) -> float:
@@ -471,9 +482,10 @@ def finetune(
     target = initial_target
     metrics: list[dict] = []
     first_iteration = 1
-    # the policy with the best mean validation return so far: which one, its scores, its weights
+    # the policy with the best validation score so far: which one, its scores, its weights
     selected: dict | None = None
     selected_weights: dict | None = None
+    validation_reference: list | None = None  # per-episode validation returns of the first policy
     if resume:
         saved_state = checkpoint.load(checkpoint_path)
         tuner.load_state_dict(saved_state["tuner"])
@@ -482,6 +494,7 @@ def finetune(
         target = saved_state["target_return"]
         first_iteration = saved_state["iteration"] + 1
         selected, selected_weights = saved_state["selected"], saved_state["selected_weights"]
+        validation_reference = saved_state.get("validation_reference")  # absent before session 5
         metrics = [
             json.loads(line)
             for line in (run_dir / "metrics.jsonl").read_text().splitlines()
@@ -545,15 +558,17 @@ def finetune(
             explored_return = record["returns"][0].double()
             evaluation = delay_stats(_select(record["delays"], eval_rows))
             eval_return = float(record["returns"][eval_rows].double().mean())
-            validation_return = (
-                float(record["returns"][validation_rows].double().mean()) if validation_rows else None
-            )
-            if validation_return is not None and (
-                selected is None or validation_return > selected["validation_return"]
-            ):
+            validation_returns = record["returns"][validation_rows].double().mean(dim=-1).tolist()
+            validation_return = float(np.mean(validation_returns)) if validation_rows else None
+            score = None
+            if validation_rows:
+                validation_reference = validation_reference or validation_returns
+                score = validation_score(validation_returns, validation_reference, f.validation_criterion)
+            if score is not None and (selected is None or score > selected["validation_score"]):
                 # the updates of this iteration come below: the weights are still those that played
                 selected = {"policy_iteration": iteration - 1, "validation_return": validation_return,
-                            "target_return": target, "eval": {"return": eval_return, **evaluation}}
+                            "validation_score": score, "target_return": target,
+                            "eval": {"return": eval_return, **evaluation}}
                 selected_weights = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
             if f.running_max_target:
                 target = max(target, float(explored_return.mean()))
@@ -580,6 +595,8 @@ def finetune(
                 "eval_p99_ms": evaluation["p99_ms"],
                 "eval_delivered": evaluation["delivered"],
                 "validation_return": validation_return,
+                "validation_returns": validation_returns,
+                "validation_score": score,
                 "critic_loss": float(np.mean(critic_losses)) if critic_losses else None,
                 "ce": mean("ce"),
                 "rl_loss": mean("rl_loss"),
@@ -606,6 +623,7 @@ def finetune(
                         "iteration": iteration,
                         "selected": selected,
                         "selected_weights": selected_weights,
+                        "validation_reference": validation_reference,
                     },
                     checkpoint_path,
                 )
@@ -617,11 +635,13 @@ def finetune(
     final = evaluate_model(model, config, scenario_name, target, device)
     stage = "finetuned" if pretrained is not None else "scratch"
     if validation_keys:
-        final_validation = _validation_return(model, config, scenario_name, target, validation_keys, device)
-        final["validation_return"] = final_validation
-        if selected is None or final_validation > selected["validation_return"]:
-            selected = {"policy_iteration": f.iterations, "validation_return": final_validation,
-                        "target_return": target, "eval": final}
+        returns = _validation_returns(model, config, scenario_name, target, validation_keys, device)
+        final_score = validation_score(returns, validation_reference or returns, f.validation_criterion)
+        final["validation_return"] = float(np.mean(returns))
+        final["validation_score"] = final_score
+        if selected is None or final_score > selected["validation_score"]:
+            selected = {"policy_iteration": f.iterations, "validation_return": final["validation_return"],
+                        "validation_score": final_score, "target_return": target, "eval": final}
             selected_weights = None
     last, saved_target = final, target
     if f.select_on_validation and selected_weights is not None:

@@ -265,3 +265,19 @@ def test_quantize_power_half_minimum_threshold():
     assert quantize_power(power, levels).tolist() == [0, 0, 0, 1, 1, 1]
     # batched shape is kept
     assert quantize_power(power.reshape(2, 3), levels).shape == (2, 3)
+
+
+def test_batched_matvec_numpy_and_torch_paths_agree():
+    from hodt.baselines.wmmse import batched_matvec
+
+    generator = torch.Generator().manual_seed(0)
+    matrices = torch.rand(3, 5, 7, 7, generator=generator, dtype=torch.float64)
+    vectors = torch.rand(3, 5, 7, generator=generator, dtype=torch.float64)
+    expected = torch.einsum("...kj,...j->...k", matrices, vectors)
+    threads = torch.get_num_threads()
+    try:
+        for count in (1, 2):  # one thread: NumPy's stacked matmul; more: PyTorch's
+            torch.set_num_threads(count)
+            assert torch.allclose(batched_matvec(matrices, vectors), expected, rtol=1e-14, atol=0)
+    finally:
+        torch.set_num_threads(threads)

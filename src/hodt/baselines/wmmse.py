@@ -22,12 +22,18 @@ from hodt.errors import UserError
 def batched_matvec(matrices: torch.Tensor, vectors: torch.Tensor) -> torch.Tensor:
     """matrices [..., m, n] @ vectors [..., n] -> [..., m].
 
-    On a CPU this goes through NumPy's stacked matmul, which beats PyTorch's batched GEMM on many
-    tiny matrices (256 problems of 19 x 19 in float64, measured on the 2-core development machine:
-    29 against 52 us with one thread, 30 against 30-45 us with two); elsewhere through PyTorch.
+    On a CPU with one intra-op thread this goes through NumPy's stacked matmul, which beats
+    PyTorch's batched GEMM on many tiny matrices; with more threads PyTorch's, which spreads the
+    batch over them. Measured with ``benchmarks/wmmse_speed.py`` (256 problems of 19 links, float64,
+    2-core machine, idle): one thread 22.7k slot-solves/s against 17.9k; two threads 20.6k
+    through NumPy against 24.8k through PyTorch.
     """
-    if matrices.device.type == "cpu" and not (matrices.requires_grad or vectors.requires_grad) and (
-        matrices.dtype == vectors.dtype and matrices.dtype in (torch.float32, torch.float64)
+    if (
+        matrices.device.type == "cpu"
+        and torch.get_num_threads() == 1
+        and not (matrices.requires_grad or vectors.requires_grad)
+        and matrices.dtype == vectors.dtype
+        and matrices.dtype in (torch.float32, torch.float64)
     ):
         return torch.from_numpy(np.matmul(matrices.numpy(), vectors.numpy()[..., None])[..., 0])
     return matrices.matmul(vectors.unsqueeze(-1)).squeeze(-1)

@@ -385,7 +385,7 @@ def test_selection_keeps_the_policy_with_the_best_validation_score(pretrained, t
     for m in metrics:  # the logged score is the criterion applied to the logged returns
         assert m["validation_return"] == pytest.approx(np.mean(m["validation_returns"]), rel=1e-12)
         by_hand = (np.mean(m["validation_returns"]) if criterion == "mean" else
-                   np.mean([r / abs(q) for r, q in zip(m["validation_returns"], reference)]))
+                   np.mean([r / abs(q) for r, q in zip(m["validation_returns"], reference, strict=True)]))
         assert m["validation_score"] == pytest.approx(by_hand, rel=1e-12)
     if criterion == "relative":
         assert metrics[0]["validation_score"] == pytest.approx(-1.0)
@@ -400,7 +400,8 @@ def test_selection_keeps_the_policy_with_the_best_validation_score(pretrained, t
     assert again["mean_ms"] == pytest.approx(summary["final"]["mean_ms"], rel=1e-9)
     keys = [("validation", 0, j) for j in range(2)]
     returns = _validation_returns(model, config, "power", state["target_return"], keys, "cpu")
-    assert validation_score(returns, reference, criterion) == pytest.approx(selected["validation_score"], rel=1e-9)
+    score = validation_score(returns, reference, criterion)
+    assert score == pytest.approx(selected["validation_score"], rel=1e-9)
     if selected["policy_iteration"] == 0:  # nothing beat the pretrained policy: it is kept unchanged
         start, _ = load_policy(pretrained["power"] / "model.pt")
         assert all(torch.equal(v, model.state_dict()[k]) for k, v in start.state_dict().items())
@@ -412,7 +413,8 @@ def test_relative_validation_score_weighs_every_episode_alike():
     reference = [-100.0, -10_000.0]  # a light and a heavy drop
     lighter_heavy = [-100.0, -9_000.0]  # 10% better on the heavy drop only
     lighter_light = [-50.0, -10_000.0]  # 50% better on the light drop only
-    assert validation_score(lighter_heavy, reference, "mean") > validation_score(lighter_light, reference, "mean")
+    mean_heavy, mean_light = (validation_score(r, reference, "mean") for r in (lighter_heavy, lighter_light))
+    assert mean_heavy > mean_light
     assert validation_score(lighter_light, reference, "relative") == pytest.approx(-0.75)
     assert validation_score(lighter_heavy, reference, "relative") == pytest.approx(-0.95)
 

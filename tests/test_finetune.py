@@ -333,6 +333,21 @@ def test_resume_after_interruption_is_exact(pretrained, finished, tmp_path, monk
         assert torch.equal(value, cb["tuner"]["critics"][name]), name
 
 
+def test_a_finished_run_extended_with_more_iterations_equals_the_longer_run(pretrained, finished, tmp_path):
+    run_a, _ = finished  # 4 iterations
+    run_b = tmp_path / "short"
+    finetune(tiny_config(**{"finetune.iterations": 2}), run_b, "cpu", pretrained=pretrained["power"])
+    with pytest.raises(Exception, match="cannot shorten"):
+        finetune(tiny_config(**{"finetune.iterations": 1}), run_b, "cpu", pretrained=pretrained["power"],
+                 resume=True)
+    summary = finetune(tiny_config(), run_b, "cpu", pretrained=pretrained["power"], resume=True)
+    assert summary["iterations"] == 4
+    assert without_wall_clock(rows(run_a)) == without_wall_clock(rows(run_b))
+    a, b = actor_weights(run_a), actor_weights(run_b)
+    assert all(torch.equal(a[name], b[name]) for name in a)
+    assert json.loads((run_b / "config.json").read_text())["config"]["finetune"]["iterations"] == 4
+
+
 def test_resume_with_another_config_is_refused(pretrained, finished):
     run, _ = finished
     with pytest.raises(Exception, match="different config"):

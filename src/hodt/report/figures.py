@@ -11,7 +11,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 
-def _save(fig, path: Path) -> None:
+def save_figure(fig, path: Path) -> None:
+    """Write atomically (a reader never sees a half-written figure) and close the figure."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.stem + ".tmp" + path.suffix)
     fig.savefig(tmp, dpi=150, bbox_inches="tight")
@@ -46,7 +47,7 @@ def delay_distribution(
     ax.set_title(title)
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
-    _save(fig, path)
+    save_figure(fig, path)
 
 
 def beam_deployment(config, seed: int, path: Path) -> None:
@@ -88,7 +89,7 @@ def beam_deployment(config, seed: int, path: Path) -> None:
     ax.set_title(f"beam ring: {config.aps} APs, {config.sector_width_deg:.0f} deg sectors, "
                  f"{config.beams} beams (AP 0 shown), users: {config.users}")
     ax.grid(True, alpha=0.3)
-    _save(fig, path)
+    save_figure(fig, path)
 
 
 def learning_curve(metrics: list[dict], dataset_return: float | None, path: Path, *, title: str,
@@ -118,4 +119,4 @@ def learning_curve(metrics: list[dict], dataset_return: float | None, path: Path
     left.legend(lines[0] + more[0], lines[1] + more[1], fontsize=8, loc="lower right")
     left.set_title(title)
     left.grid(True, alpha=0.3)
-    _save(fig, path)
+    save_figure(fig, path)

@@ -460,11 +460,18 @@ def finetune(
     if resume:
         saved_identity = json.loads((run_dir / "config.json").read_text())
         current = json.loads(json.dumps(identity))
-        # the reproduction's dataset list is not an input of fine-tuning
+        # The reproduction's dataset list is not an input of fine-tuning, and a run may be extended:
+        # resumed with more iterations, it continues exactly as a run started with that many.
         for entry in (saved_identity, current):
             entry["config"].pop("reproduce", None)
+            entry["config"]["finetune"].pop("iterations", None)
         if saved_identity != current:
             raise UserError(f"--resume: {run_dir} was started with a different config or source")
+        done = checkpoint.load(checkpoint_path)["iteration"]
+        if f.iterations < done:
+            raise UserError(f"--resume: {run_dir} has run {done} iterations; finetune.iterations = "
+                            f"{f.iterations} cannot shorten it")
+        checkpoint.write_json(identity, run_dir / "config.json")
     else:
         run_dir.mkdir(parents=True, exist_ok=True)
         checkpoint.write_json(identity, run_dir / "config.json")

@@ -534,3 +534,22 @@ def test_held_out_diagnostic_scores_every_method_on_the_same_episodes(
     pooled = evaluate_model(model, config, "power", state["target_return"], "cpu")["mean_ms"]
     assert methods["pt"]["pooled"] == pytest.approx(pooled, rel=1e-9)
     assert all(len(row["episodes"]) == 3 for row in methods.values())
+
+
+def test_compare_runs_diagnostic_draws_and_tabulates_every_run(finished, tmp_path, capsys, monkeypatch):
+    import runpy
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).parents[1] / "diagnostics" / "compare_runs.py"
+    run, summary = finished
+    figure = tmp_path / "compare.png"
+    argv = [str(script), "--out", str(figure), "--window", "2", "--run", f"a={run}", "--run", f"b={run}"]
+    monkeypatch.setattr(sys, "argv", argv)
+    runpy.run_path(str(script), run_name="__main__")
+    result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert figure.stat().st_size > 0 and list(result["runs"]) == ["a", "b"]
+    assert result["runs"]["a"]["last_ms"] == pytest.approx(summary["last"]["mean_ms"])
+    assert result["runs"]["a"]["kept_iteration"] is None  # this run keeps the last policy
+    rolled = runpy.run_path(str(script))["rolling_median"]([3.0, 1.0, None, 5.0], 2)
+    assert rolled.tolist() == [3.0, 2.0, 1.0, 5.0]

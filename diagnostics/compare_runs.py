@@ -39,8 +39,7 @@ def relative_validation(rows: list[dict]) -> list[float] | None:
         return None  # no validation episodes
     if rows[0].get("validation_returns"):
         reference = rows[0]["validation_returns"]
-        return [float(np.mean([r / abs(q) for r, q in zip(row["validation_returns"], reference, strict=True)]))
-                for row in rows]
+        return [float(np.mean(np.array(row["validation_returns"]) / np.abs(reference))) for row in rows]
     return [row["validation_return"] / abs(rows[0]["validation_return"]) for row in rows]
 
 

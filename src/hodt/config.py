@@ -179,13 +179,14 @@ class FinetuneConfig:
     # docs/finetuning-results.md.
     lambda_kl: float = param(0.0, "weight of KL(pi_initial || pi), a trust region around the pretrained "
                              "policy (0: off); power: 1 (SCENARIO_DEFAULTS)", low=0.0)
-    validation_episodes: int = param(2, "greedy validation episodes rolled out with every iteration, "
+    validation_episodes: int = param(4, "greedy validation episodes rolled out with every iteration, "
                                      "disjoint from the evaluation and exploration episodes (0: none)", low=0)
     select_on_validation: bool = param(True, "model.pt is the policy with the best mean validation return "
                                        "seen, the pretrained one included (False: the last policy)")
     # Measured: with 4 validation episodes the mean return was -3525 against -872 with 2; the
-    # heaviest drop decided the selection alone (docs/finetuning-results.md, session 4).
-    validation_criterion: str = param("mean", "score of a policy on the validation episodes: mean return "
+    # heaviest drop decided the selection alone. Relative with 4 episodes kept the PA expert at
+    # +1.7% on the common episode, mean with 2 at +4.0% (docs/finetuning-results.md, session 5).
+    validation_criterion: str = param("relative", "score of a policy on the validation episodes: mean return "
                                       "(mean), or mean over episodes of return / |return of the run's "
                                       "first policy| (relative: every episode weighs alike)",
                                       choices=("mean", "relative"))

@@ -106,7 +106,7 @@ def learning_curve(metrics: list[dict], dataset_return: float | None, path: Path
     if dataset_return is not None and np.isfinite(dataset_return):  # none when trained from scratch
         left.axhline(dataset_return, color="k", ls="--", lw=1.2, label="dataset average return")
     if selected is not None:
-        left.axvline(selected, color="C2", ls="-.", lw=1.2, label="kept (best validation return)")
+        left.axvline(selected, color="C2", ls="-.", lw=1.2, label="kept (best validation score)")
     left.set_xlabel(x_label)
     left.set_ylabel("average episode return (per agent)")
     right = left.twinx()

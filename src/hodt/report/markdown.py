@@ -38,7 +38,7 @@ def _kept(policies: dict) -> list[str]:
     for quality, kept in policies.items():
         if kept["model"] == "selected":
             lines.append(
-                f"- Fine-tuned {quality}: the policy with the best validation return, after "
+                f"- Fine-tuned {quality}: the policy with the best validation score, after "
                 f"{kept['policy_iteration']} of {kept['iterations']} iterations (0: the pretrained policy); "
                 f"the last policy scores {_ms(kept['last_mean_ms'])} ms on the evaluation episode."
             )

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from hodt.report.figures import plt, save_figure
+from hodt.train.finetune import validation_score
 
 
 def rolling_median(values: list[float], window: int) -> np.ndarray:
@@ -39,7 +40,7 @@ def relative_validation(rows: list[dict]) -> list[float] | None:
         return None  # no validation episodes
     if rows[0].get("validation_returns"):
         reference = rows[0]["validation_returns"]
-        return [float(np.mean(np.array(row["validation_returns"]) / np.abs(reference))) for row in rows]
+        return [validation_score(row["validation_returns"], reference, "relative") for row in rows]
     return [row["validation_return"] / abs(rows[0]["validation_return"]) for row in rows]
 
 

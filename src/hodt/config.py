@@ -181,8 +181,9 @@ class FinetuneConfig:
                              "policy (0: off); power: 1 (SCENARIO_DEFAULTS)", low=0.0)
     validation_episodes: int = param(4, "greedy validation episodes rolled out with every iteration, "
                                      "disjoint from the evaluation and exploration episodes (0: none)", low=0)
-    select_on_validation: bool = param(True, "model.pt is the policy with the best mean validation return "
-                                       "seen, the pretrained one included (False: the last policy)")
+    select_on_validation: bool = param(True, "model.pt is the policy with the best validation score "
+                                       "(validation_criterion) seen, the pretrained one included (False: "
+                                       "the last policy)")
     # Measured: with 4 validation episodes the mean return was -3525 against -872 with 2; the
     # heaviest drop decided the selection alone. Relative with 4 episodes kept the PA expert at
     # +1.7% on the common episode, mean with 2 at +4.0% (docs/finetuning-results.md, session 5).

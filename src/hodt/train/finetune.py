@@ -467,7 +467,8 @@ def finetune(
             entry["config"]["finetune"].pop("iterations", None)
         if saved_identity != current:
             raise UserError(f"--resume: {run_dir} was started with a different config or source")
-        done = checkpoint.load(checkpoint_path)["iteration"]
+        saved_state = checkpoint.load(checkpoint_path)
+        done = saved_state["iteration"]
         if f.iterations < done:
             raise UserError(f"--resume: {run_dir} has run {done} iterations; finetune.iterations = "
                             f"{f.iterations} cannot shorten it")
@@ -494,7 +495,6 @@ def finetune(
     selected_weights: dict | None = None
     validation_reference: list | None = None  # per-episode validation returns of the first policy
     if resume:
-        saved_state = checkpoint.load(checkpoint_path)
         tuner.load_state_dict(saved_state["tuner"])
         generator.set_state(saved_state["sampler_rng"])
         torch.set_rng_state(saved_state["torch_rng"])

@@ -21,22 +21,11 @@ import argparse
 import json
 from pathlib import Path
 
-import numpy as np
-import torch
-
 from hodt import config as configuration
-from hodt.evaluate.rollout import rollout
-from hodt.models.dt_policy import DecisionTransformerPolicy, rollout_threads
+from hodt.evaluate.held_out import compare, score_baseline, score_run
+from hodt.report.claims import percent
 from hodt.scenarios import SCENARIOS
 from hodt.train.pretrain import load_policy
-
-
-def scores(delays, episodes: int) -> dict:
-    """Each episode's mean delay (ms; None where nothing was delivered) and the pooled mean."""
-    ms = delays.delay_s.double() * 1e3
-    per_episode = [ms[delays.episode == e] for e in range(episodes)]
-    return {"episodes": [float(m.mean()) if m.numel() else None for m in per_episode],
-            "pooled": float(ms.mean())}
 
 
 def main() -> None:
@@ -53,33 +42,23 @@ def main() -> None:
     config = configuration.from_dict(configuration.Config, json.loads(first_state["config"]))
     scenario = SCENARIOS[first_state["scenario"]]
 
-    def env():
-        return scenario.make_env(config, "evaluation", args.seed, range(args.episodes), "cpu")
-
     table: dict[str, dict] = {}
-    with rollout_threads("cpu"), torch.no_grad():
-        for name, folder in runs.items():
-            model, state = load_policy(Path(folder) / "model.pt")
-            result = rollout(env(), DecisionTransformerPolicy(model, state["target_return"]))
-            table[name] = scores(result.delays, args.episodes)
-        for name in filter(None, args.baselines.split(",")):
-            e = env()
-            result = rollout(e, scenario.make_policy(name, e, config, args.seed))
-            table[name] = scores(result.delays, args.episodes)
+    for name, folder in runs.items():
+        table[name] = score_run(Path(folder) / "model.pt", config, scenario, args.seed, args.episodes, "cpu")
+    for name in filter(None, args.baselines.split(",")):
+        table[name] = score_baseline(config, scenario, name, args.seed, args.episodes, "cpu")
 
-    reference = np.array(table[next(iter(runs))]["episodes"], dtype=float)
+    reference = table[next(iter(runs))]
     for row in table.values():
-        change = np.array(row["episodes"], dtype=float) / reference - 1
-        row["median_change"] = float(np.nanmedian(change))
-        row["episodes_better"] = int(np.sum(change < 0))
+        row.update(compare(row, reference))
 
     header = " | ".join(f"ep {e}" for e in range(args.episodes))
     print(f"| method | {header} | pooled | median change vs {next(iter(runs))} | episodes better |")
     print("|---|" + "---:|" * (args.episodes + 3))
     for name, row in table.items():
         cells = " | ".join("n/a" if v is None else f"{v:.1f}" for v in row["episodes"])
-        print(f"| {name} | {cells} | {row['pooled']:.1f} | {100 * row['median_change']:+.1f}% | "
-              f"{row['episodes_better']}/{args.episodes} |")
+        print(f"| {name} | {cells} | {row['mean_ms']:.1f} | {percent(row['median_change'])} | "
+              f"{row['episodes_better']}/{row['episodes_compared']} |")
     print(json.dumps({"scenario": scenario.name, "seed": args.seed, "episodes": args.episodes,
                       "methods": table}))
 

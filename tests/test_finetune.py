@@ -532,7 +532,7 @@ def test_held_out_diagnostic_scores_every_method_on_the_same_episodes(
     model, state = load_policy(pretrained["power"] / "model.pt")
     config = tiny_config(**{"evaluation.seed": 7, "evaluation.episodes": 3})
     pooled = evaluate_model(model, config, "power", state["target_return"], "cpu")["mean_ms"]
-    assert methods["pt"]["pooled"] == pytest.approx(pooled, rel=1e-9)
+    assert methods["pt"]["mean_ms"] == pytest.approx(pooled, rel=1e-9)
     assert all(len(row["episodes"]) == 3 for row in methods.values())
 
 

@@ -37,6 +37,7 @@ TINY = {
     "reproduce.beam_episodes": 2,
     "baselines.wmmse_max_iters": 10,
     "baselines.descent_max_sweeps": 3,
+    "reproduce.held_out_episodes": 3,
 }
 STAGES = [
     "baselines",
@@ -46,6 +47,7 @@ STAGES = [
     "pretrain-medium",
     "finetune-expert",
     "finetune-medium",
+    "held-out",
 ]
 
 
@@ -99,6 +101,47 @@ def test_every_artifact_and_the_results_shape(power_run):
         assert f"after {kept['policy_iteration']} of 3 iterations" in report
 
 
+def test_held_out_rows_equal_independent_scoring_and_their_comparisons_recount(power_run):
+    out, results = power_run
+    held_out = results["held_out"]
+    assert (held_out["seed"], held_out["episodes"]) == (100, 3)
+    assert list(held_out["methods"]) == list(results["methods"])
+    folder = next((out / "stages").glob("finetune-medium-*"))
+    assert main(["evaluate", "--run", str(folder), "--out", str(out / "held"), "--seed", "100",
+                 "--episodes", "3"]) == 0
+    evaluated = json.loads((out / "held" / "evaluation.json").read_text())
+    alone = evaluated["methods"]["dt_finetuned_delayed_wmmse"]
+    finetuned = held_out["methods"]["dt_finetuned_medium"]
+    assert finetuned["mean_ms"] == pytest.approx(alone["mean_ms"], rel=1e-12)
+    assert finetuned["delivered"] == alone["delivered"] and len(finetuned["episodes"]) == 3
+    assert main(["baselines", "power", "--seed", "100", "--episodes", "3", "--out", str(out / "held"),
+                 *[arg for key, value in TINY.items() for arg in ("--set", f"{key}={value}")]]) == 0
+    baselines = json.loads((out / "held" / "baselines.json").read_text())["methods"]
+    for name in ("full_power", "wmmse", "delayed_wmmse"):
+        assert held_out["methods"][name]["mean_ms"] == pytest.approx(baselines[name]["mean_ms"], rel=1e-12)
+        assert held_out["methods"][name]["reference"] is None
+    pretrained = held_out["methods"]["dt_pretrained_medium"]
+    assert finetuned["reference"] == "dt_pretrained_medium"
+    assert pretrained["reference"] == "delayed_wmmse"
+    changes = [a / b - 1 for a, b in zip(finetuned["episodes"], pretrained["episodes"], strict=True)]
+    assert finetuned["median_change"] == pytest.approx(sorted(changes)[1])
+    assert finetuned["episodes_better"] == sum(c < 0 for c in changes)
+    claim = next(c for c in results["claims"] if c["text"].startswith("fine-tuned (Medium) below"))
+    assert claim["held_out"] == pytest.approx(finetuned["mean_ms"] / pretrained["mean_ms"] - 1)
+    assert claim["held_out_holds"] == (claim["held_out"] <= 0)
+    report = (out / "report.md").read_text()
+    assert "## Held-out episodes" in report and "evaluation seed 100" in report
+
+
+def test_no_held_out_episodes_no_section(power_run):
+    out, first = power_run  # every other stage is cached
+    results = reproduce("power", tiny(**{"reproduce.held_out_episodes": 0}), 0, out, "cpu",
+                        preset="tiny", show_progress=False)
+    assert "held_out" not in results and "held-out" not in results["wall_seconds"]
+    assert "held_out" not in results["claims"][0] and results["methods"] == first["methods"]
+    assert "Held-out episodes" not in (out / "report.md").read_text()
+
+
 def test_dt_rows_equal_hodt_evaluate_on_the_stage_runs(power_run, capsys):
     out, results = power_run
     folder = next((out / "stages").glob("finetune-medium-*"))
@@ -116,6 +159,11 @@ def test_a_second_run_skips_every_stage_and_a_change_reruns_only_downstream(powe
         "power", tiny(**{"finetune.lambda_rl": 0.5}), 0, out, "cpu", preset="tiny", show_progress=False
     )
     assert changed["cached_stages"] == STAGES[:5]  # baselines, datasets and pretraining reused
+    # the held-out episodes feed no training stage: changing them reruns only their scoring
+    fewer = reproduce(
+        "power", tiny(**{"reproduce.held_out_episodes": 2}), 0, out, "cpu", preset="tiny", show_progress=False
+    )
+    assert fewer["cached_stages"] == STAGES[:-1] and fewer["methods"] == first["methods"]
     assert changed["methods"]["dt_pretrained_medium"] == first["methods"]["dt_pretrained_medium"]
 
 
@@ -149,7 +197,7 @@ def test_chains_run_apart_then_a_last_call_writes_the_same_report(power_run, tmp
         assert list(chain["wall_seconds"]) == stages
     assert not (tmp_path / "report.md").exists()
     final = reproduce("power", tiny(), 0, tmp_path, "cpu", preset="tiny", show_progress=False)
-    assert final["cached_stages"] == STAGES[1:]  # only the baselines were left
+    assert final["cached_stages"] == STAGES[1:-1]  # the chains leave the baselines and held-out
     assert final["methods"] == whole["methods"]
 
 
@@ -171,6 +219,7 @@ def test_beam_reproduction_and_cli(tmp_path, capsys):
         (["reproduce", "power", "--set", "reproduce.power_expert=max_gain"], "reproduce.power_expert"),
         (["sweep", "power", "--seeds", "0"], "--seeds"),
         (["reproduce", "power", "--only", "novice"], "--only"),
+        (["reproduce", "power", "--set", "reproduce.held_out_seed=4"], "reproduce.held_out_seed"),
     ],
 )
 def test_bad_inputs_exit_2(args, needle, tmp_path, capsys):

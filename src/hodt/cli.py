@@ -313,8 +313,12 @@ def reproduce(
     )
     for claim in results["claims"]:
         mark = "yes" if claim["holds"] else "no "
+        held_out = ""
+        if "held_out" in claim:
+            there = "holds" if claim["held_out_holds"] else "fails"
+            held_out = f"; held-out episodes {percent(claim['held_out'])}, {there}"
         Console().print(
-            f"[{mark}] {claim['text']}: {percent(claim['ours'])} (paper {percent(claim['paper'])})",
+            f"[{mark}] {claim['text']}: {percent(claim['ours'])} (paper {percent(claim['paper'])}){held_out}",
             markup=False,
         )
     Console(stderr=True).print(f"wrote {out / 'report.md'} and {out / 'results.json'}")

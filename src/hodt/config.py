@@ -197,7 +197,8 @@ class FinetuneConfig:
 
 @dataclass(frozen=True)
 class ReproduceConfig:
-    """The offline datasets ``hodt reproduce`` collects (paper Sec. IV-A, IV-B)."""
+    """The offline datasets ``hodt reproduce`` collects (paper Sec. IV-A, IV-B), and the further
+    held-out episodes its report scores every method on."""
 
     power_expert: str = param("wmmse", "power: behavior policy of the expert dataset (ideal WMMSE)")
     power_medium: str = param("delayed_wmmse", "power: behavior policy of the medium dataset")
@@ -205,6 +206,12 @@ class ReproduceConfig:
     beam_expert: str = param("coordinate_descent", "beam: behavior policy of the expert dataset")
     beam_medium: str = param("max_gain", "beam: behavior policy of the medium dataset")
     beam_episodes: int = param(10, "beam: episodes per dataset", low=1)
+    # Beside the paper's one common episode, the report scores every method on further episodes:
+    # on the common one, a fine-tuned policy can lose where it gains on typical drops
+    # (docs/finetuning-results.md, session 4). Held here, not in ``evaluation``, because they feed
+    # no training stage: changing them reruns nothing but this scoring.
+    held_out_seed: int = param(100, "evaluation seed of the report's further held-out episodes", low=0)
+    held_out_episodes: int = param(8, "further held-out episodes every method plays (0: none)", low=0)
 
 
 @dataclass(frozen=True)

@@ -47,14 +47,59 @@ def _kept(policies: dict) -> list[str]:
     return lines + [""] if lines else []
 
 
+def _yes(holds) -> str:
+    return "yes" if holds else "no"
+
+
 def _claims(claims: list[dict]) -> list[str]:
+    if claims and "held_out" in claims[0]:
+        lines = ["| claim | ours | holds | ours, held-out episodes | holds there | paper |",
+                 "|---|---:|:---:|---:|:---:|---:|"]
+        for claim in claims:
+            lines.append(
+                f"| {claim['text']} | {percent(claim['ours'])} | {_yes(claim['holds'])} | "
+                f"{percent(claim['held_out'])} | {_yes(claim['held_out_holds'])} | "
+                f"{percent(claim['paper'])} |"
+            )
+        return lines
     lines = ["| claim | ours | paper | holds |", "|---|---:|---:|:---:|"]
     for claim in claims:
         lines.append(
             f"| {claim['text']} | {percent(claim['ours'])} | {percent(claim['paper'])} | "
-            f"{'yes' if claim['holds'] else 'no'} |"
+            f"{_yes(claim['holds'])} |"
         )
     return lines
+
+
+def _held_out(held_out: dict | None) -> list[str]:
+    if not held_out:
+        return []
+    n = held_out["episodes"]
+    lines = [
+        "## Held-out episodes",
+        "",
+        f"Every method again, on {n} further episodes (evaluation seed {held_out['seed']}, "
+        f"{held_out['slots']} slots each; none of them the common episode). Mean, p90 and p99 pool "
+        "every delivered packet of the episodes. The last two columns compare each episode's mean "
+        "delay with the reference's on the same episode: a fine-tuned DT with its pretrained start, "
+        "a pretrained DT with the baseline that generated its dataset.",
+        "",
+        "| method | mean (ms) | p90 (ms) | p99 (ms) | delivered | reference | median change per episode "
+        "| episodes lower |",
+        "|---|---:|---:|---:|---:|---|---:|---:|",
+    ]
+    for name, row in held_out["methods"].items():
+        reference = row.get("reference")
+        if reference is None:
+            versus = ["—", "—", "—"]
+        else:
+            versus = [LABELS.get(reference, reference), percent(row["median_change"]),
+                      f"{row['episodes_better']}/{row['episodes_compared']}"]
+        lines.append(
+            f"| {LABELS.get(name, name)} | {_ms(row['mean_ms'])} | {_ms(row['p90_ms'])} | "
+            f"{_ms(row['p99_ms'])} | {row['delivered']} | " + " | ".join(versus) + " |"
+        )
+    return lines + [""]
 
 
 def write_report(results: dict, config, stages: dict, delays: dict[str, np.ndarray], out: Path) -> None:
@@ -95,10 +140,13 @@ def write_report(results: dict, config, stages: dict, delays: dict[str, np.ndarr
         "",
         "## Claims",
         "",
-        "Relative changes of mean delay, ours beside the paper's.",
+        "Relative changes of mean delay, ours beside the paper's"
+        + (" (ours on the common episode, then pooled over the held-out episodes below)."
+           if results.get("held_out") else "."),
         "",
         *_claims(results["claims"]),
         "",
+        *_held_out(results.get("held_out")),
         "## Learning curves",
         "",
         "Offline pretraining (per epoch) and online fine-tuning (per iteration); return on the left axis, "

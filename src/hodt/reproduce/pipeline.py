@@ -30,9 +30,10 @@ from hodt.config import Config
 from hodt.data.dataset import collect, save
 from hodt.errors import UserError
 from hodt.evaluate.baselines import run_baselines
+from hodt.evaluate.held_out import compare, score_baseline, score_run
 from hodt.evaluate.rollout import delay_stats, load_delays, rollout, save_delays
 from hodt.models.dt_policy import DecisionTransformerPolicy, rollout_threads
-from hodt.progress import new_progress
+from hodt.progress import new_progress, stage_progress
 from hodt.report.claims import DT_METHODS, check_claims
 from hodt.scenarios import SCENARIOS
 from hodt.train import checkpoint
@@ -40,6 +41,12 @@ from hodt.train.finetune import finetune
 from hodt.train.pretrain import load_policy, pretrain
 
 QUALITIES = ("expert", "medium")
+# the report's name of each DT variant -> the stage whose model.pt it is
+DT_STAGES = {
+    f"dt_{label}_{quality}": f"{step}-{quality}"
+    for quality in QUALITIES
+    for step, label in (("pretrain", "pretrained"), ("finetune", "finetuned"))
+}
 
 
 def _key(inputs: dict) -> str:
@@ -147,6 +154,17 @@ def plan(config: Config, scenario_name: str, seed: int, root: Path) -> dict[str,
             }
         )
     stages["baselines"].place(root)
+    stages["held-out"] = Stage(
+        "held-out",
+        {
+            "scenario": scenario_name,
+            "section": section,
+            "baselines": baselines_cfg,
+            "seed": r.held_out_seed,
+            "episodes": r.held_out_episodes,
+            "runs": {name: stages[name].key for name in DT_STAGES.values()},
+        },
+    ).place(root)
     return stages
 
 
@@ -183,6 +201,12 @@ def reproduce(
         raise UserError(f"unknown scenario {scenario_name!r}; expected one of {', '.join(SCENARIOS)}")
     if only is not None and only not in QUALITIES:
         raise UserError(f"--only must be one of {', '.join(QUALITIES)}, got {only!r}")
+    held_out = config.reproduce.held_out_episodes > 0 and only is None
+    if held_out and config.reproduce.held_out_seed == config.evaluation.seed:
+        raise UserError(
+            f"config reproduce.held_out_seed={config.reproduce.held_out_seed} equals evaluation.seed: "
+            "the held-out episodes would replay the common evaluation episode"
+        )
     console = console or Console(stderr=True)
     config = seeded(config, seed)
     scenario = SCENARIOS[scenario_name]
@@ -191,7 +215,7 @@ def reproduce(
     qualities = QUALITIES if only is None else (only,)
     order = ([] if only else ["baselines"]) + [
         f"{step}-{q}" for step in ("collect", "pretrain", "finetune") for q in qualities
-    ]
+    ] + (["held-out"] if held_out else [])
     wall: dict[str, float] = {}
     cached: list[str] = []
     progress = new_progress(console) if show_progress else None
@@ -219,16 +243,14 @@ def reproduce(
         started = time.perf_counter()
         methods = json.loads((stages["baselines"].folder / "baselines.json").read_text())["methods"]
         delays = load_delays(stages["baselines"].folder / "delays.npz")
-        for quality in QUALITIES:
-            for step, label in (("pretrain", "pretrained"), ("finetune", "finetuned")):
-                folder = stages[f"{step}-{quality}"].folder
-                name = f"dt_{label}_{quality}"
-                if not (folder / "evaluation_delays.npz").is_file():
-                    stats, ms = evaluate_run(folder, config, device)
-                    checkpoint.write_json(stats, folder / "evaluation_stats.json")
-                    save_delays({name: ms}, folder / "evaluation_delays.npz")
-                methods[name] = json.loads((folder / "evaluation_stats.json").read_text())
-                delays[name] = load_delays(folder / "evaluation_delays.npz")[name]
+        for name, stage_name in DT_STAGES.items():
+            folder = stages[stage_name].folder
+            if not (folder / "evaluation_delays.npz").is_file():
+                stats, ms = evaluate_run(folder, config, device)
+                checkpoint.write_json(stats, folder / "evaluation_stats.json")
+                save_delays({name: ms}, folder / "evaluation_delays.npz")
+            methods[name] = json.loads((folder / "evaluation_stats.json").read_text())
+            delays[name] = load_delays(folder / "evaluation_delays.npz")[name]
         wall["evaluate"] = time.perf_counter() - started
         if progress:
             progress.advance(overall)
@@ -245,8 +267,35 @@ def reproduce(
         "wall_seconds": wall,
         "cached_stages": cached,
     }
+    if held_out:
+        results["held_out"] = held_out_results(stages["held-out"].folder, config, scenario_name)
+        again = check_claims(scenario_name, results["held_out"]["methods"])
+        for claim, on_held_out in zip(results["claims"], again, strict=True):
+            claim["held_out"], claim["held_out_holds"] = on_held_out["ours"], on_held_out["holds"]
     write_report(results, config, stages, delays, out)
     return results
+
+
+def reference_method(name: str, config: Config, scenario_name: str) -> str | None:
+    """What a method is compared with episode by episode: a fine-tuned DT with its pretrained
+    start, a pretrained DT with the baseline that generated its dataset; a baseline with nothing."""
+    for quality in QUALITIES:
+        if name == f"dt_finetuned_{quality}":
+            return f"dt_pretrained_{quality}"
+        if name == f"dt_pretrained_{quality}":
+            return getattr(config.reproduce, f"{scenario_name}_{quality}")
+    return None
+
+
+def held_out_results(folder: Path, config: Config, scenario_name: str) -> dict:
+    """The held-out stage's scores, each method with its episode-by-episode comparison."""
+    saved = json.loads((folder / "held_out.json").read_text())
+    for name, row in saved["methods"].items():
+        reference = reference_method(name, config, scenario_name)
+        row["reference"] = reference
+        if reference is not None:
+            row.update(compare(row, saved["methods"][reference]))
+    return saved
 
 
 def kept_policy(run_dir: Path) -> dict:
@@ -286,7 +335,9 @@ def _run_stage(
 ) -> None:
     kind, _, quality = stage.name.partition("-")
     folder = stage.folder
-    if kind == "baselines":
+    if stage.name == "held-out":
+        _score_held_out(stage, stages, config, scenario, device, console, progress)
+    elif kind == "baselines":
         run_baselines(config, scenario, list(scenario.methods), device, folder, console, progress=progress)
     elif kind == "collect":
         policy = stage.inputs["policy"]
@@ -333,3 +384,25 @@ def _run_stage(
         )
     else:  # a plan/stage-name mismatch is a bug, not a user error
         raise AssertionError(stage.name)
+
+
+def _score_held_out(stage: Stage, stages: dict[str, Stage], config: Config, scenario, device,
+                    console: Console, progress: Progress | None) -> None:
+    seed, episodes = stage.inputs["seed"], stage.inputs["episodes"]
+    slots = getattr(config, scenario.section).traffic.slots
+    scored: dict[str, dict] = {}
+    with stage_progress(console, progress) as progress:
+        for name in [*scenario.methods, *DT_STAGES]:
+            task = progress.add_task(f"held-out {name}", total=slots, status=f"{episodes} episodes")
+
+            def on_slot(slot, task=task):
+                progress.update(task, completed=slot)
+
+            if name in DT_STAGES:
+                model_path = stages[DT_STAGES[name]].folder / "model.pt"
+                scored[name] = score_run(model_path, config, scenario, seed, episodes, device, on_slot)
+            else:
+                scored[name] = score_baseline(config, scenario, name, seed, episodes, device, on_slot)
+            progress.remove_task(task)
+    summary = {"seed": seed, "episodes": episodes, "slots": slots, "methods": scored}
+    checkpoint.write_json(summary, stage.folder / "held_out.json")

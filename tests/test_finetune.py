@@ -420,6 +420,15 @@ def test_selection_keeps_the_policy_with_the_best_validation_score(pretrained, t
     if selected["policy_iteration"] == 0:  # nothing beat the pretrained policy: it is kept unchanged
         start, _ = load_policy(pretrained["power"] / "model.pt")
         assert all(torch.equal(v, model.state_dict()[k]) for k, v in start.state_dict().items())
+    if selected["policy_iteration"] == summary["iterations"]:  # the last policy is the kept one
+        assert not (run / "last").exists()
+    else:  # the last policy is saved beside the kept one, and scores what summary.json says
+        last, last_state = load_policy(run / "last" / "model.pt")
+        assert last_state["target_return"] == summary["target_return"]
+        scored = evaluate_model(last, config, "power", last_state["target_return"], "cpu")
+        assert scored["mean_ms"] == pytest.approx(summary["last"]["mean_ms"], rel=1e-9)
+        trained = torch.load(run / "checkpoint.pt", weights_only=True)["tuner"]["actor"]
+        assert all(torch.equal(v, last.state_dict()[k]) for k, v in trained.items())
 
 
 def test_relative_validation_score_weighs_every_episode_alike():

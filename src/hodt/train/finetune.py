@@ -32,7 +32,8 @@ episodes' returns; an episode's return is the mean over its agents of R_k(0) thr
 Run folder: config.json, metrics.jsonl, checkpoint.pt (networks, target networks, optimizers,
 target, RNG; every ``checkpoint_every`` iterations and at the end), replay/ (the online episodes of
 the buffer, one file per iteration), model.pt (the kept actor, loadable by ``hodt evaluate``),
-learning_curve.png, summary.json.
+last/model.pt (the last actor, when validation kept an earlier one), learning_curve.png,
+summary.json.
 """
 
 from __future__ import annotations
@@ -651,20 +652,17 @@ def finetune(
                         "validation_score": final_score, "target_return": target, "eval": final}
             selected_weights = None
     last, saved_target = final, target
+    policy_name = source["dataset_policy"]
+
+    def save(path: Path, target_return: float) -> None:
+        save_policy(model, path, target_return, scenario_name, policy_name, config, stage=stage,
+                    dataset_average_return=dataset_return)
+
     if f.select_on_validation and selected_weights is not None:
+        save(run_dir / "last" / "model.pt", target)  # so that `hodt evaluate --run RUN/last` scores it
         model.load_state_dict(selected_weights)
         final, saved_target = selected["eval"], selected["target_return"]
-    policy_name = source["dataset_policy"]
-    save_policy(
-        model,
-        run_dir / "model.pt",
-        saved_target,
-        scenario_name,
-        policy_name,
-        config,
-        stage=stage,
-        dataset_average_return=dataset_return,
-    )
+    save(run_dir / "model.pt", saved_target)
     from hodt.report.figures import learning_curve
 
     # row i was played by the policy after i - 1 iterations; the final policy gets its own point

@@ -8,10 +8,12 @@ neighbouring iterations). Bottom: the validation return relative to the run's fi
 runs that logged no per-episode returns; -1 is the pretrained policy, higher is better), whatever
 criterion the run selected with. A dot marks the iteration each run
 kept (``summary.json``). A table of kept and last delays is printed; the last line printed is one
-JSON object with the same numbers.
+JSON object with the same numbers. A run still going, or stopped early, has no summary.json: it
+is drawn as far as it got, with its last logged evaluation as its last delay and no kept policy;
+``--max-iterations N`` cuts every run at N the same way.
 
 Run:  uv run python diagnostics/compare_runs.py --out docs/figures/ablations.png \\
-          --run all=runs/ft_medium --run no_anchor=runs/ft_no_anchor [--window 15]
+          --run all=runs/ft_medium --run no_anchor=runs/ft_no_anchor [--window 15] [--max-iterations N]
 """
 
 from __future__ import annotations
@@ -44,16 +46,39 @@ def relative_validation(rows: list[dict]) -> list[float] | None:
     return [row["validation_return"] / abs(rows[0]["validation_return"]) for row in rows]
 
 
-def load_run(folder: Path) -> dict:
+def load_run(folder: Path, max_iterations: int | None = None) -> dict:
+    """metrics.jsonl's rows (those played by the policies after at most ``max_iterations`` updates)
+    and summary.json, None for a run still going or stopped early."""
     rows = [json.loads(line) for line in (folder / "metrics.jsonl").read_text().splitlines() if line.strip()]
-    summary = json.loads((folder / "summary.json").read_text())
+    if max_iterations is not None:
+        rows = [row for row in rows if row["policy_iteration"] <= max_iterations]
+    summary_path = folder / "summary.json"
+    summary = json.loads(summary_path.read_text()) if summary_path.is_file() else None
     return {"rows": rows, "summary": summary}
+
+
+def table_row(rows: list[dict], summary: dict | None, cut: bool) -> dict:
+    """Kept and last delays from summary.json; for an unfinished or cut run, no kept policy and
+    the last logged evaluation as the last policy's."""
+    if summary is None or cut:
+        return {"kept_iteration": None, "kept_ms": None, "last_iteration": rows[-1]["policy_iteration"],
+                "last_ms": rows[-1]["eval_mean_delay_ms"], "wall_s": rows[-1]["wall_seconds"]}
+    kept = summary["selected"]["policy_iteration"] if summary.get("model") == "selected" else None
+    return {"kept_iteration": kept, "kept_ms": summary["final"]["mean_ms"],
+            "last_iteration": summary["iterations"], "last_ms": summary["last"]["mean_ms"],
+            "wall_s": summary["wall_seconds"]}
+
+
+def _ms(value) -> str:
+    return "—" if value is None else f"{value:.1f}"
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--run", action="append", required=True, metavar="NAME=FOLDER",
-                        help="a finished `hodt finetune` run folder (repeatable)")
+                        help="a `hodt finetune` run folder, finished or not (repeatable)")
+    parser.add_argument("--max-iterations", type=int, default=None,
+                        help="compare only the first N iterations of every run")
     parser.add_argument("--out", required=True, type=Path, help="figure path (.png)")
     parser.add_argument("--window", type=int, default=15, help="iterations of the rolling median")
     parser.add_argument("--title", default="fine-tuning runs compared")
@@ -63,9 +88,11 @@ def main() -> None:
     runs = {}
     for item in args.run:
         name, sep, folder = item.partition("=")
-        if not sep or not (Path(folder) / "summary.json").is_file():
-            parser.error(f"--run {item}: expected NAME=FOLDER of a finished fine-tuning run")
-        runs[name] = load_run(Path(folder))
+        if not sep or not (Path(folder) / "metrics.jsonl").is_file():
+            parser.error(f"--run {item}: expected NAME=FOLDER of a fine-tuning run (with metrics.jsonl)")
+        runs[name] = load_run(Path(folder), args.max_iterations)
+        if not runs[name]["rows"]:
+            parser.error(f"--run {item}: no iteration logged yet")
 
     fig, (top, bottom) = plt.subplots(2, 1, figsize=(8, 6.5), sharex=True)
     table = {}
@@ -74,15 +101,15 @@ def main() -> None:
         played = [row["policy_iteration"] for row in rows]
         delay = rolling_median([row["eval_mean_delay_ms"] for row in rows], args.window)
         (line,) = top.plot(played, delay, label=name, linewidth=1.5)
-        kept = summary["selected"]["policy_iteration"] if summary.get("model") == "selected" else None
+        limit = args.max_iterations
+        cut = summary is not None and limit is not None and limit < summary["iterations"]
+        table[name] = table_row(rows, summary, cut)
+        kept = table[name]["kept_iteration"]
         if kept is not None and kept in played:
             top.plot(kept, delay[played.index(kept)], "o", color=line.get_color())
         relative = relative_validation(rows)
         if relative is not None:
             bottom.plot(played, rolling_median(relative, args.window), color=line.get_color(), linewidth=1.5)
-        table[name] = {"kept_iteration": kept, "kept_ms": summary["final"]["mean_ms"],
-                       "last_ms": summary["last"]["mean_ms"],
-                       "wall_s": summary["wall_seconds"]}
     top.set_ylabel(f"eval mean delay (ms), rolling median of {args.window}")
     top.invert_yaxis()  # up is better on both panels
     top.legend(fontsize=8)
@@ -92,11 +119,11 @@ def main() -> None:
     bottom.set_xlabel("iteration (policy after this many updates); dot: the kept policy")
     save_figure(fig, args.out)
 
-    print("| run | kept iteration | kept (ms) | last (ms) | wall (s) |")
-    print("|---|---:|---:|---:|---:|")
+    print("| run | kept iteration | kept (ms) | last iteration | last (ms) | wall (s) |")
+    print("|---|---:|---:|---:|---:|---:|")
     for name, row in table.items():
-        print(f"| {name} | {row['kept_iteration']} | {row['kept_ms']:.1f} | {row['last_ms']:.1f} | "
-              f"{row['wall_s']:.0f} |")
+        print(f"| {name} | {row['kept_iteration']} | {_ms(row['kept_ms'])} | {row['last_iteration']} | "
+              f"{_ms(row['last_ms'])} | {row['wall_s']:.0f} |")
     print(json.dumps({"figure": str(args.out), "runs": table}))
 
 

@@ -560,5 +560,20 @@ def test_compare_runs_diagnostic_draws_and_tabulates_every_run(finished, tmp_pat
     assert figure.stat().st_size > 0 and list(result["runs"]) == ["a", "b"]
     assert result["runs"]["a"]["last_ms"] == pytest.approx(summary["last"]["mean_ms"])
     assert result["runs"]["a"]["kept_iteration"] is None  # this run keeps the last policy
+    # a run stopped early (no summary.json) and a run cut by --max-iterations: no kept policy,
+    # the last logged evaluation as the last delay
+    stopped = tmp_path / "stopped"
+    stopped.mkdir()
+    (stopped / "metrics.jsonl").write_text("".join((run / "metrics.jsonl").read_text().splitlines(True)[:2]))
+    result = {}
+    for extra in (["--max-iterations", "0", "--run", f"cut={run}"], ["--run", f"stopped={stopped}"]):
+        monkeypatch.setattr(sys, "argv", [str(script), "--out", str(figure), *extra])
+        runpy.run_path(str(script), run_name="__main__")
+        result.update(json.loads(capsys.readouterr().out.strip().splitlines()[-1])["runs"])
+    first, second = rows(run)[:2]
+    assert result["cut"]["kept_ms"] is None and result["cut"]["last_iteration"] == 0
+    assert result["cut"]["last_ms"] == pytest.approx(first["eval_mean_delay_ms"])
+    assert result["stopped"]["last_iteration"] == second["policy_iteration"]
+    assert result["stopped"]["last_ms"] == pytest.approx(second["eval_mean_delay_ms"])
     rolled = runpy.run_path(str(script))["rolling_median"]([3.0, 1.0, None, 5.0], 2)
     assert rolled.tolist() == [3.0, 2.0, 1.0, 5.0]

@@ -44,7 +44,7 @@ def main() -> None:
 
     table: dict[str, dict] = {}
     for name, folder in runs.items():
-        table[name] = score_run(Path(folder) / "model.pt", config, scenario, args.seed, args.episodes, "cpu")
+        table[name] = score_run(Path(folder) / "model.pt", config, args.seed, args.episodes, "cpu")
     for name in filter(None, args.baselines.split(",")):
         table[name] = score_baseline(config, scenario, name, args.seed, args.episodes, "cpu")
 

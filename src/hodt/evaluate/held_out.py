@@ -14,13 +14,12 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import numpy as np
-import torch
 
 from hodt.config import Config
 from hodt.envs.traffic import PacketDelays
 from hodt.evaluate.rollout import delay_stats, rollout
 from hodt.models.dt_policy import DecisionTransformerPolicy, rollout_threads
-from hodt.scenarios import Scenario
+from hodt.scenarios import SCENARIOS, Scenario
 from hodt.train.pretrain import load_policy
 
 
@@ -39,15 +38,20 @@ def score_baseline(config: Config, scenario: Scenario, name: str, seed: int, epi
     return episode_scores(result.delays, episodes)
 
 
-def score_run(model_path, config: Config, scenario: Scenario, seed: int, episodes: int, device,
-              on_slot: Callable[[int], None] | None = None) -> dict:
-    """A trained DT (``model_path`` = its model.pt), greedy, from its own target return."""
+def play_run(model_path, config: Config, seed: int, episodes: int, device,
+             on_slot: Callable[[int], None] | None = None) -> PacketDelays:
+    """A trained DT (``model_path`` = its model.pt), greedy from its own target return, on evaluation
+    episodes 0..episodes-1 of ``seed`` in the scenario it was trained for."""
     model, state = load_policy(model_path)
-    env = scenario.make_env(config, "evaluation", seed, range(episodes), device)
-    with rollout_threads(device), torch.no_grad():
-        result = rollout(env, DecisionTransformerPolicy(model.to(device), state["target_return"]),
-                         on_slot=on_slot)
-    return episode_scores(result.delays, episodes)
+    env = SCENARIOS[state["scenario"]].make_env(config, "evaluation", seed, range(episodes), device)
+    with rollout_threads(device):
+        policy = DecisionTransformerPolicy(model.to(device), state["target_return"])
+        return rollout(env, policy, on_slot=on_slot).delays
+
+
+def score_run(model_path, config: Config, seed: int, episodes: int, device,
+              on_slot: Callable[[int], None] | None = None) -> dict:
+    return episode_scores(play_run(model_path, config, seed, episodes, device, on_slot), episodes)
 
 
 def compare(row: dict, reference: dict) -> dict:

@@ -30,15 +30,14 @@ from hodt.config import Config
 from hodt.data.dataset import collect, save
 from hodt.errors import UserError
 from hodt.evaluate.baselines import run_baselines
-from hodt.evaluate.held_out import compare, score_baseline, score_run
-from hodt.evaluate.rollout import delay_stats, load_delays, rollout, save_delays
-from hodt.models.dt_policy import DecisionTransformerPolicy, rollout_threads
+from hodt.evaluate.held_out import compare, play_run, score_baseline, score_run
+from hodt.evaluate.rollout import delay_stats, load_delays, save_delays
 from hodt.progress import new_progress, stage_progress
 from hodt.report.claims import DT_METHODS, check_claims
 from hodt.scenarios import SCENARIOS
 from hodt.train import checkpoint
 from hodt.train.finetune import finetune
-from hodt.train.pretrain import load_policy, pretrain
+from hodt.train.pretrain import pretrain
 
 QUALITIES = ("expert", "medium")
 # the report's name of each DT variant -> the stage whose model.pt it is
@@ -170,14 +169,9 @@ def plan(config: Config, scenario_name: str, seed: int, root: Path) -> dict[str,
 
 def evaluate_run(run_dir: Path, config: Config, device) -> tuple[dict, list]:
     """A trained DT on the common evaluation episode: delay statistics, per-packet delays (ms)."""
-    model, state = load_policy(run_dir / "model.pt")
-    scenario = SCENARIOS[state["scenario"]]
-    env = scenario.make_env(
-        config, "evaluation", config.evaluation.seed, range(config.evaluation.episodes), device
-    )
-    with rollout_threads(device):
-        result = rollout(env, DecisionTransformerPolicy(model.to(device), state["target_return"]))
-    return delay_stats(result.delays), (result.delays.delay_s.double() * 1e3).cpu().numpy()
+    evaluation = config.evaluation
+    delays = play_run(run_dir / "model.pt", config, evaluation.seed, evaluation.episodes, device)
+    return delay_stats(delays), (delays.delay_s.double() * 1e3).cpu().numpy()
 
 
 def reproduce(
@@ -400,7 +394,7 @@ def _score_held_out(stage: Stage, stages: dict[str, Stage], config: Config, scen
 
             if name in DT_STAGES:
                 model_path = stages[DT_STAGES[name]].folder / "model.pt"
-                scored[name] = score_run(model_path, config, scenario, seed, episodes, device, on_slot)
+                scored[name] = score_run(model_path, config, seed, episodes, device, on_slot)
             else:
                 scored[name] = score_baseline(config, scenario, name, seed, episodes, device, on_slot)
             progress.remove_task(task)

@@ -94,11 +94,11 @@ def power_levels_w(config: PowerConfig) -> torch.Tensor:
 
 
 def fading_innovations(config: PowerConfig, purpose: str, seed: int, episodes: list[int],
-                       device: torch.device, raw: bool = False) -> ChunkedDraws:
+                       device: torch.device, raw: bool = False, chunk_transform=None) -> ChunkedDraws:
     """CN(0, 1) draws (E, K, K, 2) [real, imaginary] per slot; the first draw is beta_{-1}.
 
-    ``raw`` serves the underlying float32 N(0, 1) normals unscaled (CN(0, 1) = sqrt(1/2) of them),
-    for the simulator's in-place update.
+    ``raw`` serves the underlying float32 N(0, 1) normals unscaled (CN(0, 1) = sqrt(1/2) of them);
+    ``chunk_transform`` maps each chunk of them (chunk, E, K, K, 2) in the background.
     """
     K = config.num_links
 
@@ -111,7 +111,40 @@ def fading_innovations(config: PowerConfig, purpose: str, seed: int, episodes: l
         return normals.double() * math.sqrt(0.5)
 
     gens = generators(purpose, seed, episodes, "fading")
-    return ChunkedDraws(gens, draw, FADING_CHUNK, device, transform=None if raw else widen)
+    return ChunkedDraws(gens, draw, FADING_CHUNK, device, transform=None if raw else widen,
+                        chunk_transform=chunk_transform)
+
+
+class FadingGains:
+    """Channel gains alpha |beta_t|^2 (E, K, K) slot by slot, from beta_{-1} on.
+
+    The fading never depends on actions, so a whole chunk of slots is computed in the background
+    while the simulator works through the previous one. The recursion runs slot by slot with the
+    same in-place operations as a per-slot update, so the gains are bit-identical to one.
+    """
+
+    def __init__(self, config: PowerConfig, path_gain: torch.Tensor, purpose: str, seed: int,
+                 episodes: list[int], device: torch.device):
+        self.rho = fading_correlation(config)
+        self._spread = math.sqrt(1.0 - self.rho**2) * math.sqrt(0.5)  # sqrt(1 - rho^2) x CN(0, 1)
+        self._path_gain = path_gain
+        self._beta: torch.Tensor | None = None  # owned by the background chunk transform
+        self._draws = fading_innovations(config, purpose, seed, episodes, device, raw=True,
+                                         chunk_transform=self._gains_of_chunk)
+
+    def _gains_of_chunk(self, normals: torch.Tensor) -> torch.Tensor:
+        gains = torch.empty(normals.shape[:-1], dtype=torch.float64, device=normals.device)
+        for t, normal in enumerate(normals):  # per slot, on cache-sized tensors
+            if self._beta is None:
+                self._beta = normal.double() * math.sqrt(0.5)  # beta_{-1}
+            else:  # beta <- rho beta + sqrt(1 - rho^2) e, e = sqrt(1/2) x the raw normals
+                self._beta.mul_(self.rho).add_(normal, alpha=self._spread)
+            squared = self._beta * self._beta  # [..., 0] real^2, [..., 1] imaginary^2
+            torch.mul(self._path_gain, squared[..., 0] + squared[..., 1], out=gains[t])
+        return gains
+
+    def next(self) -> torch.Tensor:
+        return self._draws.next()
 
 
 @dataclass
@@ -140,7 +173,7 @@ class PowerEnv(BatchedEnv):
         self.config = config
         self.num_actions = config.power_levels
         self.noise_w = float(dbm_to_watt(torch.tensor(config.noise_dbm, dtype=torch.float64)))
-        self.rho = fading_correlation(config)
+        self.rho = fading_correlation(config)  # the fading process's, restated for inspection
         self.levels = power_levels_w(config).to(self.device)
         self.ap_xy = hex_centers(config.rings, config.cell_radius_m)  # (K, 2)
 
@@ -169,36 +202,24 @@ class PowerEnv(BatchedEnv):
         chosen = chosen[..., :K]
         index, mask = neighbor_table(chosen & chosen.transpose(1, 2), strength, c.max_neighbors)
         self.neighbor_index, self.neighbor_mask = index, mask
-        self._fading = fading_innovations(c, self.purpose, self.seed, self.episode_ids, device, raw=True)
-        self._beta = self._fading.next().double() * math.sqrt(0.5)  # beta_{-1}
-        self.previous_gain = self._gain()
-        self._advance_fading()
-        self.gain = self._gain()
+        self._fading = FadingGains(c, self.path_gain, self.purpose, self.seed, self.episode_ids, device)
+        self.previous_gain = self._fading.next()  # from beta_{-1}
+        self.gain = self._fading.next()
         E, K = self.num_episodes, self.num_agents
         self.previous_power = torch.zeros(E, K, dtype=torch.float64, device=device)
         self.previous_interference = torch.full((E, K), self.noise_w, dtype=torch.float64, device=device)
         self.previous_se = torch.zeros(E, K, dtype=torch.float64, device=device)
 
-    def _gain(self) -> torch.Tensor:
-        real, imaginary = self._beta[..., 0], self._beta[..., 1]
-        return self.path_gain * (real * real + imaginary * imaginary)
-
-    def _advance_fading(self) -> None:
-        # beta <- rho beta + sqrt(1 - rho^2) e in place, with e = sqrt(1/2) x the raw float32 normals
-        spread = math.sqrt(1.0 - self.rho**2) * math.sqrt(0.5)
-        self._beta = self._beta.mul_(self.rho).add_(self._fading.next(), alpha=spread)
-
     def _advance_channel(self) -> None:
         self.previous_gain = self.gain
-        self._advance_fading()
-        self.gain = self._gain()
+        self.gain = self._fading.next()
 
     def powers(self, actions: torch.Tensor, active: torch.Tensor) -> torch.Tensor:
-        return self.levels[actions] * active
+        return torch.where(active, self.levels.take(actions), 0.0)
 
     def _transmit(self, actions, active):
         power = self.powers(actions, active)  # (E, K)
-        received = torch.einsum("ejk,ej->ek", self.gain, power)
+        received = torch.bmm(power.unsqueeze(1), self.gain).squeeze(1)  # sum_j gain[e, j, k] p[e, j]
         signal = torch.diagonal(self.gain, dim1=1, dim2=2) * power
         interference = received - signal + self.noise_w
         se = torch.log2(1.0 + signal / interference)

@@ -70,21 +70,40 @@ class ChunkedDraws:
             cls._pool = ThreadPoolExecutor(max_workers=max(1, min(8, os.cpu_count() or 1)))
         return cls._pool
 
-    def __init__(self, gens: list, draw, chunk: int, device: torch.device, transform=None):
+    def __init__(self, gens: list, draw, chunk: int, device: torch.device, transform=None,
+                 chunk_transform=None):
         self._gens = gens
         self._draw = draw  # draw(generator, chunk) -> tensor (chunk, ...)
         self._chunk = chunk
         self._device = device
         self._transform = transform  # applied to each served slot, e.g. widen and scale
+        # applied to each whole chunk (chunk, E, ...) in the background, chunks strictly in order,
+        # so it may carry state from one chunk to the next (a recursion over slots)
+        self._chunk_transform = chunk_transform
         self._buffer: torch.Tensor | None = None
         self._position = chunk
+        # The next chunk is drawn in the background while this one is served: the simulator's
+        # per-slot work is small tensors on one core, so the draws overlap it on another. Draws
+        # stay in order (one chunk in flight), so every sequence is the one drawn synchronously.
+        self._pending = self._submit()
+
+    def _submit(self):
+        return self._draw_pool().submit(self._draw_chunk, torch.get_num_threads())
+
+    def _draw_chunk(self, threads: int) -> torch.Tensor:
+        # OpenMP's thread count is per thread: match the caller's, so that a chunk transform splits
+        # its work, and rounds, exactly as the same operations on the caller's thread would.
+        if torch.get_num_threads() != threads:
+            torch.set_num_threads(threads)
+        draws = [self._draw(g, self._chunk) for g in self._gens]
+        chunk = torch.stack(draws, dim=1).to(self._device)  # (chunk, E, ...)
+        return chunk if self._chunk_transform is None else self._chunk_transform(chunk)
 
     def next(self) -> torch.Tensor:
         """The next slot's draw, stacked over episodes: (E, ...)."""
         if self._position == self._chunk:
-            draws = self._draw_pool().map(lambda g: self._draw(g, self._chunk), self._gens)
-            stacked = torch.stack(list(draws), dim=1)
-            self._buffer = stacked.to(self._device)  # (chunk, E, ...)
+            self._buffer = self._pending.result()
+            self._pending = self._submit()
             self._position = 0
         value = self._buffer[self._position]
         self._position += 1

@@ -64,64 +64,88 @@ class BitQueues:
         shape = (episodes, links)
         self.arrived_packets = torch.zeros(shape, dtype=torch.float64, device=device)
         self.served_bits = torch.zeros(shape, dtype=torch.float64, device=device)
+        self._arrived_bits = torch.zeros(shape, dtype=torch.float64, device=device)
+        self._backlog = torch.zeros(shape, dtype=torch.float64, device=device)
         slots = traffic.slots
-        # Per-slot record (T, E, K): cumulative packets, cumulative served bits, service rate.
+        # Per-slot record (T, E, K): cumulative packets, cumulative served bits, spectral efficiency.
         self._cum_packets = torch.zeros((slots, *shape), dtype=torch.float64, device=device)
         self._cum_served = torch.zeros((slots, *shape), dtype=torch.float64, device=device)
-        self._rate = torch.zeros((slots, *shape), dtype=torch.float64, device=device)
+        self._se = torch.zeros((slots, *shape), dtype=torch.float64, device=device)
         self.slot = 0
 
     @property
     def backlog(self) -> torch.Tensor:
-        """Queued bits (E, K): after arrivals within a slot, end-of-slot q_t after ``serve``."""
-        return self.arrived_packets * self.packet_bits - self.served_bits
+        """Queued bits (E, K): after arrivals within a slot, end-of-slot q_t after ``serve``.
+
+        Computed once per change and shared by every reader of the slot: treat it as read-only.
+        """
+        return self._backlog
 
     def arrive(self, packets: torch.Tensor) -> None:
         """Add zeta_t packets (E, K) at the start of the current slot."""
         self.arrived_packets += packets
+        self._arrived_bits = self.arrived_packets * self.packet_bits
+        self._backlog = self._arrived_bits - self.served_bits
 
     def serve(self, spectral_efficiency: torch.Tensor) -> torch.Tensor:
         """Serve the current slot at C_t (E, K) bit/s/Hz; returns bits served (E, K)."""
-        arrived_bits = self.arrived_packets * self.packet_bits
         before = self.served_bits
-        self.served_bits = torch.minimum(arrived_bits, before + spectral_efficiency * self.slot_bits_per_se)
+        self.served_bits = torch.minimum(self._arrived_bits, before + spectral_efficiency * self.slot_bits_per_se)
         t = self.slot
         self._cum_packets[t] = self.arrived_packets
         self._cum_served[t] = self.served_bits
-        self._rate[t] = spectral_efficiency * self.traffic.bandwidth_hz
+        self._se[t] = spectral_efficiency
         self.slot += 1
+        self._backlog = self._arrived_bits - self.served_bits
         return self.served_bits - before
 
     def delays(self) -> PacketDelays:
-        """Exact delays of every packet delivered in the slots served so far."""
+        """Exact delays of every packet delivered in the slots served so far.
+
+        Packets are listed link by link in FIFO order. Arrival and departure slots come from one
+        ``repeat_interleave`` each over per-slot packet counts, with no search per packet.
+        """
         slots = self.slot
         E, K = self.arrived_packets.shape
         device = self.arrived_packets.device
-        cum_packets = self._cum_packets[:slots].permute(1, 2, 0).reshape(E * K, slots)
-        cum_served = self._cum_served[:slots].permute(1, 2, 0).reshape(E * K, slots)
-        rate = self._rate[:slots].permute(1, 2, 0).reshape(E * K, slots)
-        delivered = torch.floor(cum_served[:, -1] / self.packet_bits)  # exact: see module doc
-        total = cum_packets[:, -1]
-        max_packets = int(delivered.max().item()) if delivered.numel() else 0
-        undelivered = (total - delivered).reshape(E, K).sum(dim=1)
-        if max_packets == 0:
-            empty = torch.zeros(0, device=device)
-            return PacketDelays(empty, empty.long(), empty.long(), empty.long(), undelivered)
-        n = torch.arange(1, max_packets + 1, dtype=torch.float64, device=device)
-        n = n.expand(E * K, max_packets).contiguous()  # packet numbers per link
-        valid = n <= delivered[:, None]
-        arrival = torch.searchsorted(cum_packets.contiguous(), n, side="left")
-        target_bits = n * self.packet_bits
-        departure = torch.searchsorted(cum_served.contiguous(), target_bits, side="left")
-        departure = departure.clamp(max=slots - 1)
+        M = self.packet_bits
+        if slots == 0:
+            empty = torch.zeros(0, dtype=torch.float64, device=device)
+            none = torch.zeros(0, dtype=torch.long, device=device)
+            return PacketDelays(empty, none, none, none, torch.zeros(E, dtype=torch.float64, device=device))
+        rows = E * K
+        cum_packets = self._cum_packets[:slots].permute(1, 2, 0).reshape(rows, slots)
+        cum_served = self._cum_served[:slots].permute(1, 2, 0).reshape(rows, slots)
+        se = self._se[:slots].permute(1, 2, 0).reshape(-1)
+        # completed[r, t] = #{n : n M <= S_t}, exact: the quotient is corrected where it rounded up
+        completed = torch.floor(cum_served / M)
+        completed -= (completed * M > cum_served).to(completed.dtype)
+        delivered = completed[:, -1:]
+        undelivered = (cum_packets[:, -1:] - delivered).reshape(E, K).sum(dim=1)
+        # Arrivals counted only up to each row's delivered total, so both lists hold the same packets.
+        arrived = torch.minimum(cum_packets, delivered)
+        cell = torch.arange(rows * slots, device=device)  # row * slots + slot
+
+        def cells_of_packets(cumulative):  # packet n of row r -> the cell of min{t : cumulative_t >= n}
+            cumulative = cumulative.long()  # exact: whole packet counts
+            counts = cumulative.clone()
+            counts[:, 1:] -= cumulative[:, :-1]
+            return torch.repeat_interleave(cell, counts.reshape(-1))
+
+        departure_cell = cells_of_packets(completed)
+        arrival_cell = cells_of_packets(arrived)
+        row = torch.div(departure_cell, slots, rounding_mode="floor")
+        row_start_cell = row * slots
+        departure = departure_cell - row_start_cell
+        arrival = arrival_cell - row_start_cell
+        per_row = delivered.reshape(-1).long()
+        first_packet = torch.cumsum(per_row, 0) - per_row  # index of each row's first packet
+        number = torch.arange(1, departure.numel() + 1, device=device) - first_packet.take(row)  # n
+        target_bits = number.to(torch.float64) * M
         served_before = torch.where(
-            departure > 0,
-            torch.gather(cum_served, 1, (departure - 1).clamp(min=0)),
-            torch.zeros_like(target_bits),
+            departure > 0, cum_served.reshape(-1).take((departure_cell - 1).clamp(min=0)), 0.0
         )
-        departure_rate = torch.gather(rate, 1, departure)
+        departure_rate = se.take(departure_cell) * self.traffic.bandwidth_hz
         within = (target_bits - served_before) / departure_rate.clamp(min=1e-300)
         delay = (departure - arrival).to(torch.float64) * self.traffic.slot_s + within
-        rows = torch.arange(E * K, device=device)[:, None].expand_as(n)
-        delay, rows, arrival = delay[valid], rows[valid], arrival[valid]
-        return PacketDelays(delay, rows // K, rows % K, arrival, undelivered)
+        return PacketDelays(delay, row // K, row % K, arrival, undelivered)

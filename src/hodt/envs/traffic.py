@@ -90,7 +90,8 @@ class BitQueues:
     def serve(self, spectral_efficiency: torch.Tensor) -> torch.Tensor:
         """Serve the current slot at C_t (E, K) bit/s/Hz; returns bits served (E, K)."""
         before = self.served_bits
-        self.served_bits = torch.minimum(self._arrived_bits, before + spectral_efficiency * self.slot_bits_per_se)
+        capacity = spectral_efficiency * self.slot_bits_per_se
+        self.served_bits = torch.minimum(self._arrived_bits, before + capacity)
         t = self.slot
         self._cum_packets[t] = self.arrived_packets
         self._cum_served[t] = self.served_bits

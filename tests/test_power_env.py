@@ -8,7 +8,8 @@ import pytest
 import torch
 
 from hodt.config import load
-from hodt.envs.power import OWN_FEATURES, PowerEnv, fading_innovations, hex_centers
+from hodt.envs.power import FADING_CHUNK, OWN_FEATURES, PowerEnv, fading_innovations, hex_centers
+from hodt.envs.seeding import ChunkedDraws, generators
 from hodt.envs.traffic import BitQueues, poisson_arrivals
 from reference_power import bessel_j0, dbm_to_watt, power_levels, simulate
 
@@ -253,6 +254,22 @@ def test_undelivered_counts_partly_served_packets():
     assert d.undelivered.tolist() == [3.0]  # 2 on link 0 (one partly served) + 1 on link 1
 
 
+def test_delays_list_links_in_fifo_order_across_episodes():
+    """Rows are (episode, link) in order and each link's packets in arrival order."""
+    config = tiny()
+    env = PowerEnv(config, "dataset", 3, [0, 1])
+    env.reset()
+    for actions in random_actions(config.traffic.slots, 2, config.num_links, config.power_levels, seed=5):
+        env.step(actions)
+    d = env.delays()
+    key = d.episode * config.num_links + d.link
+    assert torch.all(key[1:] >= key[:-1])
+    same = key[1:] == key[:-1]
+    assert torch.all(d.arrival_slot[1:][same] >= d.arrival_slot[:-1][same])
+    departure = d.arrival_slot.double() * config.traffic.slot_s + d.delay_s
+    assert torch.all(departure[1:][same] >= departure[:-1][same])  # FIFO: leave in arrival order
+
+
 # --- random processes ----------------------------------------------------------------------------------
 
 
@@ -310,6 +327,37 @@ def test_fading_stream_recursion_on_complex_coefficients():
     assert abs(corr.real - rho) < 5 * math.sqrt((1 - rho**2) / n)
     assert abs(corr.imag) < 5 * math.sqrt(1 / n)
     assert abs(float((b.abs() ** 2).mean()) - 1.0) < 0.05  # unit variance CN(0, 1)
+
+
+def test_fading_gains_equal_the_per_slot_recursion_across_chunks():
+    """FadingGains (a chunk ahead, in the background) is bit-identical to beta_t updated slot by slot."""
+    config = tiny()
+    env = PowerEnv(config, "exploration", 2, [0, 1, 2])
+    env.reset()
+    raw = fading_innovations(config, "exploration", 2, [0, 1, 2], torch.device("cpu"), raw=True)
+    rho = env.rho
+    spread = math.sqrt(1 - rho * rho) * math.sqrt(0.5)
+    beta = raw.next().double() * math.sqrt(0.5)
+    gains = [env.previous_gain, env.gain]
+    for _ in range(2 * FADING_CHUNK + 3):  # across chunk boundaries
+        env._advance_channel()
+        gains.append(env.gain)
+    for t, gain in enumerate(gains):
+        if t:
+            beta = beta * rho + spread * raw.next().double()
+        expected = env.path_gain * (beta[..., 0] ** 2 + beta[..., 1] ** 2)
+        torch.testing.assert_close(gain, expected, rtol=1e-13, atol=0.0)
+
+
+def test_chunked_draws_prefetch_serves_the_synchronous_sequence():
+    """Drawing the next chunk in the background changes nothing: same values, in order."""
+    gens = generators("dataset", 7, [0, 1], "arrivals")
+    draws = ChunkedDraws(gens, lambda g, chunk: torch.rand(chunk, 3, generator=g), 4, torch.device("cpu"),
+                         chunk_transform=lambda chunk: chunk.cumsum(dim=0))
+    served = torch.stack([draws.next() for _ in range(10)])  # (10, 2, 3)
+    for e, g in enumerate(generators("dataset", 7, [0, 1], "arrivals")):
+        expected = torch.cat([torch.rand(4, 3, generator=g).cumsum(dim=0) for _ in range(3)])[:10]
+        assert torch.equal(served[:, e], expected)
 
 
 def test_poisson_arrivals_mean_and_dispersion():

@@ -8,8 +8,8 @@ last bit is served, so delays have sub-slot resolution.
 State is kept as cumulative counts per link in float64: arrived bits ``A_t = N_t M`` (``N_t`` the
 cumulative packet count, exact) and served bits ``S_t = min(A_t, S_{t-1} + C_t W T)``. Because a
 queue that empties sets ``S_t`` to the exact value ``A_t``, packet ``n`` leaves in the first slot
-with ``S_t >= n M`` with no rounding ambiguity, and delays follow after the episode from two sorted
-searches per link, with no loop over packets:
+with ``S_t >= n M`` with no rounding ambiguity, and delays follow after the episode from the per-slot
+counts of arrived and of completed packets, with no loop over packets:
 
     arrival slot    a_n = min{t : N_t >= n}
     departure slot  c_n = min{t : S_t >= n M}
@@ -118,9 +118,8 @@ class BitQueues:
         cum_packets = self._cum_packets[:slots].permute(1, 2, 0).reshape(rows, slots)
         cum_served = self._cum_served[:slots].permute(1, 2, 0).reshape(rows, slots)
         se = self._se[:slots].permute(1, 2, 0).reshape(-1)
-        # completed[r, t] = #{n : n M <= S_t}, exact: the quotient is corrected where it rounded up
+        # completed[r, t] = #{n : n M <= S_t}; exact, as S_t < n M makes S_t / M round below n
         completed = torch.floor(cum_served / M)
-        completed -= (completed * M > cum_served).to(completed.dtype)
         delivered = completed[:, -1:]
         undelivered = (cum_packets[:, -1:] - delivered).reshape(E, K).sum(dim=1)
         # Arrivals counted only up to each row's delivered total, so both lists hold the same packets.

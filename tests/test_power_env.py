@@ -355,9 +355,14 @@ def test_chunked_draws_prefetch_serves_the_synchronous_sequence():
     draws = ChunkedDraws(gens, lambda g, chunk: torch.rand(chunk, 3, generator=g), 4, torch.device("cpu"),
                          chunk_transform=lambda chunk: chunk.cumsum(dim=0))
     served = torch.stack([draws.next() for _ in range(10)])  # (10, 2, 3)
+    limited = ChunkedDraws(generators("dataset", 7, [0, 1], "arrivals"),
+                           lambda g, chunk: torch.rand(chunk, 3, generator=g), 4, torch.device("cpu"),
+                           chunk_transform=lambda chunk: chunk.cumsum(dim=0), limit=5)
+    served_past_limit = torch.stack([limited.next() for _ in range(10)])  # then drawn on demand
     for e, g in enumerate(generators("dataset", 7, [0, 1], "arrivals")):
         expected = torch.cat([torch.rand(4, 3, generator=g).cumsum(dim=0) for _ in range(3)])[:10]
         assert torch.equal(served[:, e], expected)
+        assert torch.equal(served_past_limit[:, e], expected)
 
 
 def test_poisson_arrivals_mean_and_dispersion():

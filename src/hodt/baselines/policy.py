@@ -40,7 +40,7 @@ class UniformRandom(LocalPolicy):
             return torch.randint(env.num_actions, shape, generator=generator)
 
         gens = generators("policy", seed, env.episode_ids, "actions")
-        self.draws = ChunkedDraws(gens, draw, ACTION_CHUNK, env.device)
+        self.draws = ChunkedDraws(gens, draw, ACTION_CHUNK, env.device, limit=env.traffic.slots)
 
     def act(self, observation):
         return self.draws.next()

@@ -148,7 +148,7 @@ class BeamEnv(BatchedEnv):
             return torch.randn(shape, generator=generator, dtype=torch.float64)
 
         gens = generators(self.purpose, self.seed, self.episode_ids, "mobility")
-        return ChunkedDraws(gens, draw, MOBILITY_CHUNK, self.device)
+        return ChunkedDraws(gens, draw, MOBILITY_CHUNK, self.device, limit=self.traffic.slots)
 
     def _place(self) -> None:
         """User positions from (angle, distance) and the received-power table of this slot."""

@@ -98,7 +98,8 @@ def fading_innovations(config: PowerConfig, purpose: str, seed: int, episodes: l
     """CN(0, 1) draws (E, K, K, 2) [real, imaginary] per slot; the first draw is beta_{-1}.
 
     ``raw`` serves the underlying float32 N(0, 1) normals unscaled (CN(0, 1) = sqrt(1/2) of them);
-    ``chunk_transform`` maps each chunk of them (chunk, E, K, K, 2) in the background.
+    ``chunk_transform`` maps each chunk of them (chunk, E, K, K, 2) in the background. An episode
+    uses slots + 1 draws; more are drawn on demand.
     """
     K = config.num_links
 
@@ -112,7 +113,7 @@ def fading_innovations(config: PowerConfig, purpose: str, seed: int, episodes: l
 
     gens = generators(purpose, seed, episodes, "fading")
     return ChunkedDraws(gens, draw, FADING_CHUNK, device, transform=None if raw else widen,
-                        chunk_transform=chunk_transform)
+                        chunk_transform=chunk_transform, limit=config.traffic.slots + 1)
 
 
 class FadingGains:

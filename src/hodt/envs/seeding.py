@@ -71,7 +71,7 @@ class ChunkedDraws:
         return cls._pool
 
     def __init__(self, gens: list, draw, chunk: int, device: torch.device, transform=None,
-                 chunk_transform=None):
+                 chunk_transform=None, limit: int | None = None):
         self._gens = gens
         self._draw = draw  # draw(generator, chunk) -> tensor (chunk, ...)
         self._chunk = chunk
@@ -85,9 +85,15 @@ class ChunkedDraws:
         # The next chunk is drawn in the background while this one is served: the simulator's
         # per-slot work is small tensors on one core, so the draws overlap it on another. Draws
         # stay in order (one chunk in flight), so every sequence is the one drawn synchronously.
+        # ``limit`` (draws that will be served at most) keeps it from drawing a chunk nobody needs.
+        self._ahead = None if limit is None else -(-limit // chunk)  # chunks left to draw ahead
         self._pending = self._submit()
 
     def _submit(self):
+        if self._ahead is not None:
+            if self._ahead == 0:
+                return None
+            self._ahead -= 1
         return self._draw_pool().submit(self._draw_chunk, torch.get_num_threads())
 
     def _draw_chunk(self, threads: int) -> torch.Tensor:
@@ -102,8 +108,11 @@ class ChunkedDraws:
     def next(self) -> torch.Tensor:
         """The next slot's draw, stacked over episodes: (E, ...)."""
         if self._position == self._chunk:
-            self._buffer = self._pending.result()
-            self._pending = self._submit()
+            if self._pending is None:  # served past ``limit``: draw on demand
+                self._buffer = self._draw_chunk(torch.get_num_threads())
+            else:
+                self._buffer = self._pending.result()
+                self._pending = self._submit()
             self._position = 0
         value = self._buffer[self._position]
         self._position += 1

@@ -40,7 +40,8 @@ def poisson_arrivals(
     def draw(generator, _chunk):
         return torch.poisson(mean, generator=generator)
 
-    return ChunkedDraws(generators(purpose, seed, episodes, "arrivals"), draw, ARRIVAL_CHUNK, device)
+    return ChunkedDraws(generators(purpose, seed, episodes, "arrivals"), draw, ARRIVAL_CHUNK, device,
+                        limit=traffic.slots)
 
 
 @dataclass

@@ -174,7 +174,7 @@ class PowerEnv(BatchedEnv):
         self.config = config
         self.num_actions = config.power_levels
         self.noise_w = float(dbm_to_watt(torch.tensor(config.noise_dbm, dtype=torch.float64)))
-        self.rho = fading_correlation(config)  # the fading process's, restated for inspection
+        self.rho = fading_correlation(config)  # as FadingGains uses it; read by tests and diagnostics
         self.levels = power_levels_w(config).to(self.device)
         self.ap_xy = hex_centers(config.rings, config.cell_radius_m)  # (K, 2)
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 
 import pytest
 import torch
@@ -347,6 +348,32 @@ def test_fading_gains_equal_the_per_slot_recursion_across_chunks():
             beta = beta * rho + spread * raw.next().double()
         expected = env.path_gain * (beta[..., 0] ** 2 + beta[..., 1] ** 2)
         torch.testing.assert_close(gain, expected, rtol=1e-13, atol=0.0)
+
+
+def test_background_fading_is_bit_identical_to_the_in_place_update_on_the_caller_thread():
+    """Bit for bit against the old per-slot update run on the caller's thread, with enough
+    episodes that torch splits each update over two intra-op threads."""
+    config = tiny()
+    episodes = list(range(400))  # 400 x 7 x 7 x 2 = 39,200 entries, above torch's 32,768 grain
+    threads = torch.get_num_threads()
+    torch.set_num_threads(min(2, os.cpu_count() or 1))
+    try:
+        env = PowerEnv(config, "dataset", 1, episodes)
+        env.reset()
+        gains = [env.previous_gain, env.gain]
+        for _ in range(FADING_CHUNK + 2):
+            env._advance_channel()
+            gains.append(env.gain)
+        raw = fading_innovations(config, "dataset", 1, episodes, torch.device("cpu"), raw=True)
+        spread = math.sqrt(1.0 - env.rho**2) * math.sqrt(0.5)
+        beta = raw.next().double() * math.sqrt(0.5)
+        for t, gain in enumerate(gains):
+            if t:
+                beta.mul_(env.rho).add_(raw.next(), alpha=spread)
+            real, imaginary = beta[..., 0], beta[..., 1]
+            assert torch.equal(gain, env.path_gain * (real * real + imaginary * imaginary))
+    finally:
+        torch.set_num_threads(threads)
 
 
 def test_chunked_draws_prefetch_serves_the_synchronous_sequence():

@@ -98,7 +98,8 @@ class ChunkedDraws:
 
     def _draw_chunk(self, threads: int) -> torch.Tensor:
         # OpenMP's thread count is per thread: match the caller's, so that a chunk transform splits
-        # its work, and rounds, exactly as the same operations on the caller's thread would.
+        # its work exactly as the same operations on the caller's thread would. A precaution: where
+        # a split falls decides which entries take a kernel's scalar tail instead of its vector loop.
         if torch.get_num_threads() != threads:
             torch.set_num_threads(threads)
         draws = [self._draw(g, self._chunk) for g in self._gens]

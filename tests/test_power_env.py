@@ -335,7 +335,7 @@ def test_fading_gains_equal_the_per_slot_recursion_across_chunks():
     config = tiny()
     env = PowerEnv(config, "exploration", 2, [0, 1, 2])
     env.reset()
-    raw = fading_innovations(config, "exploration", 2, [0, 1, 2], torch.device("cpu"), raw=True)
+    raw = fading_innovations(config, "exploration", 2, [0, 1, 2], torch.device("cpu"), transform=None)
     rho = env.rho
     spread = math.sqrt(1 - rho * rho) * math.sqrt(0.5)
     beta = raw.next().double() * math.sqrt(0.5)
@@ -364,7 +364,7 @@ def test_background_fading_is_bit_identical_to_the_in_place_update_on_the_caller
         for _ in range(FADING_CHUNK + 2):
             env._advance_channel()
             gains.append(env.gain)
-        raw = fading_innovations(config, "dataset", 1, episodes, torch.device("cpu"), raw=True)
+        raw = fading_innovations(config, "dataset", 1, episodes, torch.device("cpu"), transform=None)
         spread = math.sqrt(1.0 - env.rho**2) * math.sqrt(0.5)
         beta = raw.next().double() * math.sqrt(0.5)
         for t, gain in enumerate(gains):
@@ -380,11 +380,11 @@ def test_chunked_draws_prefetch_serves_the_synchronous_sequence():
     """Drawing the next chunk in the background changes nothing: same values, in order."""
     gens = generators("dataset", 7, [0, 1], "arrivals")
     draws = ChunkedDraws(gens, lambda g, chunk: torch.rand(chunk, 3, generator=g), 4, torch.device("cpu"),
-                         chunk_transform=lambda chunk: chunk.cumsum(dim=0))
+                         transform=lambda chunk: chunk.cumsum(dim=0))
     served = torch.stack([draws.next() for _ in range(10)])  # (10, 2, 3)
     limited = ChunkedDraws(generators("dataset", 7, [0, 1], "arrivals"),
                            lambda g, chunk: torch.rand(chunk, 3, generator=g), 4, torch.device("cpu"),
-                           chunk_transform=lambda chunk: chunk.cumsum(dim=0), limit=5)
+                           transform=lambda chunk: chunk.cumsum(dim=0), limit=5)
     served_past_limit = torch.stack([limited.next() for _ in range(10)])  # then drawn on demand
     for e, g in enumerate(generators("dataset", 7, [0, 1], "arrivals")):
         expected = torch.cat([torch.rand(4, 3, generator=g).cumsum(dim=0) for _ in range(3)])[:10]

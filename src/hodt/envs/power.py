@@ -93,27 +93,27 @@ def power_levels_w(config: PowerConfig) -> torch.Tensor:
     return torch.cat([torch.zeros(1, dtype=torch.float64), dbm_to_watt(nonzero)])
 
 
+def complex_normal(normals: torch.Tensor) -> torch.Tensor:
+    """float32 N(0, 1) pairs -> CN(0, 1) in float64: sqrt(1/2) of them."""
+    return normals.double() * math.sqrt(0.5)
+
+
 def fading_innovations(config: PowerConfig, purpose: str, seed: int, episodes: list[int],
-                       device: torch.device, raw: bool = False, chunk_transform=None) -> ChunkedDraws:
+                       device: torch.device, transform=complex_normal) -> ChunkedDraws:
     """CN(0, 1) draws (E, K, K, 2) [real, imaginary] per slot; the first draw is beta_{-1}.
 
-    ``raw`` serves the underlying float32 N(0, 1) normals unscaled (CN(0, 1) = sqrt(1/2) of them);
-    ``chunk_transform`` maps each chunk of them (chunk, E, K, K, 2) in the background. An episode
-    uses slots + 1 draws; more are drawn on demand.
+    ``transform`` maps each chunk of the underlying float32 N(0, 1) normals (chunk, E, K, K, 2) in
+    the background; None serves them raw. An episode uses slots + 1 draws; more are drawn on demand.
     """
     K = config.num_links
 
     def draw(generator, chunk):
-        # Drawn and buffered in float32 (5x faster than float64 on CPU, half the memory), widened
-        # slot by slot: the fading needs no more than float32 resolution; the state is float64.
+        # Drawn and buffered in float32 (5x faster than float64 on CPU, half the memory): the fading
+        # needs no more than float32 resolution; the state is float64.
         return torch.randn(chunk, K, K, 2, generator=generator)
 
-    def widen(normals):
-        return normals.double() * math.sqrt(0.5)
-
     gens = generators(purpose, seed, episodes, "fading")
-    return ChunkedDraws(gens, draw, FADING_CHUNK, device, transform=None if raw else widen,
-                        chunk_transform=chunk_transform, limit=config.traffic.slots + 1)
+    return ChunkedDraws(gens, draw, FADING_CHUNK, device, transform=transform, limit=config.traffic.slots + 1)
 
 
 class FadingGains:
@@ -130,8 +130,8 @@ class FadingGains:
         self._spread = math.sqrt(1.0 - self.rho**2) * math.sqrt(0.5)  # sqrt(1 - rho^2) x CN(0, 1)
         self._path_gain = path_gain
         self._beta: torch.Tensor | None = None  # owned by the background chunk transform
-        self._draws = fading_innovations(config, purpose, seed, episodes, device, raw=True,
-                                         chunk_transform=self._gains_of_chunk)
+        self._draws = fading_innovations(config, purpose, seed, episodes, device,
+                                         transform=self._gains_of_chunk)
 
     def _gains_of_chunk(self, normals: torch.Tensor) -> torch.Tensor:
         gains = torch.empty(normals.shape[:-1], dtype=torch.float64, device=normals.device)

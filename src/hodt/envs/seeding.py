@@ -71,15 +71,14 @@ class ChunkedDraws:
         return cls._pool
 
     def __init__(self, gens: list, draw, chunk: int, device: torch.device, transform=None,
-                 chunk_transform=None, limit: int | None = None):
+                 limit: int | None = None):
         self._gens = gens
         self._draw = draw  # draw(generator, chunk) -> tensor (chunk, ...)
         self._chunk = chunk
         self._device = device
-        self._transform = transform  # applied to each served slot, e.g. widen and scale
         # applied to each whole chunk (chunk, E, ...) in the background, chunks strictly in order,
         # so it may carry state from one chunk to the next (a recursion over slots)
-        self._chunk_transform = chunk_transform
+        self._transform = transform
         self._buffer: torch.Tensor | None = None
         self._position = chunk
         # The next chunk is drawn in the background while this one is served: the simulator's
@@ -104,7 +103,7 @@ class ChunkedDraws:
             torch.set_num_threads(threads)
         draws = [self._draw(g, self._chunk) for g in self._gens]
         chunk = torch.stack(draws, dim=1).to(self._device)  # (chunk, E, ...)
-        return chunk if self._chunk_transform is None else self._chunk_transform(chunk)
+        return chunk if self._transform is None else self._transform(chunk)
 
     def next(self) -> torch.Tensor:
         """The next slot's draw, stacked over episodes: (E, ...)."""
@@ -117,4 +116,4 @@ class ChunkedDraws:
             self._position = 0
         value = self._buffer[self._position]
         self._position += 1
-        return value if self._transform is None else self._transform(value)
+        return value

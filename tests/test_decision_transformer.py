@@ -15,7 +15,13 @@ from hodt.data.dataset import collect
 from hodt.envs.beam import BeamEnv
 from hodt.envs.power import PowerEnv
 from hodt.evaluate.rollout import rollout
-from hodt.models.decision_transformer import DecisionTransformer, DTConfig, FeatureScaler, context_start
+from hodt.models.decision_transformer import (
+    DecisionTransformer,
+    DTConfig,
+    FeatureScaler,
+    context_start,
+    incremental_linear,
+)
 from hodt.models.dt_policy import DecisionTransformerPolicy, rollout_threads
 from hodt.scenarios import SCENARIOS
 
@@ -86,6 +92,47 @@ def test_kv_cache_equals_full_context(n_layer):
             # the cache holds exactly the tokens of the current context: 3 per slot, minus a_t
             assert all(layer.length == 3 * (t - start + 1) - 1 for layer in cache)
     assert restarts > 2
+
+
+@pytest.mark.parametrize("rows, features, outputs",
+                         [(19, 128, 384), (57, 512, 128), (19, 41, 128), (3, 1, 8)])
+def test_incremental_linear_is_bitwise_and_follows_weight_changes(rows, features, outputs):
+    torch.manual_seed(0)
+    layer = torch.nn.Linear(features, outputs)
+    x = torch.randn(rows, 1, features)
+    with torch.inference_mode():
+        assert torch.equal(incremental_linear(layer, x), layer(x))
+    optimizer = torch.optim.SGD(layer.parameters(), lr=0.5)
+    layer(x).square().sum().backward()
+    optimizer.step()  # in place: the transposed copy must be remade
+    with torch.inference_mode():
+        assert torch.equal(incremental_linear(layer, x), layer(x))
+    with torch.no_grad():
+        layer.weight.mul_(-1.0)
+        assert torch.equal(incremental_linear(layer, x), layer(x))
+    # with autograd recording, the gradient reaches the weight
+    incremental_linear(layer, x).sum().backward()
+    assert layer.weight.grad is not None and layer.weight.grad.abs().sum() > 0
+    with torch.inference_mode():  # a layer made under inference mode has no version counter
+        inference_layer = torch.nn.Linear(features, outputs)
+        assert torch.equal(incremental_linear(inference_layer, x), inference_layer(x))
+
+
+def test_kv_cache_follows_an_optimizer_step():
+    """A rollout after a training step uses the new weights, not the previous rollout's copies."""
+    model = tiny_model(n_layer=2).eval()
+    sharpen(model, std=0.3)
+    returns, x, actions, slots = random_inputs(model, 3, 3)
+    with torch.no_grad():
+        before = model.step(model.new_cache(), returns[:, 0], x[:, 0], 0)
+    optimizer = torch.optim.SGD(model.parameters(), lr=0.1)
+    model(returns, x, actions, slots).square().sum().backward()
+    optimizer.step()
+    with torch.no_grad():
+        after = model.step(model.new_cache(), returns[:, 0], x[:, 0], 0)
+        full = model(returns[:, :1], x[:, :1], actions[:, :1], slots[:, :1])[:, -1]
+    assert (after - before).abs().max() > 1.0  # stale weights would leave the logits unchanged
+    torch.testing.assert_close(after, full, atol=1e-5, rtol=1e-5)
 
 
 def tiny_power_env(slots=30, episodes=(0, 1)):

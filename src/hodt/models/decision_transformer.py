@@ -106,23 +106,26 @@ class LayerCache:
 
     def __init__(self, capacity: int):
         self.capacity = capacity
-        self.keys: torch.Tensor | None = None
+        self.keys: torch.Tensor | None = None  # (B, H, capacity, hd)
         self.values: torch.Tensor | None = None
         self.length = 0
 
     def append(self, k: torch.Tensor, v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """k, v (B, H, S, hd) -> every cached key and value so far, (B, H, length, hd) views."""
+        """k, v (B, H, S, hd) -> every cached key and value so far, as (B H, length, hd) views."""
         B, H, S, hd = k.shape
         if self.keys is None:
             self.keys = k.new_empty(B, H, self.capacity, hd)
             self.values = v.new_empty(B, H, self.capacity, hd)
+            # the same memory as (B H, capacity, hd): the attention's batched matmuls read these
+            self._heads = tuple(t.view(B * H, self.capacity, hd) for t in (self.keys, self.values))
         end = self.length + S
         if end > self.capacity:
             raise RuntimeError(f"the context holds {self.capacity} tokens; restart it (context_start)")
-        self.keys[:, :, self.length : end] = k
-        self.values[:, :, self.length : end] = v
+        self.keys.narrow(2, self.length, S).copy_(k)
+        self.values.narrow(2, self.length, S).copy_(v)
         self.length = end
-        return self.keys[:, :, :end], self.values[:, :, :end]
+        keys, values = self._heads
+        return keys[:, :end], values[:, :end]
 
 
 class CausalSelfAttention(nn.Module):
@@ -152,13 +155,12 @@ class CausalSelfAttention(nn.Module):
         ``last_only`` only the last token's output is computed (the top layer needs no other)."""
         B, S, C = x.shape
         hd = C // self.n_head
-        q, k, v = self.qkv(x).split(C, dim=2)
+        q, k, v = incremental_linear(self.qkv, x).split(C, dim=2)
         k, v = (t.view(B, S, self.n_head, hd).transpose(1, 2) for t in (k, v))
         keys, values = cache.append(k, v)
         if last_only:
             q, S, bias = q[:, -1:], 1, None  # the last token may attend to everything
         q = q.view(B, S, self.n_head, hd).transpose(1, 2).reshape(B * self.n_head, S, hd)
-        keys, values = (t.reshape(B * self.n_head, -1, hd) for t in (keys, values))  # views
         # Explicit softmax attention, scale and mask fused into one baddbmm: for a handful of
         # queries this is cheaper than the fused attention kernel (measured).
         if bias is None:
@@ -166,7 +168,34 @@ class CausalSelfAttention(nn.Module):
         else:
             scores = torch.baddbmm(bias, q, keys.transpose(1, 2), alpha=hd**-0.5)
         y = torch.bmm(torch.softmax(scores, dim=-1), values).view(B, self.n_head, S, hd)
-        return self.proj(y.transpose(1, 2).reshape(B, S, C))
+        return incremental_linear(self.proj, y.transpose(1, 2).reshape(B, S, C))
+
+
+def _layer_norm(norm: nn.LayerNorm, x: torch.Tensor) -> torch.Tensor:
+    return F.layer_norm(x, norm.normalized_shape, norm.weight, norm.bias, norm.eps)
+
+
+def incremental_linear(layer: nn.Linear, x: torch.Tensor) -> torch.Tensor:
+    """``layer(x)`` for the incremental path, against a copy of the weight stored transposed.
+
+    On the 19-57 rows of a decision step, ``addmm`` against a contiguous (in, out) weight is up to
+    3x faster than against ``F.linear``'s transposed view of the (out, in) one (19 x 512 -> 128:
+    23 against 68 us, one thread), and it gives the same bits: the same kernel and summation order,
+    only the layout of one operand differs (the tests compare both paths bit for bit). The copy is
+    remade whenever the weight changed (an optimizer step, ``load_state_dict``, ``.to``). While
+    autograd records, it is plain ``F.linear``: a detached copy would cut the weight's gradient.
+    """
+    weight = layer.weight
+    if (torch.is_grad_enabled() and weight.requires_grad) or weight.is_inference():
+        return F.linear(x, weight, layer.bias)  # (inference tensors keep no version to check)
+    stamp = (weight.data_ptr(), weight._version)
+    cached = getattr(layer, "_transposed_weight", None)
+    if cached is None or cached[0] != stamp:
+        cached = (stamp, weight.detach().t().contiguous())
+        layer._transposed_weight = cached
+    rows = x.reshape(-1, x.shape[-1])
+    out = torch.addmm(layer.bias, rows, cached[1]) if layer.bias is not None else rows.mm(cached[1])
+    return out.view(*x.shape[:-1], out.shape[-1])
 
 
 class Block(nn.Module):
@@ -187,9 +216,14 @@ class Block(nn.Module):
         return x + self.mlp(self.ln2(x))
 
     def incremental(self, x, cache: LayerCache, bias, last_only: bool = False):
-        attended = self.attn.incremental(self.ln1(x), cache, bias, last_only)
+        """The module calls of ``forward`` as their functional forms, without the eval-mode dropout:
+        the same kernels, hence the same bits, at a fifth less per-call overhead (a decision step
+        is some 120 small operations; ``benchmarks/dt_rollout.py``)."""
+        attended = self.attn.incremental(_layer_norm(self.ln1, x), cache, bias, last_only)
         x = (x[:, -1:] if last_only else x) + attended
-        return x + self.mlp(self.ln2(x))
+        fc, gelu, out, dropout = self.mlp
+        h = incremental_linear(out, F.gelu(incremental_linear(fc, _layer_norm(self.ln2, x))))
+        return x + (dropout(h) if self.training else h)
 
 
 class DecisionTransformer(nn.Module):
@@ -245,18 +279,20 @@ class DecisionTransformer(nn.Module):
         """
         B = x.shape[0]
         slot_embedding = self.embed_slot.weight[slot]
-        r = self.embed_return(returns.view(B, 1, 1)) + slot_embedding
-        o = self.embed_x(x.view(B, 1, -1)) + slot_embedding
+        r = incremental_linear(self.embed_return, returns.view(B, 1, 1)) + slot_embedding
+        x_in, _, x_out = self.embed_x
+        o = incremental_linear(x_out, torch.tanh(incremental_linear(x_in, x.view(B, 1, -1)))) + slot_embedding
         tokens = [r, o]
         if previous_action is not None:
-            a = self.embed_action(previous_action.view(B, 1)) + self.embed_slot.weight[slot - 1]
+            a = F.embedding(previous_action.view(B, 1), self.embed_action.weight)
+            a = a + self.embed_slot.weight[slot - 1]
             tokens.insert(0, a)
         h = torch.cat(tokens, dim=1)  # (B, 2 or 3, d)
         bias = self._causal_bias(h.shape[1], cache[0].length, x.device)
         last = len(self.blocks) - 1
         for depth, (block, layer_cache) in enumerate(zip(self.blocks, cache, strict=True)):
             h = block.incremental(h, layer_cache, bias, last_only=depth == last)
-        return self.head(self.ln_f(h[:, -1]))
+        return incremental_linear(self.head, _layer_norm(self.ln_f, h[:, -1]))
 
     def _causal_bias(self, new: int, past: int, device) -> torch.Tensor:
         """(new, past + new) additive mask: 0 where a new token may attend, -inf elsewhere; built

@@ -216,13 +216,14 @@ class Block(nn.Module):
         return x + self.mlp(self.ln2(x))
 
     def incremental(self, x, cache: LayerCache, bias, last_only: bool = False):
-        """The module calls of ``forward`` as their functional forms, without the eval-mode dropout:
-        the same kernels, hence the same bits, at a fifth less per-call overhead (a decision step
-        is some 120 small operations; ``benchmarks/dt_rollout.py``)."""
+        """``forward``'s module calls in their functional forms, without the eval-mode dropout call:
+        the same kernels, hence the same bits, without ``nn.Module.__call__``'s overhead (a
+        decision step is about 120 small operations, and overhead was half its time)."""
         attended = self.attn.incremental(_layer_norm(self.ln1, x), cache, bias, last_only)
         x = (x[:, -1:] if last_only else x) + attended
         fc, gelu, out, dropout = self.mlp
-        h = incremental_linear(out, F.gelu(incremental_linear(fc, _layer_norm(self.ln2, x))))
+        hidden = F.gelu(incremental_linear(fc, _layer_norm(self.ln2, x)), approximate=gelu.approximate)
+        h = incremental_linear(out, hidden)
         return x + (dropout(h) if self.training else h)
 
 

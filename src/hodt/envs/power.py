@@ -137,7 +137,7 @@ class FadingGains:
         gains = torch.empty(normals.shape[:-1], dtype=torch.float64, device=normals.device)
         for t, normal in enumerate(normals):  # per slot, on cache-sized tensors
             if self._beta is None:
-                self._beta = normal.double() * math.sqrt(0.5)  # beta_{-1}
+                self._beta = complex_normal(normal)  # beta_{-1}
             else:  # beta <- rho beta + sqrt(1 - rho^2) e, e = sqrt(1/2) x the raw normals
                 self._beta.mul_(self.rho).add_(normal, alpha=self._spread)
             squared = self._beta * self._beta  # [..., 0] real^2, [..., 1] imaginary^2

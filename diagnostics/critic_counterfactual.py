@@ -9,6 +9,12 @@ included. The critic's Q_phi1(X_i, a; neighbors' actions) is compared with it: d
 same best action, and how do the two rank the actions (Spearman)? Agents with an empty queue at
 t0 are skipped (they transmit nothing whatever they choose).
 
+The same copies also give each deviation's effect on two joint objectives: the team return
+sum_m r_m (what the gradient of a policy shared by all agents ascends), the part of it within
+i's neighborhood (sum over m in D(i) of r_m: queues up to two hops away) and the network return
+-sum_i q_i (every queue once; mean delay follows it by Little's law). Where an action is a best
+response for r_i but not for these, the agent's own reward misses harm it does beyond D(i).
+
 Run:  uv run python diagnostics/critic_counterfactual.py --finetune-run RUN [--slots 150,400,650]
 The critic comes from RUN/checkpoint.pt, the policy from the pretrained run RUN was started from.
 The last line printed is one JSON object with the counts.
@@ -50,6 +56,9 @@ def main() -> None:
     gamma = f.critic_gamma
     counts = {"agent_slots": 0, "critic_best_is_a_true_best": 0, "policy_action_is_a_true_best": 0,
               "max_power_is_a_true_best": 0, "critic_best_is_max_power": 0}
+    for objective in ("two_hop", "team", "network"):
+        counts |= {f"{objective}_{name}": 0 for name in ("critic_best_is_best", "policy_action_is_best",
+                                                          "max_power_is_best", "own_best_is_best")}
     spearman = []
     for t0 in (int(s) for s in args.slots.split(",")):
         key = ("exploration", f.seed, args.episode)
@@ -60,6 +69,8 @@ def main() -> None:
             policy = DecisionTransformerPolicy(model, state["target_return"])
             observation = env.reset()
             returns = torch.zeros(E, K, dtype=torch.float64)
+            team = torch.zeros(E, dtype=torch.float64)
+            network = torch.zeros(E, dtype=torch.float64)
             for t in range(t0 + args.horizon):
                 action = policy.act(observation)
                 if t == t0:
@@ -72,6 +83,8 @@ def main() -> None:
                 policy.record(step.reward)
                 if t >= t0:
                     returns += gamma ** (t - t0) * step.reward.double()
+                    team += gamma ** (t - t0) * step.reward.double().sum(dim=1)
+                    network -= gamma ** (t - t0) * env.backlog.double().sum(dim=1)
                 observation = step.observation
         x, played, backlog = probe
         index, mask = env.neighbor_index[0], env.neighbor_mask[0]
@@ -83,6 +96,15 @@ def main() -> None:
             true = returns[1 + i * A : 1 + (i + 1) * A, i]
             best = true.max()
             ties = true >= best - 1e-9 * best.abs()  # small queues: several powers serve them alike
+            members = torch.cat([torch.tensor([i]), index[i][mask[i]]])
+            two_hop = returns[:, members].sum(dim=1)  # sum_{m in D(i)} of r_m's return
+            for objective, values in (("two_hop", two_hop), ("team", team), ("network", network)):
+                joint = values[1 + i * A : 1 + (i + 1) * A]
+                joint_ties = joint >= joint.max() - 1e-9 * joint.max().abs()
+                counts[f"{objective}_critic_best_is_best"] += int(joint_ties[q[i].argmax()])
+                counts[f"{objective}_policy_action_is_best"] += int(joint_ties[played[i]])
+                counts[f"{objective}_max_power_is_best"] += int(joint_ties[A - 1])
+                counts[f"{objective}_own_best_is_best"] += int(joint_ties[true.argmax()])
             counts["agent_slots"] += 1
             counts["critic_best_is_a_true_best"] += int(ties[q[i].argmax()])
             counts["policy_action_is_a_true_best"] += int(ties[played[i]])

@@ -36,8 +36,10 @@ def main() -> None:
     parser.add_argument("--run", type=Path, required=True, help="a pretraining run folder (model.pt)")
     parser.add_argument("--slots", default="150,400,650", help="deviation starts t0, comma-separated")
     parser.add_argument("--horizon", type=int, default=30, help="slots the deviation lasts and is scored")
-    parser.add_argument("--episode", type=int, default=7, help="exploration-seed episode index to replay")
-    parser.add_argument("--seed", type=int, default=0, help="exploration seed")
+    parser.add_argument("--purpose", default="exploration", choices=["exploration", "evaluation"],
+                        help="whose episode to replay (evaluation --seed 4 --episode 0: the common one)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--episode", type=int, default=7, help="episode index to replay")
     args = parser.parse_args()
 
     saved = json.loads((args.run / "config.json").read_text())
@@ -45,14 +47,14 @@ def main() -> None:
     model, state = load_policy(args.run / "model.pt")
     scenario = SCENARIOS[state["scenario"]]
     full = model.config.num_actions - 1
-    key = ("exploration", args.seed, args.episode)
+    key = (args.purpose, args.seed, args.episode)
     counts = {"agents": 0, "alone_better": 0, "together_worse": 0, "alone_better_together_worse": 0,
               "network_alone_better": 0, "network_together_worse": 0}
     changes = {"alone": [], "together": [], "network_alone": [], "network_together": []}
     for t0 in (int(s) for s in args.slots.split(",")):
         with rollout_threads("cpu"):
-            K = scenario.make_env(config, "exploration", args.seed, [key], "cpu").num_agents
-            env = scenario.make_env(config, "exploration", args.seed, [key] * (1 + 2 * K), "cpu")
+            K = scenario.make_env(config, args.purpose, args.seed, [key], "cpu").num_agents
+            env = scenario.make_env(config, args.purpose, args.seed, [key] * (1 + 2 * K), "cpu")
             policy = DecisionTransformerPolicy(model, state["target_return"])
             observation = env.reset()
             index, mask = env.neighbor_index[0], env.neighbor_mask[0]

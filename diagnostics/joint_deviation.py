@@ -14,7 +14,8 @@ and the network return -sum_i q in the three copies. "Alone better, together wor
 agents for which the unilateral move raises r_i's return and the joint move lowers it.
 
 Run:  uv run python diagnostics/joint_deviation.py --run PRETRAINED_RUN [--slots 150,400,650]
-The last line printed is one JSON object with the counts.
+The last line printed is one JSON object with the counts and, per probed agent, the returns of
+the three copies (own: r_i's, network: -sum_i q).
 """
 
 from __future__ import annotations
@@ -51,6 +52,7 @@ def main() -> None:
     counts = {"agents": 0, "alone_better": 0, "together_worse": 0, "alone_better_together_worse": 0,
               "network_alone_better": 0, "network_together_worse": 0}
     changes = {"alone": [], "together": [], "network_alone": [], "network_together": []}
+    probes = []
     for t0 in (int(s) for s in args.slots.split(",")):
         with rollout_threads("cpu"):
             K = scenario.make_env(config, args.purpose, args.seed, [key], "cpu").num_agents
@@ -89,6 +91,8 @@ def main() -> None:
             counts["alone_better_together_worse"] += int(alone > base and together < base)
             counts["network_alone_better"] += int(network[1 + i] > network[0])
             counts["network_together_worse"] += int(network[1 + K + i] < network[0])
+            probes.append({"t0": t0, "agent": i, "own": [float(base), float(alone), float(together)],
+                           "network": [float(network[0]), float(network[1 + i]), float(network[1 + K + i])]})
             changes["alone"].append(float((alone - base) / scale))
             changes["together"].append(float((together - base) / scale))
             changes["network_alone"].append(float((network[1 + i] - network[0]) / network[0].abs()))
@@ -99,7 +103,7 @@ def main() -> None:
                   f"with D(i) {100 * changes['network_together'][-1]:+.2f}%", flush=True)
     counts |= {f"median_change_{name}": float(torch.tensor(values).median()) if values else None
                for name, values in changes.items()}
-    print(json.dumps(counts))
+    print(json.dumps(counts | {"probes": probes}))
 
 
 if __name__ == "__main__":

@@ -577,3 +577,41 @@ def test_compare_runs_diagnostic_draws_and_tabulates_every_run(finished, tmp_pat
     assert result["stopped"]["last_ms"] == pytest.approx(second["eval_mean_delay_ms"])
     rolled = runpy.run_path(str(script))["rolling_median"]([3.0, 1.0, None, 5.0], 2)
     assert rolled.tolist() == [3.0, 2.0, 1.0, 5.0]
+
+
+def test_joint_deviation_diagnostic_matches_a_rollout_of_its_own(pretrained, capsys, monkeypatch):
+    import runpy
+    import sys
+    from pathlib import Path
+
+    from hodt.models.dt_policy import DecisionTransformerPolicy
+
+    script = Path(__file__).parents[1] / "diagnostics" / "joint_deviation.py"
+    run, t0s, horizon = pretrained["power"], (2, 6, 10, 14), 4
+    argv = [str(script), "--run", str(run), "--slots", ",".join(map(str, t0s)), "--horizon", str(horizon),
+            "--episode", "1"]
+    monkeypatch.setattr(sys, "argv", argv)
+    runpy.run_path(str(script), run_name="__main__")
+    result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert result["agents"] == len(result["probes"]) > 0
+    # the batched copies against one episode played alone: agent i forced to full power from t0
+    model, state = load_policy(run / "model.pt")
+    probe = result["probes"][0]
+    full = model.config.num_actions - 1
+    key = ("exploration", 0, 1)
+    env = SCENARIOS["power"].make_env(tiny_config(), "exploration", 0, [key], "cpu")
+    policy = DecisionTransformerPolicy(model, state["target_return"])
+    observation, own, network = env.reset(), 0.0, 0.0
+    for t in range(probe["t0"] + horizon):
+        action = policy.act(observation)
+        if t >= probe["t0"]:
+            action[0, probe["agent"]] = full
+            policy.played(action)
+        step = env.step(action)
+        policy.record(step.reward)
+        if t >= probe["t0"]:
+            own += float(step.reward[0, probe["agent"]])
+            network -= float(env.backlog[0].sum())
+        observation = step.observation
+    assert own == pytest.approx(probe["own"][1], rel=1e-9)
+    assert network == pytest.approx(probe["network"][1], rel=1e-9)

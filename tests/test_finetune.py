@@ -158,6 +158,15 @@ def test_td_target_and_critic_regression_by_hand():
     assert loss.item() == pytest.approx(hand)
 
 
+def test_team_critic_reward_by_hand():
+    from hodt.train.finetune import scoped_rewards
+
+    rewards = torch.tensor([[-1.0, -2.0, -6.0], [-3.0, 0.0, 0.0]], dtype=torch.float64)
+    team = scoped_rewards(rewards, "team")
+    assert torch.equal(team, torch.tensor([[-3.0] * 3, [-1.0] * 3], dtype=torch.float64))
+    assert scoped_rewards(rewards, "own") is rewards
+
+
 def test_polyak_moves_targets_by_exactly_kappa():
     critics = TwinCritics(x_dim=3, max_neighbors=2, num_actions=4, hidden=5)
     before = [p.clone() for p in critics.target.parameters()]
@@ -375,6 +384,7 @@ SWITCHES = {
     "finetune.exploration_epsilon": 0.0,
     "finetune.imitate_exploration": True,
     "finetune.lambda_kl": 1.0,
+    "finetune.critic_reward_scope": "team",
 }
 
 

@@ -52,7 +52,7 @@ from rich.progress import Progress
 
 from hodt import config as configuration
 from hodt.baselines.policy import LocalPolicy, UniformRandom
-from hodt.config import Config
+from hodt.config import Config, FinetuneConfig
 from hodt.data.dataset import Dataset
 from hodt.data.dataset import load as load_dataset
 from hodt.data.replay import Batch, Episode, ReplayBuffer
@@ -112,6 +112,7 @@ def make_episode(
     reward_scale: float,
     critic_reward: str = "linear",
     explored=None,
+    critic_scope: str = "own",
 ) -> Episode:
     """own (T, K, F), neighbors (T, K, N, F_s), neighbor_mask/index (K, N), actions/rewards (T, K);
     ``explored`` (T, K) marks exploratory actions (none in offline data)."""
@@ -127,7 +128,7 @@ def make_episode(
         x=x,
         returns=returns,
         actions=torch.as_tensor(actions).long(),
-        rewards=critic_rewards(rewards, reward_scale, critic_reward),
+        rewards=critic_rewards(scoped_rewards(rewards, critic_scope), reward_scale, critic_reward),
         neighbor_index=torch.as_tensor(neighbor_index).long(),
         neighbor_mask=mask,
         episode_return=float(rtg[0].mean()),
@@ -135,6 +136,14 @@ def make_episode(
         if explored is None
         else torch.as_tensor(explored).bool(),
     )
+
+
+def scoped_rewards(rewards: torch.Tensor, scope: str) -> torch.Tensor:
+    """The per-slot reward (T, K) the critics learn for each agent: its own r_k (own, the paper's),
+    or the mean over all agents of r_m (team: sum_m r_m / K, the same for every agent)."""
+    if scope == "own":
+        return rewards
+    return rewards.mean(dim=1, keepdim=True).expand_as(rewards)
 
 
 def critic_rewards(rewards: torch.Tensor, scale: float, transform: str) -> torch.Tensor:
@@ -377,7 +386,7 @@ class _Recorded(LocalPolicy):
         pass
 
 
-def _anchors(dataset: Dataset, model, count: int, reward_scale: float, critic_reward: str) -> list[Episode]:
+def _anchors(dataset: Dataset, model, count: int, reward_scale: float, f: FinetuneConfig) -> list[Episode]:
     order = np.argsort(-dataset.episode_returns.mean(axis=1), kind="stable")[:count]
     return [
         make_episode(
@@ -389,7 +398,8 @@ def _anchors(dataset: Dataset, model, count: int, reward_scale: float, critic_re
             dataset.actions[n].astype(np.int64),
             dataset.rewards[n],
             reward_scale,
-            critic_reward,
+            f.critic_reward,
+            critic_scope=f.critic_reward_scope,
         )
         for n in sorted(order.tolist())
     ]
@@ -484,7 +494,7 @@ def finetune(
         model.config.context, f.replay_episodes, f.anchor_fraction, f.return_weighted, f.return_temperature
     )
     if dataset is not None:
-        for episode in _anchors(dataset, model, f.anchor_episodes, reward_scale, f.critic_reward):
+        for episode in _anchors(dataset, model, f.anchor_episodes, reward_scale, f):
             replay.add_anchor(episode)
     replay_dir = run_dir / "replay"
     generator = torch.Generator().manual_seed(stream_seed("exploration", f.seed, 0, "actions"))
@@ -517,13 +527,15 @@ def finetune(
                     **checkpoint.load(replay_dir / f"episode_{index:04d}.pt"),
                     reward_scale=reward_scale,
                     critic_reward=f.critic_reward,
+                    critic_scope=f.critic_reward_scope,
                 )
             )
     else:
         if scratch_scenario:
             checkpoint.save(first_episode, replay_dir / "episode_0000.pt")
             replay.add(
-                make_episode(model, **first_episode, reward_scale=reward_scale, critic_reward=f.critic_reward)
+                make_episode(model, **first_episode, reward_scale=reward_scale, critic_reward=f.critic_reward,
+                             critic_scope=f.critic_reward_scope)
             )
     (run_dir / "metrics.jsonl").write_text("".join(json.dumps(m) + "\n" for m in metrics))
 
@@ -561,7 +573,8 @@ def finetune(
             stale = replay_dir / f"episode_{iteration - f.replay_episodes:04d}.pt"
             if iteration - f.replay_episodes >= 1 and stale.exists():
                 stale.unlink()
-            episode = make_episode(model, **arrays, reward_scale=reward_scale, critic_reward=f.critic_reward)
+            episode = make_episode(model, **arrays, reward_scale=reward_scale, critic_reward=f.critic_reward,
+                                   critic_scope=f.critic_reward_scope)
             replay.add(episode)
             explored_return = record["returns"][0].double()
             evaluation = delay_stats(_select(record["delays"], eval_rows))

@@ -153,8 +153,8 @@ class FinetuneConfig:
                           low=0.0, low_open=True, high=1.0)
     critic_reward: str = param("log", "critic's reward: r / s (linear) or sign(r) log1p(|r| / s) (log), "
                                "s the offline data's mean per-slot |r|", choices=("linear", "log"))
-    # Not in the paper (its critic learns r_k). Measured on PA medium: the team reward avoided the
-    # collapse on the common episode (docs/finetuning-results.md, session 9).
+    # Not in the paper (its critic learns r_k). PA medium, one 100-iteration run: the common episode at
+    # 39.1 ms against 47.5, held-out unchanged (docs/finetuning-results.md, session 9).
     critic_reward_scope: str = param("own", "reward the critics learn for agent k: its own r_k (own), or "
                                      "the mean over all agents of r_m (team)", choices=("own", "team"))
     critic_hidden: int = param(256, "hidden width of the two-layer critic MLPs", low=1)

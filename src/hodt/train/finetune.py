@@ -40,9 +40,11 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import functools
 import hashlib
 import json
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -52,7 +54,7 @@ from rich.progress import Progress
 
 from hodt import config as configuration
 from hodt.baselines.policy import LocalPolicy, UniformRandom
-from hodt.config import Config, FinetuneConfig
+from hodt.config import Config
 from hodt.data.dataset import Dataset
 from hodt.data.dataset import load as load_dataset
 from hodt.data.replay import Batch, Episode, ReplayBuffer
@@ -109,12 +111,11 @@ def make_episode(
     neighbor_index,
     actions,
     rewards,
-    reward_scale: float,
-    critic_reward: str = "linear",
+    critic_view: Callable[[torch.Tensor], torch.Tensor],
     explored=None,
-    critic_scope: str = "own",
 ) -> Episode:
     """own (T, K, F), neighbors (T, K, N, F_s), neighbor_mask/index (K, N), actions/rewards (T, K);
+    ``critic_view`` maps the float64 rewards to what the critics regress on (``critic_rewards``);
     ``explored`` (T, K) marks exploratory actions (none in offline data)."""
     own, neighbors = torch.as_tensor(own), torch.as_tensor(neighbors)
     mask = torch.as_tensor(neighbor_mask).bool()
@@ -128,7 +129,7 @@ def make_episode(
         x=x,
         returns=returns,
         actions=torch.as_tensor(actions).long(),
-        rewards=critic_rewards(scoped_rewards(rewards, critic_scope), reward_scale, critic_reward),
+        rewards=critic_view(rewards),
         neighbor_index=torch.as_tensor(neighbor_index).long(),
         neighbor_mask=mask,
         episode_return=float(rtg[0].mean()),
@@ -146,10 +147,10 @@ def scoped_rewards(rewards: torch.Tensor, scope: str) -> torch.Tensor:
     return rewards.mean(dim=1, keepdim=True).expand_as(rewards)
 
 
-def critic_rewards(rewards: torch.Tensor, scale: float, transform: str) -> torch.Tensor:
-    """What the critics regress on: r / s, or sign(r) log1p(|r| / s) to tame the heavy tail of
-    episodes whose queues explode (s: the dataset's mean per-slot |r|)."""
-    scaled = rewards / scale
+def critic_rewards(rewards: torch.Tensor, scale: float, transform: str, scope: str = "own") -> torch.Tensor:
+    """What the critics regress on: the ``scope``d reward r over s, or sign(r) log1p(|r| / s) to
+    tame the heavy tail of episodes whose queues explode (s: the dataset's mean per-slot |r|)."""
+    scaled = scoped_rewards(rewards, scope) / scale
     if transform == "log":
         scaled = torch.sign(scaled) * torch.log1p(scaled.abs())
     return scaled.float()
@@ -386,7 +387,7 @@ class _Recorded(LocalPolicy):
         pass
 
 
-def _anchors(dataset: Dataset, model, count: int, reward_scale: float, f: FinetuneConfig) -> list[Episode]:
+def _anchors(dataset: Dataset, model, count: int, critic_view) -> list[Episode]:
     order = np.argsort(-dataset.episode_returns.mean(axis=1), kind="stable")[:count]
     return [
         make_episode(
@@ -397,9 +398,7 @@ def _anchors(dataset: Dataset, model, count: int, reward_scale: float, f: Finetu
             dataset.neighbor_index[n],
             dataset.actions[n].astype(np.int64),
             dataset.rewards[n],
-            reward_scale,
-            f.critic_reward,
-            critic_scope=f.critic_reward_scope,
+            critic_view,
         )
         for n in sorted(order.tolist())
     ]
@@ -465,6 +464,8 @@ def finetune(
     model = model.to(device)
     slots = getattr(config, scenario.section).traffic.slots
     reward_scale = float(model.scaler.return_scale) / slots
+    critic_view = functools.partial(critic_rewards, scale=reward_scale, transform=f.critic_reward,
+                                    scope=f.critic_reward_scope)
     identity = {"config": configuration.to_dict(config), "source": source, "scenario": scenario_name}
 
     checkpoint_path = checkpoint.check_run_folder(run_dir, resume)
@@ -494,7 +495,7 @@ def finetune(
         model.config.context, f.replay_episodes, f.anchor_fraction, f.return_weighted, f.return_temperature
     )
     if dataset is not None:
-        for episode in _anchors(dataset, model, f.anchor_episodes, reward_scale, f):
+        for episode in _anchors(dataset, model, f.anchor_episodes, critic_view):
             replay.add_anchor(episode)
     replay_dir = run_dir / "replay"
     generator = torch.Generator().manual_seed(stream_seed("exploration", f.seed, 0, "actions"))
@@ -525,17 +526,14 @@ def finetune(
                 make_episode(
                     model,
                     **checkpoint.load(replay_dir / f"episode_{index:04d}.pt"),
-                    reward_scale=reward_scale,
-                    critic_reward=f.critic_reward,
-                    critic_scope=f.critic_reward_scope,
+                    critic_view=critic_view,
                 )
             )
     else:
         if scratch_scenario:
             checkpoint.save(first_episode, replay_dir / "episode_0000.pt")
             replay.add(
-                make_episode(model, **first_episode, reward_scale=reward_scale, critic_reward=f.critic_reward,
-                             critic_scope=f.critic_reward_scope)
+                make_episode(model, **first_episode, critic_view=critic_view)
             )
     (run_dir / "metrics.jsonl").write_text("".join(json.dumps(m) + "\n" for m in metrics))
 
@@ -573,8 +571,7 @@ def finetune(
             stale = replay_dir / f"episode_{iteration - f.replay_episodes:04d}.pt"
             if iteration - f.replay_episodes >= 1 and stale.exists():
                 stale.unlink()
-            episode = make_episode(model, **arrays, reward_scale=reward_scale, critic_reward=f.critic_reward,
-                                   critic_scope=f.critic_reward_scope)
+            episode = make_episode(model, **arrays, critic_view=critic_view)
             replay.add(episode)
             explored_return = record["returns"][0].double()
             evaluation = delay_stats(_select(record["delays"], eval_rows))

@@ -153,8 +153,9 @@ class FinetuneConfig:
                           low=0.0, low_open=True, high=1.0)
     critic_reward: str = param("log", "critic's reward: r / s (linear) or sign(r) log1p(|r| / s) (log), "
                                "s the offline data's mean per-slot |r|", choices=("linear", "log"))
-    # Not in the paper (its critic learns r_k). PA medium, one 100-iteration run: the common episode at
-    # 39.1 ms against 47.5, held-out unchanged (docs/finetuning-results.md, session 9).
+    # Not in the paper (its critic learns r_k). Measured (docs/finetuning-results.md, sessions 9-10):
+    # PA medium common episode 38.0 / 39.1 ms on two seeds against 42.9 / 47.5, PA expert 29.2 against
+    # 30.4, held-out unchanged for both; BF medium worse (31.6 against 29.25). Hence off by default.
     critic_reward_scope: str = param("own", "reward the critics learn for agent k: its own r_k (own), or "
                                      "the mean over all agents of r_m (team)", choices=("own", "team"))
     critic_hidden: int = param(256, "hidden width of the two-layer critic MLPs", low=1)

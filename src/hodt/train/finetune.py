@@ -147,7 +147,7 @@ def scoped_rewards(rewards: torch.Tensor, scope: str) -> torch.Tensor:
     return rewards.mean(dim=1, keepdim=True).expand_as(rewards)
 
 
-def critic_rewards(rewards: torch.Tensor, scale: float, transform: str, scope: str = "own") -> torch.Tensor:
+def critic_rewards(rewards: torch.Tensor, scale: float, transform: str, scope: str) -> torch.Tensor:
     """What the critics regress on: the ``scope``d reward r over s, or sign(r) log1p(|r| / s) to
     tame the heavy tail of episodes whose queues explode (s: the dataset's mean per-slot |r|)."""
     scaled = scoped_rewards(rewards, scope) / scale

@@ -441,6 +441,75 @@ def test_selection_keeps_the_policy_with_the_best_validation_score(pretrained, t
         assert all(torch.equal(v, last.state_dict()[k]) for k, v in trained.items())
 
 
+def _reference_matches_actor(tuner) -> bool:
+    actor, reference = tuner.actor.state_dict(), tuner.reference_actor.state_dict()
+    return all(torch.equal(actor[name], reference[name]) for name in actor)
+
+
+@pytest.mark.parametrize("reference", ["initial", "selected"])
+def test_the_kl_trust_region_is_centred_where_kl_reference_says(pretrained, tmp_path, monkeypatch, reference):
+    # every policy scores higher than the one before, so validation selects each in turn
+    scores = iter(range(1000))
+    monkeypatch.setattr(finetune_module, "validation_score", lambda *args: float(next(scores)))
+    real_step = finetune_module.FineTuner.actor_step
+    centred = []
+
+    def spy(self, batch, lambda_rl):
+        centred.append(_reference_matches_actor(self))
+        return real_step(self, batch, lambda_rl)
+
+    monkeypatch.setattr(finetune_module.FineTuner, "actor_step", spy)
+    config = tiny_config(**{"finetune.lambda_kl": 1.0, "finetune.kl_reference": reference})
+    summary = finetune(config, tmp_path / reference, "cpu", pretrained=pretrained["power"])
+    assert summary["selected"]["policy_iteration"] == 4
+    # 3 trained iterations (one of warm-up) of 2 actor steps; dropout is 0, so a reference equal
+    # to the actor has the same weights exactly
+    if reference == "selected":  # moved to the policy that played, before that iteration's updates
+        assert centred == [True, False] * 3
+    else:  # the pretrained policy throughout (the warm-up iteration leaves the actor unchanged)
+        assert centred == [True] + [False] * 5
+
+
+def test_resume_rebuilds_the_selected_kl_reference(pretrained, tmp_path, monkeypatch):
+    # validation prefers the policy after iteration 1 to every later one, so the reference a resumed
+    # run needs in iterations 3 and 4 is the one the checkpoint of iteration 2 stores
+    by_returns: dict = {}
+
+    def score(returns, *_):
+        key = tuple(returns)
+        if key not in by_returns:
+            by_returns[key] = [0.0, 1.0][len(by_returns)] if len(by_returns) < 2 else 0.5
+        return by_returns[key]
+
+    monkeypatch.setattr(finetune_module, "validation_score", score)
+    config = tiny_config(**{"finetune.lambda_kl": 1.0, "finetune.kl_reference": "selected",
+                            "finetune.critic_warmup_iterations": 0})
+    run_a, run_b = tmp_path / "a", tmp_path / "b"
+    summary = finetune(config, run_a, "cpu", pretrained=pretrained["power"])
+    assert summary["selected"]["policy_iteration"] == 1
+    real = finetune_module.run_episodes
+    calls = []
+
+    def crash_in_iteration_four(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 4:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(finetune_module, "run_episodes", crash_in_iteration_four)
+    with pytest.raises(KeyboardInterrupt):
+        finetune(config, run_b, "cpu", pretrained=pretrained["power"])
+    monkeypatch.setattr(finetune_module, "run_episodes", real)
+    finetune(config, run_b, "cpu", pretrained=pretrained["power"], resume=True)
+    a, b = actor_weights(run_a), actor_weights(run_b)
+    assert all(torch.equal(a[name], b[name]) for name in a)
+    initial = finetune(tiny_config(**{"finetune.lambda_kl": 1.0, "finetune.critic_warmup_iterations": 0}),
+                       tmp_path / "initial", "cpu", pretrained=pretrained["power"])
+    assert initial["selected"]["policy_iteration"] == 1
+    c = actor_weights(tmp_path / "initial")
+    assert any(not torch.equal(a[name], c[name]) for name in a)  # the moved reference mattered
+
+
 def test_relative_validation_score_weighs_every_episode_alike():
     from hodt.train.finetune import validation_score
 
@@ -451,6 +520,13 @@ def test_relative_validation_score_weighs_every_episode_alike():
     assert mean_heavy > mean_light
     assert validation_score(lighter_light, reference, "relative") == pytest.approx(-0.75)
     assert validation_score(lighter_heavy, reference, "relative") == pytest.approx(-0.95)
+
+
+@pytest.mark.parametrize("missing", [{"finetune.lambda_kl": 0.0}, {"finetune.validation_episodes": 0,
+                                                                   "finetune.select_on_validation": False}])
+def test_a_selected_kl_reference_without_a_trust_region_or_validation_is_refused(missing):
+    with pytest.raises(Exception, match="kl_reference=selected needs"):
+        tiny_config(**{"finetune.lambda_kl": 1.0, "finetune.kl_reference": "selected", **missing})
 
 
 def test_selection_without_validation_episodes_is_refused():

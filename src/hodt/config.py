@@ -184,6 +184,13 @@ class FinetuneConfig:
     # docs/finetuning-results.md.
     lambda_kl: float = param(0.0, "weight of KL(pi_initial || pi), a trust region around the pretrained "
                              "policy (0: off); power: 1 (SCENARIO_DEFAULTS)", low=0.0)
+    # Not in the paper. A trust region around the pretrained policy holds fine-tuning near where it
+    # started, also after validation has found a better policy; "selected" moves the region's centre to
+    # each newly selected policy, so drift is pulled back towards the best policy seen rather than the
+    # first (docs/finetuning-results.md, session 11).
+    kl_reference: str = param("initial", "centre of the KL trust region: the policy the run started from "
+                              "(initial), or the policy validation selected last (selected; needs "
+                              "lambda_kl > 0 and validation_episodes >= 1)", choices=("initial", "selected"))
     validation_episodes: int = param(4, "greedy validation episodes rolled out with every iteration, "
                                      "disjoint from the evaluation and exploration episodes (0: none)", low=0)
     select_on_validation: bool = param(True, "model.pt is the policy with the best validation score "
@@ -313,6 +320,13 @@ def validate(node, prefix: str = "") -> None:
         raise UserError(
             f"config {prefix}select_on_validation=True needs {prefix}validation_episodes >= 1 "
             f"(or set {prefix}select_on_validation=False)"
+        )
+    if isinstance(node, FinetuneConfig) and node.kl_reference == "selected" and (
+        node.lambda_kl == 0 or node.validation_episodes == 0
+    ):
+        raise UserError(
+            f"config {prefix}kl_reference=selected needs {prefix}lambda_kl > 0 and "
+            f"{prefix}validation_episodes >= 1 (or set {prefix}kl_reference=initial)"
         )
     if isinstance(node, ModelConfig) and node.d_model % node.n_head:
         raise UserError(f"config {prefix}n_head={node.n_head} must divide {prefix}d_model={node.d_model}")

@@ -23,7 +23,9 @@ purpose (disjoint from evaluation and exploration by construction). With
 the run played (the pretrained one first) and the last one. ``validation_criterion`` scores the
 mean return, or the per-episode return relative to the run's first policy, averaged. summary.json
 holds the scores of the kept policy ("final"), of the last policy ("last") and which was kept
-("selected").
+("selected"). With ``kl_reference = selected`` the KL trust region (``lambda_kl``) is centred on the
+policy validation selected last instead of the pretrained one; a resumed run rebuilds that centre
+from the checkpoint's selected weights.
 
 The return target starts at the pretrained policy's (the dataset's top-quartile episode return,
 Sec. II-B) and, with ``running_max_target``, becomes the running maximum of the exploratory
@@ -514,6 +516,8 @@ def finetune(
         first_iteration = saved_state["iteration"] + 1
         selected, selected_weights = saved_state["selected"], saved_state["selected_weights"]
         validation_reference = saved_state.get("validation_reference")  # absent before session 5
+        if f.kl_reference == "selected" and selected_weights is not None:
+            tuner.reference_actor.load_state_dict(selected_weights)
         metrics = [
             json.loads(line)
             for line in (run_dir / "metrics.jsonl").read_text().splitlines()
@@ -588,6 +592,8 @@ def finetune(
                             "validation_score": score, "target_return": target,
                             "eval": {"return": eval_return, **evaluation}}
                 selected_weights = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
+                if f.kl_reference == "selected":
+                    tuner.reference_actor.load_state_dict(model.state_dict())
             if f.running_max_target:
                 target = max(target, float(explored_return.mean()))
 

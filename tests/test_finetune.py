@@ -342,6 +342,32 @@ def test_resume_after_interruption_is_exact(pretrained, finished, tmp_path, monk
         assert torch.equal(value, cb["tuner"]["critics"][name]), name
 
 
+def test_resume_after_interruption_with_a_small_replay_buffer_is_exact(pretrained, tmp_path, monkeypatch):
+    # one online episode in replay: iteration 3 drops episode 2 from the buffer, but a run killed in
+    # iteration 4 resumes from iteration 2's checkpoint, whose buffer holds it
+    config = tiny_config(**{"finetune.replay_episodes": 1})
+    run_a, run_b = tmp_path / "a", tmp_path / "b"
+    finetune(config, run_a, "cpu", pretrained=pretrained["power"])
+    assert sorted(p.name for p in (run_a / "replay").iterdir()) == ["episode_0004.pt"]
+    real = finetune_module.run_episodes
+    calls = []
+
+    def crash_in_iteration_four(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 4:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(finetune_module, "run_episodes", crash_in_iteration_four)
+    with pytest.raises(KeyboardInterrupt):
+        finetune(config, run_b, "cpu", pretrained=pretrained["power"])
+    monkeypatch.setattr(finetune_module, "run_episodes", real)
+    finetune(config, run_b, "cpu", pretrained=pretrained["power"], resume=True)
+    a, b = actor_weights(run_a), actor_weights(run_b)
+    assert all(torch.equal(a[name], b[name]) for name in a)
+    assert without_wall_clock(rows(run_a)) == without_wall_clock(rows(run_b))
+
+
 def test_a_finished_run_extended_with_more_iterations_equals_the_longer_run(pretrained, finished, tmp_path):
     run_a, _ = finished  # 4 iterations
     run_b = tmp_path / "short"
@@ -522,11 +548,14 @@ def test_relative_validation_score_weighs_every_episode_alike():
     assert validation_score(lighter_heavy, reference, "relative") == pytest.approx(-0.95)
 
 
-@pytest.mark.parametrize("missing", [{"finetune.lambda_kl": 0.0}, {"finetune.validation_episodes": 0,
-                                                                   "finetune.select_on_validation": False}])
-def test_a_selected_kl_reference_without_a_trust_region_or_validation_is_refused(missing):
-    with pytest.raises(Exception, match="kl_reference=selected needs"):
-        tiny_config(**{"finetune.lambda_kl": 1.0, "finetune.kl_reference": "selected", **missing})
+def test_a_selected_kl_reference_without_a_trust_region_changes_nothing(pretrained, finished, tmp_path):
+    # power's scenario default is kl_reference = selected; turning the trust region off must still run
+    run, _ = finished  # lambda_kl = 0, kl_reference = initial
+    other = tmp_path / "selected"
+    config = tiny_config(**{"finetune.kl_reference": "selected"})
+    finetune(config, other, "cpu", pretrained=pretrained["power"])
+    a, b = actor_weights(run), actor_weights(other)
+    assert all(torch.equal(a[name], b[name]) for name in a)
 
 
 def test_selection_without_validation_episodes_is_refused():

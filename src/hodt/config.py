@@ -153,9 +153,10 @@ class FinetuneConfig:
                           low=0.0, low_open=True, high=1.0)
     critic_reward: str = param("log", "critic's reward: r / s (linear) or sign(r) log1p(|r| / s) (log), "
                                "s the offline data's mean per-slot |r|", choices=("linear", "log"))
-    # Not in the paper (its critic learns r_k). Measured (docs/finetuning-results.md, sessions 9-10):
-    # PA medium common episode 38.0 / 39.1 ms on two seeds against 42.9 / 47.5, PA expert 29.2 against
-    # 30.4, held-out unchanged for both; BF medium worse (31.6 against 29.25). Hence off by default.
+    # Not in the paper (its critic learns r_k). Measured (docs/finetuning-results.md, sessions 9-11):
+    # at lambda_rl = 1, PA medium common episode 38.0 / 39.1 ms on two seeds against 42.9 / 47.5,
+    # held-out unchanged; at lambda_rl = 2 with kl_reference = selected, held-out 35.2-37.3 on three
+    # seeds against 41.5, so power's default; BF medium worse (31.6 against 29.25), so beam keeps r_k.
     critic_reward_scope: str = param("own", "reward the critics learn for agent k: its own r_k (own), or "
                                      "the mean over all agents of r_m (team)", choices=("own", "team"))
     critic_hidden: int = param(256, "hidden width of the two-layer critic MLPs", low=1)
@@ -189,8 +190,9 @@ class FinetuneConfig:
     # each newly selected policy, so drift is pulled back towards the best policy seen rather than the
     # first (docs/finetuning-results.md, session 11).
     kl_reference: str = param("initial", "centre of the KL trust region: the policy the run started from "
-                              "(initial), or the policy validation selected last (selected; needs "
-                              "lambda_kl > 0 and validation_episodes >= 1)", choices=("initial", "selected"))
+                              "(initial), or the policy validation selected last (selected; the same as "
+                              "initial without validation episodes, no effect at lambda_kl = 0)",
+                              choices=("initial", "selected"))
     validation_episodes: int = param(4, "greedy validation episodes rolled out with every iteration, "
                                      "disjoint from the evaluation and exploration episodes (0: none)", low=0)
     select_on_validation: bool = param(True, "model.pt is the policy with the best validation score "
@@ -320,13 +322,6 @@ def validate(node, prefix: str = "") -> None:
         raise UserError(
             f"config {prefix}select_on_validation=True needs {prefix}validation_episodes >= 1 "
             f"(or set {prefix}select_on_validation=False)"
-        )
-    if isinstance(node, FinetuneConfig) and node.kl_reference == "selected" and (
-        node.lambda_kl == 0 or node.validation_episodes == 0
-    ):
-        raise UserError(
-            f"config {prefix}kl_reference=selected needs {prefix}lambda_kl > 0 and "
-            f"{prefix}validation_episodes >= 1 (or set {prefix}kl_reference=initial)"
         )
     if isinstance(node, ModelConfig) and node.d_model % node.n_head:
         raise UserError(f"config {prefix}n_head={node.n_head} must divide {prefix}d_model={node.d_model}")

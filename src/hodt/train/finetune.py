@@ -516,7 +516,8 @@ def finetune(
         first_iteration = saved_state["iteration"] + 1
         selected, selected_weights = saved_state["selected"], saved_state["selected_weights"]
         validation_reference = saved_state.get("validation_reference")  # absent before session 5
-        if f.kl_reference == "selected" and selected_weights is not None:
+        moved = f.kl_reference == "selected" and selected_weights is not None
+        if moved and tuner.reference_actor is not None:
             tuner.reference_actor.load_state_dict(selected_weights)
         metrics = [
             json.loads(line)
@@ -572,9 +573,6 @@ def finetune(
                 record = run_episodes(env, policy, 1)
             arrays = _episode_arrays(record, 0)
             checkpoint.save(arrays, replay_dir / f"episode_{iteration:04d}.pt")
-            stale = replay_dir / f"episode_{iteration - f.replay_episodes:04d}.pt"
-            if iteration - f.replay_episodes >= 1 and stale.exists():
-                stale.unlink()
             episode = make_episode(model, **arrays, critic_view=critic_view)
             replay.add(episode)
             explored_return = record["returns"][0].double()
@@ -592,7 +590,7 @@ def finetune(
                             "validation_score": score, "target_return": target,
                             "eval": {"return": eval_return, **evaluation}}
                 selected_weights = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
-                if f.kl_reference == "selected":
+                if f.kl_reference == "selected" and tuner.reference_actor is not None:
                     tuner.reference_actor.load_state_dict(model.state_dict())
             if f.running_max_target:
                 target = max(target, float(explored_return.mean()))
@@ -651,6 +649,12 @@ def finetune(
                     },
                     checkpoint_path,
                 )
+                # a resume restarts from the last checkpoint and reloads the buffer it had, so an
+                # online episode is deleted only once that checkpoint no longer needs it (deleting
+                # it as it left the buffer broke resuming a run killed between two checkpoints)
+                for stale in replay_dir.glob("episode_*.pt"):
+                    if 1 <= int(stale.stem.removeprefix("episode_")) <= iteration - f.replay_episodes:
+                        stale.unlink()
             delay = evaluation["mean_ms"]
             progress.update(
                 task, advance=1, status=f"eval delay {delay if delay is not None else float('nan'):.1f} ms"

@@ -574,8 +574,11 @@ def test_beam_finetuning_and_training_from_scratch(pretrained, tmp_path):
 def test_scenario_defaults_sit_between_the_preset_and_the_user():
     assert load_config("paper", scenario="beam").finetune.lambda_rl == 5.0
     power, beam, plain = (load_config("paper", scenario=name).finetune for name in ("power", "beam", None))
-    assert power.lambda_rl == 1.0 == plain.lambda_rl
+    assert plain.lambda_rl == 1.0 and power.lambda_rl == 2.0
     assert power.lambda_kl == 1.0
+    assert (power.critic_reward_scope, power.kl_reference) == ("team", "selected")
+    assert (beam.critic_reward_scope, beam.kl_reference) == ("own", "initial") == (
+        plain.critic_reward_scope, plain.kl_reference)
     assert beam.lambda_kl == 0.0 == plain.lambda_kl
     assert load_config("paper", {"finetune.lambda_kl": 0.0}, scenario="power").finetune.lambda_kl == 0.0
     # a value the user sets wins, the global default included

@@ -145,8 +145,8 @@ class FinetuneConfig:
     actor_learning_rate: float = param(1e-4, "actor AdamW learning rate", low=0.0, low_open=True)
     critic_learning_rate: float = param(3e-4, "critic Adam learning rate", low=0.0, low_open=True)
     grad_clip: float = param(1.0, "gradient-norm clip (actor and critics)", low=0.0, low_open=True)
-    lambda_rl: float = param(1.0, "weight of the critic-guided RL term (0: supervised only, ODT); beam: 5 "
-                             "(SCENARIO_DEFAULTS)", low=0.0)
+    lambda_rl: float = param(1.0, "weight of the critic-guided RL term (0: supervised only, ODT); beam: 5, "
+                             "power: 2 (SCENARIO_DEFAULTS)", low=0.0)
     lambda_entropy: float = param(0.01, "weight of the entropy bonus", low=0.0)
     critic_gamma: float = param(0.9, "bootstrapping discount gamma_c of the critic", low=0.0, high=0.999)
     polyak: float = param(0.005, "kappa: target networks move this fraction per step (1: no targets)",
@@ -158,7 +158,8 @@ class FinetuneConfig:
     # held-out unchanged; at lambda_rl = 2 with kl_reference = selected, held-out 35.2-37.3 on three
     # seeds against 41.5, so power's default; BF medium worse (31.6 against 29.25), so beam keeps r_k.
     critic_reward_scope: str = param("own", "reward the critics learn for agent k: its own r_k (own), or "
-                                     "the mean over all agents of r_m (team)", choices=("own", "team"))
+                                     "the mean over all agents of r_m (team); power: team "
+                                     "(SCENARIO_DEFAULTS)", choices=("own", "team"))
     critic_hidden: int = param(256, "hidden width of the two-layer critic MLPs", low=1)
     twin_critics: bool = param(True, "bootstrap on the minimum of two critics (False: one critic)")
     neighbor_actions: bool = param(True, "critic conditioned on the neighbors' concurrent actions")
@@ -191,8 +192,8 @@ class FinetuneConfig:
     # first (docs/finetuning-results.md, session 11).
     kl_reference: str = param("initial", "centre of the KL trust region: the policy the run started from "
                               "(initial), or the policy validation selected last (selected; the same as "
-                              "initial without validation episodes, no effect at lambda_kl = 0)",
-                              choices=("initial", "selected"))
+                              "initial without validation episodes, no effect at lambda_kl = 0); "
+                              "power: selected (SCENARIO_DEFAULTS)", choices=("initial", "selected"))
     validation_episodes: int = param(4, "greedy validation episodes rolled out with every iteration, "
                                      "disjoint from the evaluation and exploration episodes (0: none)", low=0)
     select_on_validation: bool = param(True, "model.pt is the policy with the best validation score "
@@ -277,9 +278,19 @@ PRESETS: dict[str, dict[str, Any]] = {
 # (entropy ~0.01 nats), and at lambda_rl = 1 the RL term barely moves it (39.9 -> 38.9 ms in 200
 # iterations); at 5 it reaches 27 ms within 35. Power: the KL trust region at 1 gave the best
 # fine-tuned policies on 8 held-out episodes, expert 34.1 and medium 41.2 ms pooled, against 37.5
-# and 50.7 without it (docs/finetuning-results.md, session 4).
+# and 50.7 without it (docs/finetuning-results.md, session 4). Also power: the critics on the team
+# reward with lambda_rl = 2 and the trust region centred on the selected policy kept PA medium at
+# 35.2-37.3 ms held-out on three seeds (delayed WMMSE 38.8, the paper's own reward at lambda_rl = 1:
+# 41.5) and PA expert at 31.7 (34.4); with the own reward, lambda_rl = 2 is worse (46.4), and in
+# beamforming the team reward is (docs/finetuning-results.md, sessions 10-11). The paper's critic:
+# --set finetune.critic_reward_scope=own --set finetune.lambda_rl=1 --set finetune.kl_reference=initial.
 SCENARIO_DEFAULTS: dict[str, dict[str, Any]] = {
-    "power": {"finetune.lambda_kl": 1.0},
+    "power": {
+        "finetune.lambda_kl": 1.0,
+        "finetune.lambda_rl": 2.0,
+        "finetune.critic_reward_scope": "team",
+        "finetune.kl_reference": "selected",
+    },
     "beam": {"finetune.lambda_rl": 5.0},
 }
 

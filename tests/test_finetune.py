@@ -315,9 +315,9 @@ def test_running_max_target_follows_the_exploratory_episodes(pretrained, finishe
     assert {row["target_return"] for row in rows(tmp_path / "fixed")} == {fixed["initial_target_return"]}
 
 
-def test_resume_after_interruption_is_exact(pretrained, finished, tmp_path, monkeypatch):
-    run_a, _ = finished
-    run_b = tmp_path / "b"
+def killed_in_iteration_four_and_resumed(config, run, pretrained_run, monkeypatch) -> None:
+    """Fine-tune into ``run``, interrupt it in iteration 4 (after the checkpoint of iteration 2),
+    then resume it to the end."""
     real = finetune_module.run_episodes
     calls = []
 
@@ -329,10 +329,16 @@ def test_resume_after_interruption_is_exact(pretrained, finished, tmp_path, monk
 
     monkeypatch.setattr(finetune_module, "run_episodes", crash_in_iteration_four)
     with pytest.raises(KeyboardInterrupt):
-        finetune(tiny_config(), run_b, "cpu", pretrained=pretrained["power"])
-    assert checkpoint.load(run_b / "checkpoint.pt")["iteration"] == 2  # checkpoint_every = 2
+        finetune(config, run, "cpu", pretrained=pretrained_run)
+    assert checkpoint.load(run / "checkpoint.pt")["iteration"] == 2  # checkpoint_every = 2
     monkeypatch.setattr(finetune_module, "run_episodes", real)
-    finetune(tiny_config(), run_b, "cpu", pretrained=pretrained["power"], resume=True)
+    finetune(config, run, "cpu", pretrained=pretrained_run, resume=True)
+
+
+def test_resume_after_interruption_is_exact(pretrained, finished, tmp_path, monkeypatch):
+    run_a, _ = finished
+    run_b = tmp_path / "b"
+    killed_in_iteration_four_and_resumed(tiny_config(), run_b, pretrained["power"], monkeypatch)
     a, b = actor_weights(run_a), actor_weights(run_b)
     for name in a:
         assert torch.equal(a[name], b[name]), name
@@ -349,20 +355,7 @@ def test_resume_after_interruption_with_a_small_replay_buffer_is_exact(pretraine
     run_a, run_b = tmp_path / "a", tmp_path / "b"
     finetune(config, run_a, "cpu", pretrained=pretrained["power"])
     assert sorted(p.name for p in (run_a / "replay").iterdir()) == ["episode_0004.pt"]
-    real = finetune_module.run_episodes
-    calls = []
-
-    def crash_in_iteration_four(*args, **kwargs):
-        calls.append(1)
-        if len(calls) == 4:
-            raise KeyboardInterrupt
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(finetune_module, "run_episodes", crash_in_iteration_four)
-    with pytest.raises(KeyboardInterrupt):
-        finetune(config, run_b, "cpu", pretrained=pretrained["power"])
-    monkeypatch.setattr(finetune_module, "run_episodes", real)
-    finetune(config, run_b, "cpu", pretrained=pretrained["power"], resume=True)
+    killed_in_iteration_four_and_resumed(config, run_b, pretrained["power"], monkeypatch)
     a, b = actor_weights(run_a), actor_weights(run_b)
     assert all(torch.equal(a[name], b[name]) for name in a)
     assert without_wall_clock(rows(run_a)) == without_wall_clock(rows(run_b))
@@ -513,20 +506,7 @@ def test_resume_rebuilds_the_selected_kl_reference(pretrained, tmp_path, monkeyp
     run_a, run_b = tmp_path / "a", tmp_path / "b"
     summary = finetune(config, run_a, "cpu", pretrained=pretrained["power"])
     assert summary["selected"]["policy_iteration"] == 1
-    real = finetune_module.run_episodes
-    calls = []
-
-    def crash_in_iteration_four(*args, **kwargs):
-        calls.append(1)
-        if len(calls) == 4:
-            raise KeyboardInterrupt
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(finetune_module, "run_episodes", crash_in_iteration_four)
-    with pytest.raises(KeyboardInterrupt):
-        finetune(config, run_b, "cpu", pretrained=pretrained["power"])
-    monkeypatch.setattr(finetune_module, "run_episodes", real)
-    finetune(config, run_b, "cpu", pretrained=pretrained["power"], resume=True)
+    killed_in_iteration_four_and_resumed(config, run_b, pretrained["power"], monkeypatch)
     a, b = actor_weights(run_a), actor_weights(run_b)
     assert all(torch.equal(a[name], b[name]) for name in a)
     initial = finetune(tiny_config(**{"finetune.lambda_kl": 1.0, "finetune.critic_warmup_iterations": 0}),

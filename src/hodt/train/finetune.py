@@ -236,6 +236,12 @@ class FineTuner:
         )
         self.critic_optimizer = torch.optim.Adam(self.critics.online.parameters(), lr=f.critic_learning_rate)
 
+    def recentre_trust_region(self, weights: dict) -> None:
+        """With ``kl_reference = selected``, the KL term's reference becomes the policy ``weights``
+        (the one validation just selected); otherwise it stays the pretrained policy."""
+        if self.f.kl_reference == "selected" and self.reference_actor is not None:
+            self.reference_actor.load_state_dict(weights)
+
     def _to(self, batch: Batch) -> Batch:
         device = next(self.actor.parameters()).device
         return Batch(**{k: v.to(device) for k, v in dataclasses.asdict(batch).items()})
@@ -516,9 +522,8 @@ def finetune(
         first_iteration = saved_state["iteration"] + 1
         selected, selected_weights = saved_state["selected"], saved_state["selected_weights"]
         validation_reference = saved_state.get("validation_reference")  # absent before session 5
-        moved = f.kl_reference == "selected" and selected_weights is not None
-        if moved and tuner.reference_actor is not None:
-            tuner.reference_actor.load_state_dict(selected_weights)
+        if selected_weights is not None:
+            tuner.recentre_trust_region(selected_weights)
         metrics = [
             json.loads(line)
             for line in (run_dir / "metrics.jsonl").read_text().splitlines()
@@ -590,8 +595,7 @@ def finetune(
                             "validation_score": score, "target_return": target,
                             "eval": {"return": eval_return, **evaluation}}
                 selected_weights = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
-                if f.kl_reference == "selected" and tuner.reference_actor is not None:
-                    tuner.reference_actor.load_state_dict(model.state_dict())
+                tuner.recentre_trust_region(model.state_dict())
             if f.running_max_target:
                 target = max(target, float(explored_return.mean()))
 

@@ -187,6 +187,23 @@ def test_resume_after_a_kill_between_stages(power_run, tmp_path, monkeypatch):
     assert resumed["methods"] == uninterrupted["methods"]
 
 
+def test_a_resumed_training_stage_is_timed_by_its_own_clock_over_every_invocation(power_run, tmp_path):
+    out, _ = power_run
+    chain = tmp_path / "chain"
+    reproduce("power", tiny(), 0, chain, "cpu", preset="tiny", show_progress=False, only="medium")
+    folder = next((chain / "stages").glob("finetune-medium-*"))
+    (folder / "stage.json").unlink()  # as if killed after its last checkpoint
+    clock = json.loads((folder / "metrics.jsonl").read_text().splitlines()[-1])["wall_seconds"]
+    resumed = reproduce("power", tiny(), 0, chain, "cpu", preset="tiny", show_progress=False, only="medium")
+    assert resumed["resumed_stages"] == ["finetune-medium"]
+    assert resumed["wall_seconds"]["finetune-medium"] == clock
+    report = reproduce("power", tiny(), 0, chain, "cpu", preset="tiny", show_progress=False)
+    assert report["resumed_stages"] == ["finetune-medium"]
+    assert f"| finetune-medium | {clock:.0f} | cached, resumed |" in (chain / "report.md").read_text()
+    fresh = json.loads((out / "results.json").read_text())
+    assert fresh["resumed_stages"] == [] and "| resumed |" not in (out / "report.md").read_text()
+
+
 def test_chains_run_apart_then_a_last_call_writes_the_same_report(power_run, tmp_path):
     _, whole = power_run
     for quality in ("medium", "expert"):  # as two processes would, in either order

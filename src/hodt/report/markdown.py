@@ -156,16 +156,22 @@ def write_report(results: dict, config, stages: dict, delays: dict[str, np.ndarr
         "",
         "## Wall time",
         "",
+        "A resumed training stage is timed by its run's own clock, summed over every invocation up to "
+        "the checkpoint it resumed from.",
+        "",
         "| stage | seconds | |",
         "|---|---:|---|",
-        *[
-            f"| {stage} | {seconds:.0f} | {'cached' if stage in results['cached_stages'] else ''} |"
-            for stage, seconds in wall.items()
-        ],
+        *[f"| {stage} | {seconds:.0f} | {_stage_note(stage, results)} |" for stage, seconds in wall.items()],
         "",
     ]
     (out / "report.md").write_text("\n".join(lines))
     checkpoint.write_json(results, out / "results.json")
+
+
+def _stage_note(stage: str, results: dict) -> str:
+    notes = [note for note, names in (("cached", results["cached_stages"]),
+                                      ("resumed", results.get("resumed_stages", []))) if stage in names]
+    return ", ".join(notes)
 
 
 def write_sweep_report(summary: dict, out: Path) -> None:

@@ -76,14 +76,20 @@ class Stage:
     def done(self) -> bool:
         return (self.folder / "stage.json").is_file()
 
-    def finish(self, wall_seconds: float, outputs: dict | None = None) -> None:
+    def finish(self, wall_seconds: float, resumed: bool = False) -> None:
+        """Record the stage as done. A resumed training stage is timed by the run's own clock, which
+        sums every invocation up to the checkpoint it resumed from; this invocation's time alone
+        would hide the earlier ones."""
+        metrics = self.folder / "metrics.jsonl"
+        if resumed and metrics.is_file():
+            wall_seconds = json.loads(metrics.read_text().splitlines()[-1])["wall_seconds"]
         checkpoint.write_json(
             {
                 "stage": self.name,
                 "key": self.key,
                 "inputs": self.inputs,
                 "wall_seconds": wall_seconds,
-                "outputs": outputs or {},
+                "resumed": resumed,
             },
             self.folder / "stage.json",
         )
@@ -212,6 +218,7 @@ def reproduce(
     ] + (["held-out"] if held_out else [])
     wall: dict[str, float] = {}
     cached: list[str] = []
+    resumed_stages: list[str] = []
     progress = new_progress(console) if show_progress else None
     context = progress if progress is not None else _Quiet()
     with context:
@@ -224,14 +231,19 @@ def reproduce(
             if stage.done:
                 cached.append(name)
             else:
+                resumed = (stage.folder / "checkpoint.pt").is_file()
                 started = time.perf_counter()
                 _run_stage(stage, stages, config, scenario, seed, device, console, progress)
-                stage.finish(time.perf_counter() - started)
-            wall[name] = stage.record()["wall_seconds"]
+                stage.finish(time.perf_counter() - started, resumed=resumed)
+            record = stage.record()
+            wall[name] = record["wall_seconds"]
+            if record.get("resumed"):  # stage.json files written before the flag existed lack it
+                resumed_stages.append(name)
             if progress:
                 progress.advance(overall)
         if only is not None:
-            return {"scenario": scenario_name, "only": only, "wall_seconds": wall, "cached_stages": cached}
+            return {"scenario": scenario_name, "only": only, "wall_seconds": wall, "cached_stages": cached,
+                    "resumed_stages": resumed_stages}
         if progress:
             progress.update(overall, status="evaluate")
         started = time.perf_counter()
@@ -260,6 +272,7 @@ def reproduce(
         "finetuned_policies": {q: kept_policy(stages[f"finetune-{q}"].folder) for q in QUALITIES},
         "wall_seconds": wall,
         "cached_stages": cached,
+        "resumed_stages": resumed_stages,
     }
     if held_out:
         results["held_out"] = held_out_results(stages["held-out"].folder, config, scenario_name)

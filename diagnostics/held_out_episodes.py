@@ -37,7 +37,12 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=8)
     args = parser.parse_args()
 
-    runs = dict(entry.split("=", 1) for entry in args.run)
+    runs = {}
+    for entry in args.run:  # every folder checked before the first minute of scoring
+        name, sep, folder = entry.partition("=")
+        if not sep or not (Path(folder) / "model.pt").is_file():
+            parser.error(f"--run {entry}: expected NAME=FOLDER of a finished run (with model.pt)")
+        runs[name] = folder
     _, first_state = load_policy(Path(next(iter(runs.values()))) / "model.pt")
     config = configuration.from_dict(configuration.Config, json.loads(first_state["config"]))
     scenario = SCENARIOS[first_state["scenario"]]

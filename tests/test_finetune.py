@@ -643,6 +643,24 @@ def test_held_out_diagnostic_scores_every_method_on_the_same_episodes(
     assert all(len(row["episodes"]) == 3 for row in methods.values())
 
 
+def test_held_out_diagnostic_refuses_an_unfinished_run_before_scoring_any(
+    pretrained, tmp_path, capsys, monkeypatch
+):
+    import runpy
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).parents[1] / "diagnostics" / "held_out_episodes.py"
+    argv = [str(script), "--run", f"pt={pretrained['power']}", "--run", f"unfinished={tmp_path}"]
+    monkeypatch.setattr(sys, "argv", argv)
+    with pytest.raises(SystemExit) as stop:
+        runpy.run_path(str(script), run_name="__main__")
+    assert stop.value.code == 2
+    last_line = capsys.readouterr().err.strip().splitlines()[-1]
+    expected = f"--run unfinished={tmp_path}: expected NAME=FOLDER of a finished run (with model.pt)"
+    assert last_line.endswith(expected)
+
+
 def test_compare_runs_diagnostic_draws_and_tabulates_every_run(finished, tmp_path, capsys, monkeypatch):
     import runpy
     import sys

@@ -348,6 +348,35 @@ def test_resume_after_interruption_is_exact(pretrained, finished, tmp_path, monk
         assert torch.equal(value, cb["tuner"]["critics"][name]), name
 
 
+@pytest.mark.parametrize("select", [True, False])
+def test_a_killed_run_leaves_the_policy_kept_at_its_last_checkpoint(pretrained, tmp_path, monkeypatch,
+                                                                    capsys, select):
+    config = tiny_config(**{"finetune.select_on_validation": select})
+    run = tmp_path / "killed"
+    real = finetune_module.run_episodes
+    calls = []
+
+    def crash_in_iteration_four(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 4:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(finetune_module, "run_episodes", crash_in_iteration_four)
+    with pytest.raises(KeyboardInterrupt):
+        finetune(config, run, "cpu", pretrained=pretrained["power"])
+    saved = checkpoint.load(run / "checkpoint.pt")
+    assert saved["iteration"] == 2 and not (run / "summary.json").exists()
+    kept = saved["selected_weights"] if select else saved["tuner"]["actor"]
+    written = actor_weights(run)
+    assert all(torch.equal(written[name], kept[name]) for name in kept)
+    # iteration 2 updated the actor after validation scored it, so the two choices differ here
+    actor = saved["tuner"]["actor"]
+    assert select != all(torch.equal(written[name], actor[name]) for name in actor)
+    assert main(["evaluate", "--run", str(run)]) == 0
+    assert "has not finished" in capsys.readouterr().err
+
+
 def test_resume_after_interruption_with_a_small_replay_buffer_is_exact(pretrained, tmp_path, monkeypatch):
     # one online episode in replay: iteration 3 drops episode 2 from the buffer, but a run killed in
     # iteration 4 resumes from iteration 2's checkpoint, whose buffer holds it

@@ -240,6 +240,11 @@ def evaluate(
     from hodt.train.pretrain import evaluate_model, load_policy
 
     model, state = load_policy(run / "model.pt")
+    if (run / "checkpoint.pt").is_file() and not (run / "summary.json").is_file():
+        Console(stderr=True).print(
+            f"note: {run} has not finished; its model.pt is the policy kept at its last checkpoint",
+            soft_wrap=True,
+        )
     config = configuration.from_dict(configuration.Config, json.loads(state["config"]))
     if seed is not None:
         config = configuration.override(config, "evaluation.seed", seed)

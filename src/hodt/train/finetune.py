@@ -33,7 +33,8 @@ episodes' returns; an episode's return is the mean over its agents of R_k(0) thr
 
 Run folder: config.json, metrics.jsonl, checkpoint.pt (networks, target networks, optimizers,
 target, RNG; every ``checkpoint_every`` iterations and at the end), replay/ (the online episodes of
-the buffer, one file per iteration), model.pt (the kept actor, loadable by ``hodt evaluate``),
+the buffer, one file per iteration), model.pt (the kept actor, loadable by ``hodt evaluate``;
+rewritten at every checkpoint with the policy kept so far, so that an unfinished run has one),
 last/model.pt (the last actor, when validation kept an earlier one), learning_curve.png,
 summary.json.
 """
@@ -547,6 +548,23 @@ def finetune(
             )
     (run_dir / "metrics.jsonl").write_text("".join(json.dumps(m) + "\n" for m in metrics))
 
+    stage = "finetuned" if pretrained is not None else "scratch"
+    policy_name = source["dataset_policy"]
+
+    def save(path: Path, target_return: float, actor: DecisionTransformer = model) -> None:
+        save_policy(actor, path, target_return, scenario_name, policy_name, config, stage=stage,
+                    dataset_average_return=dataset_return)
+
+    def save_kept_so_far() -> None:
+        # so that a run killed or still going has a policy `hodt evaluate` can read; the end of the
+        # run overwrites it with the final choice
+        if f.select_on_validation and selected_weights is not None:
+            kept = copy.deepcopy(model)
+            kept.load_state_dict(selected_weights)
+            save(run_dir / "model.pt", selected["target_return"], kept)
+        else:
+            save(run_dir / "model.pt", target)
+
     started = time.perf_counter() - (metrics[-1]["wall_seconds"] if metrics else 0.0)
     eval_rows = list(range(1, 1 + config.evaluation.episodes))
     validation_keys = [("validation", f.seed, j) for j in range(f.validation_episodes)]
@@ -653,6 +671,7 @@ def finetune(
                     },
                     checkpoint_path,
                 )
+                save_kept_so_far()
                 # a resume restarts from the last checkpoint and reloads the buffer it had, so an
                 # online episode is deleted only once that checkpoint no longer needs it (deleting
                 # it as it left the buffer broke resuming a run killed between two checkpoints)
@@ -665,7 +684,6 @@ def finetune(
             )
 
     final = evaluate_model(model, config, scenario_name, target, device)
-    stage = "finetuned" if pretrained is not None else "scratch"
     if validation_keys:
         returns = _validation_returns(model, config, scenario_name, target, validation_keys, device)
         final_score = validation_score(returns, validation_reference or returns, f.validation_criterion)
@@ -676,11 +694,6 @@ def finetune(
                         "validation_score": final_score, "target_return": target, "eval": final}
             selected_weights = None
     last, saved_target = final, target
-    policy_name = source["dataset_policy"]
-
-    def save(path: Path, target_return: float) -> None:
-        save_policy(model, path, target_return, scenario_name, policy_name, config, stage=stage,
-                    dataset_average_return=dataset_return)
 
     if f.select_on_validation and selected_weights is not None:
         save(run_dir / "last" / "model.pt", target)  # so that `hodt evaluate --run RUN/last` scores it

@@ -583,7 +583,7 @@ def test_beam_finetuning_and_training_from_scratch(pretrained, tmp_path):
 def test_scenario_defaults_sit_between_the_preset_and_the_user():
     assert load_config("paper", scenario="beam").finetune.lambda_rl == 5.0
     power, beam, plain = (load_config("paper", scenario=name).finetune for name in ("power", "beam", None))
-    assert plain.lambda_rl == 1.0 and power.lambda_rl == 4.0
+    assert plain.lambda_rl == 1.0 and power.lambda_rl == 6.0
     assert power.lambda_kl == 1.0
     assert (power.critic_reward_scope, power.kl_reference) == ("team", "selected")
     assert (beam.critic_reward_scope, beam.kl_reference) == ("own", "initial") == (

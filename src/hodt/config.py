@@ -146,7 +146,7 @@ class FinetuneConfig:
     critic_learning_rate: float = param(3e-4, "critic Adam learning rate", low=0.0, low_open=True)
     grad_clip: float = param(1.0, "gradient-norm clip (actor and critics)", low=0.0, low_open=True)
     lambda_rl: float = param(1.0, "weight of the critic-guided RL term (0: supervised only, ODT); beam: 5, "
-                             "power: 4 (SCENARIO_DEFAULTS)", low=0.0)
+                             "power: 6 (SCENARIO_DEFAULTS)", low=0.0)
     lambda_entropy: float = param(0.01, "weight of the entropy bonus", low=0.0)
     critic_gamma: float = param(0.9, "bootstrapping discount gamma_c of the critic", low=0.0, high=0.999)
     polyak: float = param(0.005, "kappa: target networks move this fraction per step (1: no targets)",
@@ -285,12 +285,14 @@ PRESETS: dict[str, dict[str, Any]] = {
 # beamforming the team reward is (docs/finetuning-results.md, sessions 10-11). lambda_rl = 4 against 2,
 # 200 iterations, three seeds: PA medium held-out 34.6 / 34.4 / 32.8 against 38.2 / 35.0 / 34.3 (all
 # three 10% below delayed WMMSE), common episode 30.3 / 34.8 / 29.8 against 33.5 / 30.6 / 32.1; PA
-# expert 28.5 against 27.8, held-out 31.2 against 31.7 (session 12). The paper's critic:
+# expert 28.5 against 27.8, held-out 31.2 against 31.7 (session 12). lambda_rl = 6 against 4, same
+# three seeds: common episode 28.8 / 28.5 / 26.7 (all within the 28.9 target), held-out 33.3 / 33.5 /
+# 31.0 (session 13). The paper's critic:
 # --set finetune.critic_reward_scope=own --set finetune.lambda_rl=1 --set finetune.kl_reference=initial.
 SCENARIO_DEFAULTS: dict[str, dict[str, Any]] = {
     "power": {
         "finetune.lambda_kl": 1.0,
-        "finetune.lambda_rl": 4.0,
+        "finetune.lambda_rl": 6.0,
         "finetune.critic_reward_scope": "team",
         "finetune.kl_reference": "selected",
     },

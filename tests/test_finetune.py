@@ -315,9 +315,8 @@ def test_running_max_target_follows_the_exploratory_episodes(pretrained, finishe
     assert {row["target_return"] for row in rows(tmp_path / "fixed")} == {fixed["initial_target_return"]}
 
 
-def killed_in_iteration_four_and_resumed(config, run, pretrained_run, monkeypatch) -> None:
-    """Fine-tune into ``run``, interrupt it in iteration 4 (after the checkpoint of iteration 2),
-    then resume it to the end."""
+def killed_in_iteration_four(config, run, pretrained_run, monkeypatch) -> None:
+    """Fine-tune into ``run`` and interrupt it in iteration 4, after the checkpoint of iteration 2."""
     real = finetune_module.run_episodes
     calls = []
 
@@ -332,6 +331,10 @@ def killed_in_iteration_four_and_resumed(config, run, pretrained_run, monkeypatc
         finetune(config, run, "cpu", pretrained=pretrained_run)
     assert checkpoint.load(run / "checkpoint.pt")["iteration"] == 2  # checkpoint_every = 2
     monkeypatch.setattr(finetune_module, "run_episodes", real)
+
+
+def killed_in_iteration_four_and_resumed(config, run, pretrained_run, monkeypatch) -> None:
+    killed_in_iteration_four(config, run, pretrained_run, monkeypatch)
     finetune(config, run, "cpu", pretrained=pretrained_run, resume=True)
 
 
@@ -353,20 +356,9 @@ def test_a_killed_run_leaves_the_policy_kept_at_its_last_checkpoint(pretrained, 
                                                                     capsys, select):
     config = tiny_config(**{"finetune.select_on_validation": select})
     run = tmp_path / "killed"
-    real = finetune_module.run_episodes
-    calls = []
-
-    def crash_in_iteration_four(*args, **kwargs):
-        calls.append(1)
-        if len(calls) == 4:
-            raise KeyboardInterrupt
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(finetune_module, "run_episodes", crash_in_iteration_four)
-    with pytest.raises(KeyboardInterrupt):
-        finetune(config, run, "cpu", pretrained=pretrained["power"])
+    killed_in_iteration_four(config, run, pretrained["power"], monkeypatch)
     saved = checkpoint.load(run / "checkpoint.pt")
-    assert saved["iteration"] == 2 and not (run / "summary.json").exists()
+    assert not (run / "summary.json").exists()
     kept = saved["selected_weights"] if select else saved["tuner"]["actor"]
     written = actor_weights(run)
     assert all(torch.equal(written[name], kept[name]) for name in kept)

@@ -559,6 +559,23 @@ def test_a_selected_kl_reference_without_a_trust_region_changes_nothing(pretrain
     assert all(torch.equal(a[name], b[name]) for name in a)
 
 
+def test_validation_episodes_only_watch_training(pretrained, finished, tmp_path):
+    """More validation episodes change which policy is kept, never the training itself: the
+    exploration, evaluation and updates of every iteration stay the same (session 14 compares the
+    two selection rules on one trajectory this way)."""
+    run, _ = finished
+    watched = tmp_path / "three_validation_episodes"
+    config = tiny_config(**{"finetune.validation_episodes": 3})
+    finetune(config, watched, "cpu", pretrained=pretrained["power"])
+    a, b = actor_weights(run), actor_weights(watched)
+    assert all(torch.equal(a[name], b[name]) for name in a)
+    for one, three in zip(rows(run), rows(watched), strict=True):
+        assert three["validation_returns"][:1] == one["validation_returns"]
+        assert len(three["validation_returns"]) == 3
+        for key in ("eval_return", "exploratory_return", "critic_loss", "ce", "rl_loss"):
+            assert three[key] == one[key], key
+
+
 def test_selection_without_validation_episodes_is_refused():
     with pytest.raises(Exception, match="validation_episodes"):
         tiny_config(**{"finetune.select_on_validation": True, "finetune.validation_episodes": 0})

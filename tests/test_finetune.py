@@ -598,6 +598,7 @@ def test_scenario_defaults_sit_between_the_preset_and_the_user():
     assert (beam.critic_reward_scope, beam.kl_reference) == ("own", "initial") == (
         plain.critic_reward_scope, plain.kl_reference)
     assert beam.lambda_kl == 0.0 == plain.lambda_kl
+    assert (beam.validation_episodes, power.validation_episodes, plain.validation_episodes) == (8, 4, 4)
     assert load_config("paper", {"finetune.lambda_kl": 0.0}, scenario="power").finetune.lambda_kl == 0.0
     # a value the user sets wins, the global default included
     assert load_config("paper", {"finetune.lambda_rl": 1.0}, scenario="beam").finetune.lambda_rl == 1.0

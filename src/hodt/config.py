@@ -195,7 +195,8 @@ class FinetuneConfig:
                               "initial without validation episodes, no effect at lambda_kl = 0); "
                               "power: selected (SCENARIO_DEFAULTS)", choices=("initial", "selected"))
     validation_episodes: int = param(4, "greedy validation episodes rolled out with every iteration, "
-                                     "disjoint from the evaluation and exploration episodes (0: none)", low=0)
+                                     "disjoint from the evaluation and exploration episodes (0: none); "
+                                     "beam: 8 (SCENARIO_DEFAULTS)", low=0)
     select_on_validation: bool = param(True, "model.pt is the policy with the best validation score "
                                        "(validation_criterion) seen, the pretrained one included (False: "
                                        "the last policy)")
@@ -289,6 +290,11 @@ PRESETS: dict[str, dict[str, Any]] = {
 # three seeds: common episode 28.8 / 28.5 / 26.7 (all within the 28.9 target), held-out 33.3 / 33.5 /
 # 31.0 (session 13). The paper's critic:
 # --set finetune.critic_reward_scope=own --set finetune.lambda_rl=1 --set finetune.kl_reference=initial.
+# Beam selects on 8 validation episodes: on 4, the ten best validation scores of a BF medium run lie
+# within 1% of each other while those policies score 27.2-29.3 ms on the common episode, so which
+# one was kept was noise. More episodes leave training unchanged (tested); on three BF medium seeds
+# the kept policy scored 28.2 / 29.0 / 28.8 ms held-out against 29.3 / 29.0 / 28.8 with 4, BF
+# expert 30.4 against 31.2 (docs/finetuning-results.md, session 14).
 SCENARIO_DEFAULTS: dict[str, dict[str, Any]] = {
     "power": {
         "finetune.lambda_kl": 1.0,
@@ -296,7 +302,7 @@ SCENARIO_DEFAULTS: dict[str, dict[str, Any]] = {
         "finetune.critic_reward_scope": "team",
         "finetune.kl_reference": "selected",
     },
-    "beam": {"finetune.lambda_rl": 5.0},
+    "beam": {"finetune.lambda_rl": 5.0, "finetune.validation_episodes": 8},
 }
 
 

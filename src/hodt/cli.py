@@ -236,7 +236,7 @@ def evaluate(
     import json
 
     from hodt.evaluate.baselines import print_table
-    from hodt.train.checkpoint import write_json
+    from hodt.files import write_json
     from hodt.train.pretrain import evaluate_model, load_policy
 
     model, state = load_policy(run / "model.pt")

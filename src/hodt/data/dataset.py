@@ -34,6 +34,7 @@ import torch
 from hodt.baselines.policy import act
 from hodt.config import Config
 from hodt.errors import UserError
+from hodt.files import atomic_path
 
 SCHEMA_VERSION = 1
 ARRAYS = ("own", "neighbors", "neighbor_mask", "neighbor_index", "actions", "rewards",
@@ -136,11 +137,8 @@ def save(dataset: Dataset, path: Path) -> None:
     """Write atomically (temporary file, then rename)."""
     from hodt import __version__
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     arrays = {name: getattr(dataset, name) for name in ARRAYS}
-    tmp = path.with_name(path.name + ".tmp")
-    with h5py.File(tmp, "w") as f:
+    with atomic_path(Path(path)) as tmp, h5py.File(tmp, "w") as f:
         for name, array in arrays.items():
             big = array.ndim >= 3
             compress = {"compression": "gzip", "compression_opts": 4, "shuffle": True} if big else {}
@@ -156,7 +154,6 @@ def save(dataset: Dataset, path: Path) -> None:
         }
         dataset.checksum = attrs["checksum"]
         f.attrs.update(attrs)
-    tmp.replace(path)
 
 
 def load(path: Path, scenario: str | None = None) -> Dataset:

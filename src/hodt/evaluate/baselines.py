@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 from rich.console import Console
@@ -11,6 +10,7 @@ from rich.table import Table
 
 from hodt.config import Config
 from hodt.evaluate.rollout import delay_stats, rollout, save_delays
+from hodt.files import write_json
 from hodt.progress import stage_progress
 from hodt.report.figures import beam_deployment, delay_distribution
 from hodt.scenarios import Scenario
@@ -43,10 +43,7 @@ def run_baselines(config: Config, scenario: Scenario, methods: list[str], device
             delays_ms[name] = (result.delays.delay_s * 1e3).cpu().numpy()
             if hasattr(policy, "optimal_slots"):
                 summary["coordinate_descent_optimality"] = _optimality(policy)
-    out.mkdir(parents=True, exist_ok=True)
-    tmp = out / "baselines.json.tmp"
-    tmp.write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
-    tmp.replace(out / "baselines.json")
+    write_json(summary, out / "baselines.json")
     save_delays(delays_ms, out / "delays.npz")
     kind = "ccdf" if scenario.complementary_delay_plot else "cdf"
     title = f"{scenario.name}: packet delay {kind.upper()} (seed {seed}, {episodes} episode(s))"

@@ -11,6 +11,7 @@ import torch
 
 from hodt.baselines.policy import act
 from hodt.envs.traffic import PacketDelays
+from hodt.files import atomic_path
 
 
 @dataclass
@@ -62,13 +63,10 @@ def delay_stats(delays: PacketDelays) -> dict:
 
 def save_delays(delays_ms: dict[str, np.ndarray], path: Path) -> None:
     """Per-packet delays (ms) of several methods in one .npz (plain arrays, no pickle)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.stem + ".tmp.npz")
-    np.savez_compressed(
-        tmp, **{name: np.asarray(values, dtype=np.float64) for name, values in delays_ms.items()}
-    )
-    tmp.replace(path)
+    with atomic_path(Path(path)) as tmp:
+        np.savez_compressed(
+            tmp, **{name: np.asarray(values, dtype=np.float64) for name, values in delays_ms.items()}
+        )
 
 
 def load_delays(path: Path) -> dict[str, np.ndarray]:

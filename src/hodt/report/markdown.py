@@ -7,10 +7,10 @@ from pathlib import Path
 
 import numpy as np
 
+from hodt.files import write_json, write_text
 from hodt.report.claims import LABELS, PAPER_TABLES, percent
 from hodt.report.figures import delay_distribution
 from hodt.scenarios import SCENARIOS
-from hodt.train import checkpoint
 
 
 def _ms(value) -> str:
@@ -164,8 +164,8 @@ def write_report(results: dict, config, stages: dict, delays: dict[str, np.ndarr
         *[f"| {stage} | {seconds:.0f} | {_stage_note(stage, results)} |" for stage, seconds in wall.items()],
         "",
     ]
-    (out / "report.md").write_text("\n".join(lines))
-    checkpoint.write_json(results, out / "results.json")
+    write_text("\n".join(lines), out / "report.md")
+    write_json(results, out / "results.json")
 
 
 def _stage_note(stage: str, results: dict) -> str:
@@ -208,8 +208,8 @@ def write_sweep_report(summary: dict, out: Path) -> None:
             f"| {claim['text']} | {text} | {percent(claim['paper'])} | "
             f"{'yes' if claim['holds'] else 'no'} | {'yes' if claim['robust'] else 'no'} |"
         )
-    (out / "sweep.md").write_text("\n".join(lines) + "\n")
-    checkpoint.write_json(summary, out / "sweep.json")
+    write_text("\n".join(lines) + "\n", out / "sweep.md")
+    write_json(summary, out / "sweep.json")
 
 
 def _interval(stat: dict) -> str:

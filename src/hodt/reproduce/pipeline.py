@@ -32,10 +32,10 @@ from hodt.errors import UserError
 from hodt.evaluate.baselines import run_baselines
 from hodt.evaluate.held_out import compare, play_run, score_baseline, score_run
 from hodt.evaluate.rollout import delay_stats, load_delays, save_delays
+from hodt.files import write_json
 from hodt.progress import new_progress, stage_progress
 from hodt.report.claims import DT_METHODS, check_claims
 from hodt.scenarios import SCENARIOS
-from hodt.train import checkpoint
 from hodt.train.finetune import finetune
 from hodt.train.pretrain import pretrain
 
@@ -83,7 +83,7 @@ class Stage:
         metrics = self.folder / "metrics.jsonl"
         if resumed and metrics.is_file():
             wall_seconds = json.loads(metrics.read_text().splitlines()[-1])["wall_seconds"]
-        checkpoint.write_json(
+        write_json(
             {
                 "stage": self.name,
                 "key": self.key,
@@ -253,7 +253,7 @@ def reproduce(
             folder = stages[stage_name].folder
             if not (folder / "evaluation_delays.npz").is_file():
                 stats, ms = evaluate_run(folder, config, device)
-                checkpoint.write_json(stats, folder / "evaluation_stats.json")
+                write_json(stats, folder / "evaluation_stats.json")
                 save_delays({name: ms}, folder / "evaluation_delays.npz")
             methods[name] = json.loads((folder / "evaluation_stats.json").read_text())
             delays[name] = load_delays(folder / "evaluation_delays.npz")[name]
@@ -412,4 +412,4 @@ def _score_held_out(stage: Stage, stages: dict[str, Stage], config: Config, scen
                 scored[name] = score_baseline(config, scenario, name, seed, episodes, device, on_slot)
             progress.remove_task(task)
     summary = {"seed": seed, "episodes": episodes, "slots": slots, "methods": scored}
-    checkpoint.write_json(summary, stage.folder / "held_out.json")
+    write_json(summary, stage.folder / "held_out.json")

@@ -2,20 +2,17 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import torch
 
 from hodt.errors import UserError
+from hodt.files import atomic_path
 
 
 def save(state: dict, path: Path) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(state, tmp)
-    tmp.replace(path)
+    with atomic_path(Path(path)) as tmp:
+        torch.save(state, tmp)
 
 
 def load(path: Path) -> dict:
@@ -27,14 +24,6 @@ def load(path: Path) -> dict:
     except Exception as error:  # any unreadable file is the same user-facing problem
         kind = type(error).__name__
         raise UserError(f"checkpoint {path} is not a readable hodt checkpoint ({kind})") from None
-
-
-def write_json(data, path: Path) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2, allow_nan=False) + "\n")
-    tmp.replace(path)
 
 
 def check_run_folder(run_dir: Path, resume: bool) -> Path:

@@ -65,6 +65,7 @@ from hodt.envs.seeding import stream_seed
 from hodt.envs.traffic import PacketDelays
 from hodt.errors import UserError
 from hodt.evaluate.rollout import delay_stats, rollout
+from hodt.files import write_json
 from hodt.models.critic import TwinCritics, polyak_update
 from hodt.models.decision_transformer import DecisionTransformer, DTConfig
 from hodt.models.dt_policy import DecisionTransformerPolicy, rollout_threads
@@ -493,10 +494,10 @@ def finetune(
         if f.iterations < done:
             raise UserError(f"--resume: {run_dir} has run {done} iterations; finetune.iterations = "
                             f"{f.iterations} cannot shorten it")
-        checkpoint.write_json(identity, run_dir / "config.json")
+        write_json(identity, run_dir / "config.json")
     else:
         run_dir.mkdir(parents=True, exist_ok=True)
-        checkpoint.write_json(identity, run_dir / "config.json")
+        write_json(identity, run_dir / "config.json")
 
     torch.manual_seed(f.seed)  # critic initialization
     tuner = FineTuner(model, config)
@@ -736,5 +737,5 @@ def finetune(
         "interaction_episodes": f.iterations + (1 if scratch_scenario else 0),
         "wall_seconds": time.perf_counter() - started,
     }
-    checkpoint.write_json(summary, run_dir / "summary.json")
+    write_json(summary, run_dir / "summary.json")
     return summary

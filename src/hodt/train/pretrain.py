@@ -30,6 +30,7 @@ from hodt.data.dataset import Dataset
 from hodt.data.dataset import load as load_dataset
 from hodt.errors import UserError
 from hodt.evaluate.rollout import delay_stats, rollout
+from hodt.files import write_json
 from hodt.models.decision_transformer import DecisionTransformer, DTConfig
 from hodt.models.dt_policy import DecisionTransformerPolicy, rollout_threads
 from hodt.progress import stage_progress
@@ -161,7 +162,7 @@ def pretrain(config: Config, dataset_path: Path, run_dir: Path, device, resume: 
                    if line.strip() and json.loads(line)["epoch"] < first_epoch]
     else:
         run_dir.mkdir(parents=True, exist_ok=True)
-        checkpoint.write_json(identity, run_dir / "config.json")
+        write_json(identity, run_dir / "config.json")
     (run_dir / "metrics.jsonl").write_text("".join(json.dumps(m) + "\n" for m in metrics))
 
     sampler = WindowSampler(model, dataset, device)
@@ -207,7 +208,7 @@ def pretrain(config: Config, dataset_path: Path, run_dir: Path, device, resume: 
     summary = {"scenario": dataset.scenario, "dataset_policy": dataset.policy, "epochs": p.epochs,
                "final": metrics[-1], "target_return": target_return, "dataset_average_return": dataset_return,
                "wall_seconds": metrics[-1]["wall_seconds"]}
-    checkpoint.write_json(summary, run_dir / "summary.json")
+    write_json(summary, run_dir / "summary.json")
     return summary
 
 

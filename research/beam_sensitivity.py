@@ -6,7 +6,7 @@ edge-band half-width, side-lobe floor, what the 10 dB edge SNR refers to (omni a
 peak), and whole-cell user placement. Prints a markdown table of packet delays and the ratio of
 mean delays max-gain / coordinate descent (docs/beam-sensitivity.md).
 
-    uv run python scripts/beam_sensitivity.py --episodes 4
+    uv run python research/beam_sensitivity.py --episodes 4
 """
 
 from __future__ import annotations

@@ -13,7 +13,7 @@ compares agent i's return r_i = -sum_{D(i)} q over the horizon (the reward the c
 and the network return -sum_i q in the three copies. "Alone better, together worse" counts the
 agents for which the unilateral move raises r_i's return and the joint move lowers it.
 
-Run:  uv run python diagnostics/joint_deviation.py --run PRETRAINED_RUN [--slots 150,400,650]
+Run:  uv run python research/joint_deviation.py --run PRETRAINED_RUN [--slots 150,400,650]
 The last line printed is one JSON object with the counts and, per probed agent, the returns of
 the three copies (own: r_i's, network: -sum_i q).
 """

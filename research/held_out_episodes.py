@@ -8,7 +8,7 @@ construction), and the table gives each episode's mean packet delay, the delay p
 packets (what ``hodt evaluate --episodes E`` reports), and the median over episodes of each
 method's change against the reference (the first ``--run``).
 
-Run:  uv run python diagnostics/held_out_episodes.py --seed 100 --episodes 8 \\
+Run:  uv run python research/held_out_episodes.py --seed 100 --episodes 8 \\
           --run pretrained=runs/pt_pa_medium --run finetuned=runs/ft_pa_medium \\
           [--baselines wmmse,delayed_wmmse]
 The scenario and its config come from the first run's model.pt. The last line printed is one

@@ -15,7 +15,7 @@ i's neighborhood (sum over m in D(i) of r_m: queues up to two hops away) and the
 -sum_i q_i (every queue once; mean delay follows it by Little's law). Where an action is a best
 response for r_i but not for these, the agent's own reward misses harm it does beyond D(i).
 
-Run:  uv run python diagnostics/critic_counterfactual.py --finetune-run RUN [--slots 150,400,650]
+Run:  uv run python research/critic_counterfactual.py --finetune-run RUN [--slots 150,400,650]
 The critic comes from RUN/checkpoint.pt, the policy from the pretrained run RUN was started from.
 The last line printed is one JSON object with the counts.
 """
@@ -32,7 +32,7 @@ from hodt import config as configuration
 from hodt.models.critic import TwinCritics
 from hodt.models.dt_policy import DecisionTransformerPolicy, rollout_threads
 from hodt.scenarios import SCENARIOS
-from hodt.train import checkpoint
+from hodt import checkpoint
 from hodt.train.pretrain import load_policy
 
 

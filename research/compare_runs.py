@@ -12,7 +12,7 @@ JSON object with the same numbers. A run still going, or stopped early, has no s
 is drawn as far as it got, with its last logged evaluation as its last delay and no kept policy;
 ``--max-iterations N`` cuts every run at N the same way.
 
-Run:  uv run python diagnostics/compare_runs.py --out docs/figures/ablations.png \\
+Run:  uv run python research/compare_runs.py --out docs/figures/ablations.png \\
           --run all=runs/ft_medium --run no_anchor=runs/ft_no_anchor [--window 15] [--max-iterations N]
 """
 

@@ -15,7 +15,7 @@ own episodes, once per input set, and then plays the common evaluation episode g
 WMMSE, the previous slot's for delayed WMMSE. If the ``global`` imitator stays far from its
 teacher, the gap is imitation error, not missing information.
 
-Run:  uv run python diagnostics/imitation_ceiling.py --teacher wmmse [--episodes 16 --steps 6000]
+Run:  uv run python research/imitation_ceiling.py --teacher wmmse [--episodes 16 --steps 6000]
 The last line printed is one JSON object with every number of the table.
 """
 

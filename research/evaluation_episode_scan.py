@@ -1,6 +1,6 @@
 """How representative is one evaluation episode? Per-episode mean delays across many drops.
 
-    uv run python scripts/evaluation_episode_scan.py [--episodes 64] [--wmmse-episodes 16]
+    uv run python research/evaluation_episode_scan.py [--episodes 64] [--wmmse-episodes 16]
 
 Prints the distribution of the full-power mean delay over the episodes of evaluation seed 0, the
 population means of all five baselines over the first few episodes, and episode 0 of seeds 0..11:

@@ -29,7 +29,7 @@ TINY = ["--slots", "5", "--set", "power.rings=1"]
         (["baselines", "power", "--set", "power.rings=inf"], "power.rings"),
         (["baselines", "power", "--slots", "x"], "--slots"),
         (["baselines", "power", "--preset", "huge"], "huge"),
-        (["baselines", "power", "--seed", "-1"], "seed"),
+        (["baselines", "power", "--eval-seed", "-1"], "seed"),
         (["nosuchcommand"], "nosuchcommand"),
     ],
 )
@@ -100,7 +100,7 @@ def test_method_selection_and_seed(tmp_path):
                 "full_power",
                 "--method",
                 "itlinq",
-                "--seed",
+                "--eval-seed",
                 "7",
                 "--out",
                 str(out),

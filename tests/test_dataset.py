@@ -245,7 +245,7 @@ TINY = ["--slots", "20", "--set", "power.rings=1", "--preset", "quick"]
         (["collect", "power", "--policy", "full_power", "--episodes", "-3"], "episodes"),
         (["collect", "nope", "--policy", "full_power", "--episodes", "1"], "nope"),
         (["collect", "beam", "--policy", "itlinq", "--episodes", "1"], "itlinq"),
-        (["collect", "power", "--policy", "full_power", "--episodes", "1", "--seed", "-1"], "seed"),
+        (["collect", "power", "--policy", "full_power", "--episodes", "1", "--dataset-seed", "-1"], "dataset-seed"),
         (["collect", "power", "--policy", "full_power", "--episodes", "1", "--device", "tpu"], "tpu"),
         (["collect", "power", "--policy", "full_power", "--episodes", "x"], "episodes"),
     ],
@@ -265,7 +265,7 @@ def test_collect_mistakes_exit_2_with_one_line(args, needle, capsys, tmp_path):
 def test_collect_writes_a_loadable_file(capsys, tmp_path):
     out = tmp_path / "runs" / "d.h5"
     code = main(["collect", "power", "--policy", "full_power", "--episodes", "2", "--out", str(out),
-                 "--seed", "5", *TINY])
+                 "--dataset-seed", "5", *TINY])
     captured = capsys.readouterr()
     assert code == 0, captured.err
     d = load(out, scenario="power")

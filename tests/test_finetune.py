@@ -590,8 +590,10 @@ def test_beam_finetuning_and_training_from_scratch(pretrained, tmp_path):
 
 
 def test_scenario_defaults_sit_between_the_preset_and_the_user():
-    assert load_config("paper", scenario="beam").finetune.lambda_rl == 5.0
-    power, beam, plain = (load_config("paper", scenario=name).finetune for name in ("power", "beam", None))
+    from hodt.scenarios import load_config as scenario_config
+
+    assert scenario_config("paper", scenario="beam").finetune.lambda_rl == 5.0
+    power, beam, plain = (scenario_config("paper", scenario=name).finetune for name in ("power", "beam", None))
     assert plain.lambda_rl == 1.0 and power.lambda_rl == 6.0
     assert power.lambda_kl == 1.0
     assert (power.critic_reward_scope, power.kl_reference) == ("team", "selected")
@@ -599,11 +601,11 @@ def test_scenario_defaults_sit_between_the_preset_and_the_user():
         plain.critic_reward_scope, plain.kl_reference)
     assert beam.lambda_kl == 0.0 == plain.lambda_kl
     assert (beam.validation_episodes, power.validation_episodes, plain.validation_episodes) == (8, 4, 4)
-    assert load_config("paper", {"finetune.lambda_kl": 0.0}, scenario="power").finetune.lambda_kl == 0.0
+    assert scenario_config("paper", {"finetune.lambda_kl": 0.0}, scenario="power").finetune.lambda_kl == 0.0
     # a value the user sets wins, the global default included
-    assert load_config("paper", {"finetune.lambda_rl": 1.0}, scenario="beam").finetune.lambda_rl == 1.0
+    assert scenario_config("paper", {"finetune.lambda_rl": 1.0}, scenario="beam").finetune.lambda_rl == 1.0
     with pytest.raises(Exception, match="unknown scenario"):
-        load_config("paper", scenario="radar")
+        scenario_config("paper", scenario="radar")
 
 
 def test_mixed_batch_episode_draws_what_it_draws_alone():

@@ -241,7 +241,7 @@ def test_cli_pretrain_then_evaluate(datasets, tmp_path, capsys):
     assert report["return"] == pytest.approx(final["eval_return"])
     # another seed and --out elsewhere
     out = tmp_path / "elsewhere"
-    assert main(["evaluate", "--run", str(run), "--seed", "7", "--out", str(out)]) == 0
+    assert main(["evaluate", "--run", str(run), "--eval-seed", "7", "--out", str(out)]) == 0
     other = json.loads((out / "evaluation.json").read_text())
     assert other["seed"] == 7
     capsys.readouterr()

@@ -107,14 +107,14 @@ def test_held_out_rows_equal_independent_scoring_and_their_comparisons_recount(p
     assert (held_out["seed"], held_out["episodes"]) == (100, 3)
     assert list(held_out["methods"]) == list(results["methods"])
     folder = next((out / "stages").glob("finetune-medium-*"))
-    assert main(["evaluate", "--run", str(folder), "--out", str(out / "held"), "--seed", "100",
+    assert main(["evaluate", "--run", str(folder), "--out", str(out / "held"), "--eval-seed", "100",
                  "--episodes", "3"]) == 0
     evaluated = json.loads((out / "held" / "evaluation.json").read_text())
     alone = evaluated["methods"]["dt_finetuned_delayed_wmmse"]
     finetuned = held_out["methods"]["dt_finetuned_medium"]
     assert finetuned["mean_ms"] == pytest.approx(alone["mean_ms"], rel=1e-12)
     assert finetuned["delivered"] == alone["delivered"] and len(finetuned["episodes"]) == 3
-    assert main(["baselines", "power", "--seed", "100", "--episodes", "3", "--out", str(out / "held"),
+    assert main(["baselines", "power", "--eval-seed", "100", "--episodes", "3", "--out", str(out / "held"),
                  *[arg for key, value in TINY.items() for arg in ("--set", f"{key}={value}")]]) == 0
     baselines = json.loads((out / "held" / "baselines.json").read_text())["methods"]
     for name in ("full_power", "wmmse", "delayed_wmmse"):
@@ -232,7 +232,7 @@ def test_beam_reproduction_and_cli(tmp_path, capsys):
     "args, needle",
     [
         (["reproduce", "power", "--preset", "nope"], "preset"),
-        (["reproduce", "power", "--seed", "-1"], "--seed"),
+        (["reproduce", "power", "--train-seed", "-1"], "--train-seed"),
         (["reproduce", "power", "--set", "reproduce.power_expert=max_gain"], "reproduce.power_expert"),
         (["sweep", "power", "--seeds", "0"], "--seeds"),
         (["reproduce", "power", "--only", "novice"], "--only"),

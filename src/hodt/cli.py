@@ -1,9 +1,16 @@
-"""The ``hodt`` command line. User mistakes end in one line on stderr and exit code 2."""
+"""The ``hodt`` command line. User mistakes end in one line on stderr and exit code 2.
+
+Every path a command writes is checked before any work starts, and every size it would allocate
+against the machine's memory; an OS error during a run (a full disk, a permission) is one line
+too, and the last good checkpoint stays valid for ``--resume``.
+"""
 
 from __future__ import annotations
 
+import functools
+import json
+import shlex
 import sys
-from enum import StrEnum
 from pathlib import Path
 from typing import Annotated
 
@@ -12,8 +19,10 @@ import typer
 from rich.console import Console
 
 from hodt import config as configuration
+from hodt import files
 from hodt.errors import UserError
-from hodt.scenarios import SCENARIOS
+from hodt.scenarios import SCENARIOS, config_layers, load_config
+from hodt.scenarios import get as get_scenario
 
 app = typer.Typer(
     add_completion=False,
@@ -21,11 +30,29 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
     help="Hybrid offline-online multi-agent decision transformers for wireless networks.",
 )
+config_app = typer.Typer(no_args_is_help=True, help="Inspect the resolved configuration.")
+app.add_typer(config_app, name="config")
 
 
-class ScenarioName(StrEnum):
-    power = "power"
-    beam = "beam"
+class _Interrupted(Exception):
+    """Ctrl-C inside a command (the parser would otherwise swallow the KeyboardInterrupt)."""
+
+
+def _command(group: typer.Typer = app, name: str | None = None):
+    """Register a command whose Ctrl-C reaches ``main`` as ``_Interrupted``."""
+
+    def register(function):
+        @functools.wraps(function)
+        def run(*args, **kwargs):
+            try:
+                return function(*args, **kwargs)
+            except KeyboardInterrupt:
+                raise _Interrupted from None
+
+        group.command(name=name)(run)
+        return function
+
+    return register
 
 
 def resolve_device(name: str) -> torch.device:
@@ -43,8 +70,11 @@ def resolve_device(name: str) -> torch.device:
     return device
 
 
-Preset = Annotated[str, typer.Option(help="configuration preset: paper or quick")]
+ScenarioArg = Annotated[str, typer.Argument(help=f"which network: {', '.join(SCENARIOS)}")]
+Preset = Annotated[str, typer.Option(help="configuration preset: quick (minutes) or paper (hours)")]
 Sets = Annotated[list[str] | None, typer.Option("--set", help="override a config field, FIELD=VALUE")]
+Device = Annotated[str, typer.Option(help="cpu, cuda or cuda:N")]
+Force = Annotated[bool, typer.Option(help="replace the results already in --out")]
 
 
 @app.callback()
@@ -52,39 +82,90 @@ def _root() -> None:
     """hodt: simulators, baselines and decision-transformer training for wireless MARL."""
 
 
-@app.command()
-def baselines(
-    scenario: Annotated[ScenarioName, typer.Argument(help="which network")],
-    seed: Annotated[int | None, typer.Option(help="evaluation seed (default: the config's)")] = None,
-    episodes: Annotated[int | None, typer.Option(help="evaluation episodes, batched")] = None,
-    slots: Annotated[int | None, typer.Option(help="slots per episode")] = None,
-    out: Annotated[Path | None, typer.Option(help="output folder")] = None,
-    device: Annotated[str, typer.Option(help="cpu, cuda or cuda:N")] = "cpu",
-    method: Annotated[list[str] | None, typer.Option(help="run only these methods (repeatable)")] = None,
-    preset: Preset = "paper",
-    set_: Sets = None,
-) -> None:
-    """Score every classical baseline on the common evaluation episode(s)."""
-    from hodt.evaluate.baselines import print_table, run_baselines
+def _tensor_bytes(node, depth: int = 2) -> int:
+    """Bytes of the tensors an object holds, looking ``depth`` levels into its attributes."""
+    total = 0
+    for value in vars(node).values():
+        if isinstance(value, torch.Tensor):
+            total += value.element_size() * value.nelement()
+        elif depth and hasattr(value, "__dict__") and not isinstance(value, type):
+            total += _tensor_bytes(value, depth - 1)
+    return total
 
-    spec = SCENARIOS[scenario.value]
-    overrides = configuration.parse_assignments(set_ or [])
-    if seed is not None:
-        overrides["evaluation.seed"] = seed
-    if episodes is not None:
-        overrides["evaluation.episodes"] = episodes
-    if slots is not None:
-        overrides[spec.slots_field] = slots
-    config = configuration.load(preset, overrides, scenario.value)
-    methods = method or list(spec.methods)
+
+def _episode_bytes(config, spec, purpose: str, device) -> tuple[int, object]:
+    """Simulator state and packet records of one episode, from a one-episode probe; the probe's
+    first observation."""
+    env = spec.make_env(config, purpose, 0, range(1), device)
+    observation = env.reset()
+    traffic = getattr(config, spec.section).traffic
+    packets = traffic.slots * env.num_agents * max(1.0, traffic.arrival_rate_pps * traffic.slot_s)
+    return _tensor_bytes(env) + int(packets) * 4 * 8 * 2, observation
+
+
+def _check_collect_memory(config, spec, episodes: int, device) -> None:
+    """What ``collect`` records (kept per slot, then stacked: three copies at the peak) and the
+    simulator's state, against the available memory."""
+    state, observation = _episode_bytes(config, spec, "dataset", device)
+    slots = getattr(config, spec.section).traffic.slots
+    recorded = observation.own.nelement() + observation.neighbors.nelement()  # float32 each
+    per_slot = 4 * recorded + 26 * observation.own.shape[1]  # and action, reward, return-to-go
+    estimate = episodes * (3 * slots * per_slot + 2 * state)
+    files.check_memory(estimate, f"collecting {episodes} episodes", "collect fewer --episodes")
+
+
+def _check_baselines_memory(config, spec, device) -> None:
+    """The batched simulators and the per-agent solver state (WMMSE: a few K x K matrices per
+    episode) of ``baselines``, against the available memory."""
+    state, observation = _episode_bytes(config, spec, "evaluation", device)
+    agents = observation.own.shape[1]
+    episodes = config.evaluation.episodes
+    estimate = episodes * (4 * state + 16 * 8 * agents * agents)
+    files.check_memory(estimate, f"{episodes} evaluation episodes", "pass fewer --episodes")
+
+
+def _methods(spec, chosen: list[str] | None) -> list[str]:
+    methods = chosen or list(spec.methods)
     unknown = [m for m in methods if m not in spec.methods]
     if unknown:
         raise UserError(
             f"unknown method {unknown[0]!r} for {spec.name}; expected one of {', '.join(spec.methods)}"
         )
+    return methods
+
+
+@_command()
+def baselines(
+    scenario: ScenarioArg,
+    eval_seed: Annotated[int | None, typer.Option(help="evaluation seed (default: the config's)")] = None,
+    episodes: Annotated[int | None, typer.Option(help="evaluation episodes, batched")] = None,
+    slots: Annotated[int | None, typer.Option(help="slots per episode")] = None,
+    out: Annotated[Path | None, typer.Option(help="output folder")] = None,
+    device: Device = "cpu",
+    method: Annotated[list[str] | None, typer.Option(help="run only these methods (repeatable)")] = None,
+    force: Force = False,
+    preset: Preset = "quick",
+    set_: Sets = None,
+) -> None:
+    """Score every classical baseline on the common evaluation episode(s)."""
+    from hodt.evaluate.baselines import print_table, run_baselines
+
+    spec = get_scenario(scenario)
+    overrides = configuration.parse_assignments(set_ or [])
+    for path, value in (("evaluation.seed", eval_seed), ("evaluation.episodes", episodes),
+                        (spec.slots_field, slots)):
+        if value is not None:
+            overrides[path] = value
+    config = load_config(preset, overrides, scenario)
+    methods = _methods(spec, method)
     torch_device = resolve_device(device)
-    console = Console(stderr=True)
     out = out or Path("results") / f"baselines-{spec.name}"
+    files.check_output_folder(out)
+    if (out / "baselines.json").exists() and not force:
+        raise UserError(f"--out {out} already holds baselines.json; pass --force to replace it or choose "
+                        "another --out")
+    _check_baselines_memory(config, spec, torch_device)
+    console = Console(stderr=True)
     summary = run_baselines(config, spec, methods, torch_device, out, console)
     print_table(summary, Console())
     console.print(f"wrote {out / 'baselines.json'} and the delay plot in {out}")
@@ -102,35 +183,45 @@ def _progress(console: Console):
     )
 
 
-@app.command()
+def _collect_config(scenario: str, policy: str, episodes: int, slots, dataset_seed: int, preset, set_):
+    spec = get_scenario(scenario)
+    overrides = configuration.parse_assignments(set_ or [])
+    if slots is not None:
+        overrides[spec.slots_field] = slots
+    if episodes < 1:
+        raise UserError(f"--episodes must be >= 1, got {episodes}")
+    if dataset_seed < 0:
+        raise UserError(f"--dataset-seed must be >= 0, got {dataset_seed}")
+    config = load_config(preset, overrides, scenario)
+    if policy not in spec.methods:
+        expected = ", ".join(spec.methods)
+        raise UserError(f"unknown policy {policy!r} for {spec.name}; expected one of {expected}")
+    return spec, config
+
+
+@_command()
 def collect(
-    scenario: Annotated[ScenarioName, typer.Argument(help="which network")],
+    scenario: ScenarioArg,
     policy: Annotated[str, typer.Option(help="behavior policy: a method name of `hodt baselines`")],
     episodes: Annotated[int, typer.Option(help="episodes to record (batched)")],
     out: Annotated[Path, typer.Option(help="HDF5 file to write")],
     slots: Annotated[int | None, typer.Option(help="slots per episode")] = None,
-    seed: Annotated[int, typer.Option(help="dataset seed (streams disjoint from evaluation)")] = 0,
-    device: Annotated[str, typer.Option(help="cpu, cuda or cuda:N")] = "cpu",
-    preset: Preset = "paper",
+    dataset_seed: Annotated[int, typer.Option(help="dataset seed (streams disjoint from evaluation)")] = 0,
+    device: Device = "cpu",
+    force: Annotated[bool, typer.Option(help="replace an existing dataset at --out")] = False,
+    preset: Preset = "quick",
     set_: Sets = None,
 ) -> None:
     """Record an offline dataset: what each agent saw, did and received under a baseline."""
     from hodt.data.dataset import collect as collect_dataset
     from hodt.data.dataset import save
 
-    spec = SCENARIOS[scenario.value]
-    overrides = configuration.parse_assignments(set_ or [])
-    if slots is not None:
-        overrides[spec.slots_field] = slots
-    if episodes < 1:
-        raise UserError(f"--episodes must be >= 1, got {episodes}")
-    if seed < 0:
-        raise UserError(f"--seed must be >= 0, got {seed}")
-    config = configuration.load(preset, overrides, scenario.value)
-    if policy not in spec.methods:
-        expected = ", ".join(spec.methods)
-        raise UserError(f"unknown policy {policy!r} for {spec.name}; expected one of {expected}")
+    spec, config = _collect_config(scenario, policy, episodes, slots, dataset_seed, preset, set_)
     torch_device = resolve_device(device)
+    files.check_output_file(out)
+    if out.exists() and not force:
+        raise UserError(f"--out {out} already exists; pass --force to replace it or choose another --out")
+    _check_collect_memory(config, spec, episodes, torch_device)
     console = Console(stderr=True)
     with _progress(console) as progress:
         task = progress.add_task(f"{policy} x {episodes}", total=getattr(config, spec.section).traffic.slots)
@@ -139,7 +230,7 @@ def collect(
             spec,
             policy,
             episodes,
-            seed,
+            dataset_seed,
             torch_device,
             on_slot=lambda slot: progress.update(task, completed=slot),
         )
@@ -151,13 +242,22 @@ def collect(
     )
 
 
-@app.command()
+def _check_dataset(path: Path | None, flag: str = "--dataset") -> None:
+    if path is None:
+        return
+    if path.is_dir():
+        raise UserError(f"{flag} {path} is a directory; give the .h5 file that `hodt collect --out` wrote")
+    if not path.exists():
+        raise UserError(f"{flag} {path} does not exist")
+
+
+@_command()
 def pretrain(
     dataset: Annotated[Path, typer.Option(help="HDF5 dataset from `hodt collect`")],
     out: Annotated[Path, typer.Option(help="run folder")],
     resume: Annotated[bool, typer.Option(help="continue the run in --out")] = False,
-    device: Annotated[str, typer.Option(help="cpu, cuda or cuda:N")] = "cpu",
-    preset: Preset = "paper",
+    device: Device = "cpu",
+    preset: Preset = "quick",
     set_: Sets = None,
 ) -> None:
     """Offline pretraining of the decision transformer with cross-entropy."""
@@ -165,6 +265,8 @@ def pretrain(
 
     config = configuration.load(preset, configuration.parse_assignments(set_ or []))
     torch_device = resolve_device(device)
+    _check_dataset(dataset)
+    files.check_output_folder(out)
     summary = run_pretrain(config, dataset, out, torch_device, resume=resume)
     final = summary["final"]
     delay = final["eval_mean_delay_ms"]
@@ -177,21 +279,38 @@ def pretrain(
     )
 
 
-@app.command()
+def _pretrained_scenario(from_: Path) -> str:
+    from hodt import checkpoint
+
+    if from_.is_file():
+        raise UserError(f"--from {from_} is a file; give the run folder of a finished `hodt pretrain`")
+    if not (from_ / "model.pt").is_file():
+        raise UserError(f"--from {from_}: no model.pt there; point it at a finished `hodt pretrain` run")
+    return checkpoint.load(from_ / "model.pt")["scenario"]
+
+
+def replaced_by_pretrained(overrides: dict, section: str) -> list[str]:
+    """The user's ``--set`` fields that fine-tuning from a pretrained run replaces by that run's
+    values: its model, its pretraining and its scenario section."""
+    owned = ("model.", "pretrain.", f"{section}.")
+    return [key for key in overrides if key.startswith(owned)]
+
+
+@_command()
 def finetune(
     out: Annotated[Path, typer.Option(help="run folder")],
     from_: Annotated[
         Path | None, typer.Option("--from", help="pretrained run folder (`hodt pretrain --out`)")
     ] = None,
     scratch: Annotated[
-        ScenarioName | None, typer.Option(help="train online from a random init instead")
+        str | None, typer.Option(help="train online from a random init on this scenario instead")
     ] = None,
     dataset: Annotated[
         Path | None, typer.Option(help="offline dataset for the anchors (default: the pretrained run's)")
     ] = None,
     resume: Annotated[bool, typer.Option(help="continue the run in --out")] = False,
-    device: Annotated[str, typer.Option(help="cpu, cuda or cuda:N")] = "cpu",
-    preset: Preset = "paper",
+    device: Device = "cpu",
+    preset: Preset = "quick",
     set_: Sets = None,
 ) -> None:
     """Online fine-tuning with the hybrid loss and twin critics (or online training from scratch)."""
@@ -199,19 +318,22 @@ def finetune(
 
     if (from_ is None) == (scratch is None):
         raise UserError("give exactly one of --from PRETRAINED_RUN and --scratch SCENARIO")
-    if from_ is not None and not (from_ / "model.pt").is_file():
-        raise UserError(f"--from {from_}: no model.pt there; point it at a finished `hodt pretrain` run")
-    from hodt.train import checkpoint
-
-    scenario_name = scratch.value if scratch else checkpoint.load(from_ / "model.pt")["scenario"]
-    config = configuration.load(preset, configuration.parse_assignments(set_ or []), scenario_name)
+    scenario_name = get_scenario(scratch).name if scratch else _pretrained_scenario(from_)
+    overrides = configuration.parse_assignments(set_ or [])
+    config = load_config(preset, overrides, scenario_name)
     torch_device = resolve_device(device)
+    _check_dataset(dataset)
+    files.check_output_folder(out)
+    replaced = replaced_by_pretrained(overrides, SCENARIOS[scenario_name].section) if from_ else []
+    if replaced:
+        print(f"hodt: note: --from {from_} sets the model, pretraining and {scenario_name} settings; "
+              f"it replaces --set {', '.join(replaced)}", file=sys.stderr)
     summary = run_finetune(
         config,
         out,
         torch_device,
         pretrained=from_,
-        scratch_scenario=scratch.value if scratch else None,
+        scratch_scenario=scratch,
         dataset_path=dataset,
         resume=resume,
     )
@@ -224,34 +346,60 @@ def finetune(
     )
 
 
-@app.command()
+def _check_run_scenario(run: Path, scenario: str) -> None:
+    """Refuse a run folder whose ``model.pt`` belongs to another scenario than its config.json."""
+    path = run / "config.json"
+    if not path.is_file():
+        return
+    try:
+        identity = json.loads(path.read_text())
+    except (OSError, ValueError):
+        raise UserError(f"{path} is not readable JSON; the run folder is damaged") from None
+    declared = identity.get("scenario") or identity.get("dataset_scenario")
+    if declared is not None and declared != scenario:
+        raise UserError(f"--run {run}: model.pt is a {scenario} policy but config.json says {declared}; "
+                        "the folder mixes two runs")
+
+
+def _load_run(run: Path):
+    from hodt.train.pretrain import load_policy
+
+    if run.is_file():
+        raise UserError(f"--run {run} is a file; give the run folder that holds model.pt")
+    if not (run / "model.pt").is_file():
+        raise UserError(f"--run {run}: no model.pt there; point it at a `hodt pretrain` or `finetune` run")
+    model, state = load_policy(run / "model.pt")
+    _check_run_scenario(run, state["scenario"])
+    return model, state
+
+
+@_command()
 def evaluate(
     run: Annotated[Path, typer.Option(help="run folder holding model.pt")],
     out: Annotated[Path | None, typer.Option(help="output folder (default: the run folder)")] = None,
-    seed: Annotated[int | None, typer.Option(help="evaluation seed (default: the run's)")] = None,
+    eval_seed: Annotated[int | None, typer.Option(help="evaluation seed (default: the run's)")] = None,
     episodes: Annotated[int | None, typer.Option(help="evaluation episodes")] = None,
-    device: Annotated[str, typer.Option(help="cpu, cuda or cuda:N")] = "cpu",
+    device: Device = "cpu",
 ) -> None:
     """Score a trained policy on the common evaluation episode, like `hodt baselines`."""
-    import json
-
     from hodt.evaluate.baselines import print_table
-    from hodt.files import write_json
-    from hodt.train.pretrain import evaluate_model, load_policy
+    from hodt.train.pretrain import evaluate_model
 
-    model, state = load_policy(run / "model.pt")
+    model, state = _load_run(run)
     if (run / "checkpoint.pt").is_file() and not (run / "summary.json").is_file():
         Console(stderr=True).print(
             f"note: {run} has not finished; its model.pt is the policy kept at its last checkpoint",
             soft_wrap=True,
         )
     config = configuration.from_dict(configuration.Config, json.loads(state["config"]))
-    if seed is not None:
-        config = configuration.override(config, "evaluation.seed", seed)
+    if eval_seed is not None:
+        config = configuration.override(config, "evaluation.seed", eval_seed)
     if episodes is not None:
         config = configuration.override(config, "evaluation.episodes", episodes)
     configuration.validate(config)
     torch_device = resolve_device(device)
+    out = out or run
+    files.check_output_folder(out)
     result = evaluate_model(
         model.to(torch_device), config, state["scenario"], state["target_return"], torch_device
     )
@@ -266,21 +414,33 @@ def evaluate(
         "methods": {name: stats},
         "return": result["return"],
     }
-    out = out or run
-    write_json(summary, out / "evaluation.json")
+    files.write_json(summary, out / "evaluation.json")
     print_table(summary, Console())
     Console(stderr=True).print(f"wrote {out / 'evaluation.json'}")
 
 
-@app.command()
+def _print_claims(claims: list[dict]) -> None:
+    from hodt.report.claims import percent
+
+    for claim in claims:
+        mark = "yes" if claim["holds"] else "no "
+        held_out = ""
+        if "held_out" in claim:
+            there = "holds" if claim["held_out_holds"] else "fails"
+            held_out = f"; held-out episodes {percent(claim['held_out'])}, {there}"
+        Console().print(
+            f"[{mark}] {claim['text']}: {percent(claim['ours'])} (paper {percent(claim['paper'])}){held_out}",
+            markup=False,
+        )
+
+
+@_command()
 def reproduce(
-    scenario: Annotated[ScenarioName, typer.Argument(help="which network")],
-    preset: Annotated[
-        str, typer.Option(help="configuration preset: quick (minutes) or paper (hours)")
-    ] = "quick",
-    seed: Annotated[int, typer.Option(help="training seed: datasets, initialization, exploration")] = 0,
+    scenario: ScenarioArg,
+    preset: Preset = "quick",
+    train_seed: Annotated[int, typer.Option(help="training seed: datasets, initialization, exploration")] = 0,
     out: Annotated[Path | None, typer.Option(help="output folder (default results/reproduce-...)")] = None,
-    device: Annotated[str, typer.Option(help="cpu, cuda or cuda:N")] = "cpu",
+    device: Device = "cpu",
     only: Annotated[
         str | None,
         typer.Option(
@@ -291,24 +451,25 @@ def reproduce(
     set_: Sets = None,
 ) -> None:
     """The whole pipeline: baselines, datasets, pretraining, fine-tuning, evaluation, report."""
-    from hodt.report.claims import percent
     from hodt.reproduce.pipeline import reproduce as run_reproduce
 
-    if seed < 0:
-        raise UserError(f"--seed must be >= 0, got {seed}")
-    config = configuration.load(preset, configuration.parse_assignments(set_ or []), scenario.value)
+    if train_seed < 0:
+        raise UserError(f"--train-seed must be >= 0, got {train_seed}")
+    spec = get_scenario(scenario)
+    config = load_config(preset, configuration.parse_assignments(set_ or []), scenario)
     torch_device = resolve_device(device)
-    out = out or Path("results") / f"reproduce-{scenario.value}-{preset}-seed{seed}"
-    results = run_reproduce(scenario.value, config, seed, out, torch_device, preset=preset, only=only)
+    out = out or Path("results") / f"reproduce-{scenario}-{preset}-seed{train_seed}"
+    files.check_output_folder(out)
+    results = run_reproduce(scenario, config, train_seed, out, torch_device, preset=preset, only=only)
     if only is not None:
         Console(stderr=True).print(f"{only} chain done in {out}: {results['wall_seconds']}", markup=False)
         return
     from hodt.evaluate.baselines import print_table
 
-    section = getattr(config, SCENARIOS[scenario.value].section)
+    section = getattr(config, spec.section)
     print_table(
         {
-            "scenario": scenario.value,
+            "scenario": scenario,
             "seed": config.evaluation.seed,
             "episodes": config.evaluation.episodes,
             "slots": section.traffic.slots,
@@ -316,40 +477,33 @@ def reproduce(
         },
         Console(),
     )
-    for claim in results["claims"]:
-        mark = "yes" if claim["holds"] else "no "
-        held_out = ""
-        if "held_out" in claim:
-            there = "holds" if claim["held_out_holds"] else "fails"
-            held_out = f"; held-out episodes {percent(claim['held_out'])}, {there}"
-        Console().print(
-            f"[{mark}] {claim['text']}: {percent(claim['ours'])} (paper {percent(claim['paper'])}){held_out}",
-            markup=False,
-        )
+    _print_claims(results["claims"])
     Console(stderr=True).print(f"wrote {out / 'report.md'} and {out / 'results.json'}")
 
 
-@app.command()
+@_command()
 def sweep(
-    scenario: Annotated[ScenarioName, typer.Argument(help="which network")],
+    scenario: ScenarioArg,
     seeds: Annotated[int, typer.Option(help="independent reproductions (training seeds 0..N-1)")] = 3,
-    preset: Annotated[str, typer.Option(help="configuration preset: quick or paper")] = "quick",
+    preset: Preset = "quick",
     address: Annotated[
         str | None, typer.Option(help="an existing Ray cluster (default: a local Ray)")
     ] = None,
     out: Annotated[Path | None, typer.Option(help="output folder (default results/sweep-...)")] = None,
-    device: Annotated[str, typer.Option(help="cpu, cuda or cuda:N (on every worker)")] = "cpu",
+    device: Device = "cpu",
     set_: Sets = None,
 ) -> None:
     """Many reproductions as Ray tasks; every number as mean ± 95% interval over seeds."""
     from hodt.reproduce.sweep import sweep as run_sweep
 
+    get_scenario(scenario)
     overrides = configuration.parse_assignments(set_ or [])
     resolve_device(device)
-    out = out or Path("results") / f"sweep-{scenario.value}-{preset}"
+    out = out or Path("results") / f"sweep-{scenario}-{preset}"
+    files.check_output_folder(out)
     console = Console(stderr=True)
     summary = run_sweep(
-        scenario.value,
+        scenario,
         seeds,
         preset,
         overrides,
@@ -362,18 +516,85 @@ def sweep(
     console.print(f"wrote {out / 'sweep.md'} and {out / 'sweep.json'} ({summary['seeds']} seeds)")
 
 
+def _shown(value) -> str:
+    """A value as ``--set`` takes it."""
+    return str(value).lower() if isinstance(value, bool) else str(value)
+
+
+@_command(config_app, name="show")
+def config_show(
+    scenario: Annotated[str | None, typer.Option(help="apply this scenario's defaults")] = None,
+    preset: Preset = "quick",
+    set_: Sets = None,
+) -> None:
+    """Every resolved config field, its value, and the layer that set it."""
+    named = config_layers(preset, configuration.parse_assignments(set_ or []), scenario)
+    config, origin = configuration.resolve(named)
+    rows = [(path, _shown(value), origin.get(path, "default"))
+            for path, value in configuration.leaves(config)]
+    widths = [max(len(row[i]) for row in rows) for i in range(2)]
+    for path, value, layer in rows:
+        print(f"{path:<{widths[0]}}  {value:<{widths[1]}}  {layer}")
+
+
+_RESUMABLE = ("pretrain", "finetune")
+
+
+def _command_name(argv: list[str]) -> str:
+    return next((word for word in argv if not word.startswith("-")), "")
+
+
+def _option(argv: list[str], flag: str) -> str | None:
+    for index, word in enumerate(argv):
+        if word == flag and index + 1 < len(argv):
+            return argv[index + 1]
+        if word.startswith(flag + "="):
+            return word.split("=", 1)[1]
+    return None
+
+
+def continue_command(argv: list[str]) -> str:
+    """The command that continues an interrupted ``hodt ARGV``: pretrain and finetune add
+    ``--resume`` once they have a checkpoint; everything else runs again (reproduce and sweep
+    reuse every finished stage)."""
+    words = ["hodt", *argv]
+    out = _option(argv, "--out")
+    started = out is not None and (Path(out) / "checkpoint.pt").is_file()
+    if _command_name(argv) in _RESUMABLE and started and "--resume" not in argv:
+        words.append("--resume")
+    return shlex.join(words)
+
+
+def _rerun_hint(argv: list[str]) -> str:
+    if _command_name(argv) in _RESUMABLE:
+        return "continue with --resume"
+    return "run the command again"
+
+
+def _parser_message(error: typer.TyperException) -> str:
+    format_message = getattr(error, "format_message", None)
+    return " ".join((format_message() if format_message else str(error)).split())
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
     try:
         return app(args=argv, prog_name="hodt", standalone_mode=False) or 0
     except UserError as error:
         print(f"hodt: error: {error}", file=sys.stderr)
         return 2
+    except OSError as error:
+        print(f"hodt: error: {files.describe_os_error(error, _rerun_hint(argv))}", file=sys.stderr)
+        return 2
+    except _Interrupted:
+        verb = "resume" if _command_name(argv) in (*_RESUMABLE, "reproduce", "sweep") else "run again"
+        print(f"hodt: interrupted; {verb} with {continue_command(argv)}", file=sys.stderr)
+        return 130
     except typer.Abort:
         print("hodt: aborted", file=sys.stderr)
         return 130
     except typer.TyperException as error:  # bad flag or value, as reported by the parser
-        format_message = getattr(error, "format_message", None)
-        message = " ".join((format_message() if format_message else str(error)).split())
+        message = _parser_message(error)
         if message:  # an empty message is the help page shown for a bare `hodt`
             print(f"hodt: error: {message}", file=sys.stderr)
         return 2

@@ -1,9 +1,10 @@
 """The typed configuration tree.
 
-Every field carries the paper's value as its default (Table I of the paper, or the choice recorded
-in DESIGN.md where the paper is silent), a one-line doc and its allowed range. Presets are data:
-dictionaries of dotted overrides applied on top of the defaults. Invalid values fail at load time
-with a message naming the field and its allowed range.
+Every field carries the paper's value as its default (Table I of the paper, or the choice listed
+in docs/model.md where the paper is silent), a one-line doc and its allowed range. Presets are data:
+dictionaries of dotted overrides applied on top of the defaults; a scenario's own defaults (its
+``Scenario.defaults`` in ``hodt.scenarios``) come after the preset and the user's ``--set`` last.
+Invalid values fail at load time with a message naming the field and its allowed range.
 """
 
 from __future__ import annotations
@@ -110,8 +111,7 @@ class ModelConfig:
     d_model: int = param(128, "embedding width", low=4)
     n_layer: int = param(3, "transformer blocks", low=1)
     n_head: int = param(4, "attention heads (must divide d_model)", low=1)
-    # 0 by default: dropout doubled the CPU step time (bernoulli masks) and 40 episodes x 19 agents
-    # of data leave little to overfit at this size.
+    # 0: dropout doubles the CPU step time and the data leave little to overfit (docs/model.md)
     dropout: float = param(0.0, "dropout probability in training", low=0.0, high=0.9)
 
 
@@ -145,21 +145,18 @@ class FinetuneConfig:
     actor_learning_rate: float = param(1e-4, "actor AdamW learning rate", low=0.0, low_open=True)
     critic_learning_rate: float = param(3e-4, "critic Adam learning rate", low=0.0, low_open=True)
     grad_clip: float = param(1.0, "gradient-norm clip (actor and critics)", low=0.0, low_open=True)
-    lambda_rl: float = param(1.0, "weight of the critic-guided RL term (0: supervised only, ODT); beam: 5, "
-                             "power: 6 (SCENARIO_DEFAULTS)", low=0.0)
+    lambda_rl: float = param(1.0, "weight of the critic-guided RL term (0: supervised only, ODT); "
+                             "scenario defaults: power 6, beam 5", low=0.0)
     lambda_entropy: float = param(0.01, "weight of the entropy bonus", low=0.0)
     critic_gamma: float = param(0.9, "bootstrapping discount gamma_c of the critic", low=0.0, high=0.999)
     polyak: float = param(0.005, "kappa: target networks move this fraction per step (1: no targets)",
                           low=0.0, low_open=True, high=1.0)
     critic_reward: str = param("log", "critic's reward: r / s (linear) or sign(r) log1p(|r| / s) (log), "
                                "s the offline data's mean per-slot |r|", choices=("linear", "log"))
-    # Not in the paper (its critic learns r_k). Measured (docs/finetuning-results.md, sessions 9-11):
-    # at lambda_rl = 1, PA medium common episode 38.0 / 39.1 ms on two seeds against 42.9 / 47.5,
-    # held-out unchanged; at lambda_rl = 2 with kl_reference = selected, held-out 35.2-37.3 on three
-    # seeds against 41.5, so power's default; BF medium worse (31.6 against 29.25), so beam keeps r_k.
+    # Not in the paper (its critic learns r_k); the team reward helps power only (docs/finetuning.md)
     critic_reward_scope: str = param("own", "reward the critics learn for agent k: its own r_k (own), or "
-                                     "the mean over all agents of r_m (team); power: team "
-                                     "(SCENARIO_DEFAULTS)", choices=("own", "team"))
+                                     "the mean over all agents of r_m (team); scenario default: power "
+                                     "team", choices=("own", "team"))
     critic_hidden: int = param(256, "hidden width of the two-layer critic MLPs", low=1)
     twin_critics: bool = param(True, "bootstrap on the minimum of two critics (False: one critic)")
     neighbor_actions: bool = param(True, "critic conditioned on the neighbors' concurrent actions")
@@ -178,31 +175,24 @@ class FinetuneConfig:
     exploration_epsilon: float = param(0.01, "per-slot probability an agent is an exploration centre",
                                        low=0.0, high=1.0)
     exploration_hold_slots: int = param(4, "slots an exploratory action is held (1: no extension)", low=1)
-    # Measured: 10 CE steps on batches holding exploratory actions took the medium PA policy from
-    # 42.6 to 78 ms, on the same episodes collected without exploration to 48 (docs/finetuning-results.md).
+    # False: imitating exploratory actions degrades the policy (docs/finetuning.md)
     imitate_exploration: bool = param(False, "CE also imitates exploratory actions (critics always see them)")
     exploration_correlated: bool = param(True, "a trigger reaches the centre's whole neighborhood")
-    # Not in the paper. The measured failure they address, and what each bought:
-    # docs/finetuning-results.md.
+    # Not in the paper: a trust region against drift from the pretrained policy (docs/finetuning.md)
     lambda_kl: float = param(0.0, "weight of KL(pi_initial || pi), a trust region around the pretrained "
-                             "policy (0: off); power: 1 (SCENARIO_DEFAULTS)", low=0.0)
-    # Not in the paper. A trust region around the pretrained policy holds fine-tuning near where it
-    # started, also after validation has found a better policy; "selected" moves the region's centre to
-    # each newly selected policy, so drift is pulled back towards the best policy seen rather than the
-    # first (docs/finetuning-results.md, session 11).
+                             "policy (0: off); scenario default: power 1", low=0.0)
+    # "selected" pulls drift back towards the best policy seen, not the first (docs/finetuning.md)
     kl_reference: str = param("initial", "centre of the KL trust region: the policy the run started from "
                               "(initial), or the policy validation selected last (selected; the same as "
                               "initial without validation episodes, no effect at lambda_kl = 0); "
-                              "power: selected (SCENARIO_DEFAULTS)", choices=("initial", "selected"))
+                              "scenario default: power selected", choices=("initial", "selected"))
     validation_episodes: int = param(4, "greedy validation episodes rolled out with every iteration, "
                                      "disjoint from the evaluation and exploration episodes (0: none); "
-                                     "beam: 8 (SCENARIO_DEFAULTS)", low=0)
+                                     "scenario default: beam 8", low=0)
     select_on_validation: bool = param(True, "model.pt is the policy with the best validation score "
                                        "(validation_criterion) seen, the pretrained one included (False: "
                                        "the last policy)")
-    # Measured: with 4 validation episodes the mean return was -3525 against -872 with 2; the
-    # heaviest drop decided the selection alone. Relative with 4 episodes kept the PA expert at
-    # +1.7% on the common episode, mean with 2 at +4.0% (docs/finetuning-results.md, session 5).
+    # "relative": under the mean, the heaviest drop alone decides the selection (docs/finetuning.md)
     validation_criterion: str = param("relative", "score of a policy on the validation episodes: mean return "
                                       "(mean), or mean over episodes of return / |return of the run's "
                                       "first policy| (relative: every episode weighs alike)",
@@ -222,10 +212,8 @@ class ReproduceConfig:
     beam_expert: str = param("coordinate_descent", "beam: behavior policy of the expert dataset")
     beam_medium: str = param("max_gain", "beam: behavior policy of the medium dataset")
     beam_episodes: int = param(10, "beam: episodes per dataset", low=1)
-    # Beside the paper's one common episode, the report scores every method on further episodes:
-    # on the common one, a fine-tuned policy can lose where it gains on typical drops
-    # (docs/finetuning-results.md, session 4). Held here, not in ``evaluation``, because they feed
-    # no training stage: changing them reruns nothing but this scoring.
+    # Here, not in ``evaluation``: they feed no training stage, so changing them reruns only this
+    # scoring; why one common episode is not enough: docs/model.md.
     held_out_seed: int = param(100, "evaluation seed of the report's further held-out episodes", low=0)
     held_out_episodes: int = param(8, "further held-out episodes every method plays (0: none)", low=0)
 
@@ -234,8 +222,7 @@ class ReproduceConfig:
 class EvaluationConfig:
     """The common held-out evaluation episode(s), scored identically for every method."""
 
-    # Seed 4's episode is a heavy drop like the paper's (full power 120.9 ms, ideal WMMSE 24.5 ms);
-    # the per-episode spread and how the seed was chosen: docs/evaluation-episode.md.
+    # Seed 4's episode is a heavy drop like the paper's; how it was chosen: docs/evaluation-episode.md
     seed: int = param(4, "evaluation seed; its streams are disjoint from every training seed", low=0)
     episodes: int = param(1, "evaluation episodes (batched)", low=1)
 
@@ -271,38 +258,6 @@ PRESETS: dict[str, dict[str, Any]] = {
         "model.d_model": 64,
         "model.n_layer": 2,
     },
-}
-
-
-# Per-scenario values, applied after the preset and before the user's overrides, by every command
-# that knows its scenario. Beam: max-gain data makes the pretrained policy nearly deterministic
-# (entropy ~0.01 nats), and at lambda_rl = 1 the RL term barely moves it (39.9 -> 38.9 ms in 200
-# iterations); at 5 it reaches 27 ms within 35. Power: the KL trust region at 1 gave the best
-# fine-tuned policies on 8 held-out episodes, expert 34.1 and medium 41.2 ms pooled, against 37.5
-# and 50.7 without it (docs/finetuning-results.md, session 4). Also power: the critics on the team
-# reward with lambda_rl = 2 and the trust region centred on the selected policy kept PA medium at
-# 35.2-37.3 ms held-out on three seeds (delayed WMMSE 38.8, the paper's own reward at lambda_rl = 1:
-# 41.5) and PA expert at 31.7 (34.4); with the own reward, lambda_rl = 2 is worse (46.4), and in
-# beamforming the team reward is (docs/finetuning-results.md, sessions 10-11). lambda_rl = 4 against 2,
-# 200 iterations, three seeds: PA medium held-out 34.6 / 34.4 / 32.8 against 38.2 / 35.0 / 34.3 (all
-# three 10% below delayed WMMSE), common episode 30.3 / 34.8 / 29.8 against 33.5 / 30.6 / 32.1; PA
-# expert 28.5 against 27.8, held-out 31.2 against 31.7 (session 12). lambda_rl = 6 against 4, same
-# three seeds: common episode 28.8 / 28.5 / 26.7 (all within the 28.9 target), held-out 33.3 / 33.5 /
-# 31.0 (session 13). The paper's critic:
-# --set finetune.critic_reward_scope=own --set finetune.lambda_rl=1 --set finetune.kl_reference=initial.
-# Beam selects on 8 validation episodes: on 4, the ten best validation scores of a BF medium run lie
-# within 1% of each other while those policies score 27.2-29.3 ms on the common episode, so which
-# one was kept was noise. More episodes leave training unchanged (tested); on three BF medium seeds
-# the kept policy scored 28.2 / 29.0 / 28.8 ms held-out against 29.3 / 29.0 / 28.8 with 4, BF
-# expert 30.4 against 31.2 (docs/finetuning-results.md, session 14).
-SCENARIO_DEFAULTS: dict[str, dict[str, Any]] = {
-    "power": {
-        "finetune.lambda_kl": 1.0,
-        "finetune.lambda_rl": 6.0,
-        "finetune.critic_reward_scope": "team",
-        "finetune.kl_reference": "selected",
-    },
-    "beam": {"finetune.lambda_rl": 5.0, "finetune.validation_episodes": 8},
 }
 
 
@@ -380,7 +335,7 @@ def override(node, path: str, raw, _prefix: str = ""):
     names = {f.name: f for f in dataclasses.fields(node)}
     if head not in names:
         where = _prefix.rstrip(".") or "config"
-        raise UserError(f"unknown config field {_prefix}{head!r}; {where} has {', '.join(sorted(names))}")
+        raise UserError(f"unknown config field {_prefix}{head}; {where} has {', '.join(sorted(names))}")
     current = getattr(node, head)
     if rest:
         if not dataclasses.is_dataclass(current):
@@ -393,23 +348,49 @@ def override(node, path: str, raw, _prefix: str = ""):
     return dataclasses.replace(node, **{head: _coerce(_prefix + head, field_type, raw)})
 
 
-def load(
-    preset: str = "paper", overrides: dict[str, Any] | None = None, scenario: str | None = None
-) -> Config:
-    """The default tree with a preset, then ``scenario``'s defaults (SCENARIO_DEFAULTS; a scenario
-    without an entry has none), then the explicit overrides applied; validated."""
-    from hodt.scenarios import SCENARIOS  # the registry imports this module
-
+def layers(
+    preset: str = "paper", overrides: dict[str, Any] | None = None,
+    scenario_defaults: dict[str, Any] | None = None, scenario: str = "",
+) -> list[tuple[str, dict[str, Any]]]:
+    """The named layers of dotted overrides on top of the defaults, in the order they apply:
+    the preset, the scenario's defaults, the user's ``--set``."""
     if preset not in PRESETS:
         raise UserError(f"unknown preset {preset!r}; expected one of {', '.join(PRESETS)}")
-    if scenario is not None and scenario not in SCENARIOS:
-        raise UserError(f"unknown scenario {scenario!r}; expected one of {', '.join(SCENARIOS)}")
-    config = Config()
-    layers = {**PRESETS[preset], **SCENARIO_DEFAULTS.get(scenario, {}), **(overrides or {})}
-    for path, value in layers.items():
-        config = override(config, path, value)
+    return [(f"preset {preset}", PRESETS[preset]),
+            (f"scenario {scenario}".strip(), scenario_defaults or {}),
+            ("--set", overrides or {})]
+
+
+def resolve(named_layers: list[tuple[str, dict[str, Any]]]) -> tuple[Config, dict[str, str]]:
+    """The default tree with each layer applied in order, validated, and for every field a layer
+    set, the name of the last one that did."""
+    config, origin = Config(), {}
+    for name, values in named_layers:
+        for path, value in values.items():
+            config = override(config, path, value)
+            origin[path] = name
     validate(config)
-    return config
+    return config, origin
+
+
+def load(
+    preset: str = "paper", overrides: dict[str, Any] | None = None,
+    scenario_defaults: dict[str, Any] | None = None,
+) -> Config:
+    """The default tree with a preset, then ``scenario_defaults`` (a scenario's
+    ``Scenario.defaults``; ``hodt.scenarios.load_config`` looks them up by name), then the
+    explicit overrides applied; validated."""
+    return resolve(layers(preset, overrides, scenario_defaults))[0]
+
+
+def leaves(node, prefix: str = ""):
+    """``(dotted path, value)`` of every field of a config tree, depth first."""
+    for f in dataclasses.fields(node):
+        value = getattr(node, f.name)
+        if dataclasses.is_dataclass(value):
+            yield from leaves(value, f"{prefix}{f.name}.")
+        else:
+            yield f"{prefix}{f.name}", value
 
 
 def parse_assignments(items: list[str]) -> dict[str, str]:

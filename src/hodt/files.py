@@ -1,4 +1,4 @@
-"""Atomic writes: every file hodt writes appears whole or not at all.
+"""What hodt writes: atomic files, output places checked before any work, OS errors in one line.
 
 A writer fills ``NAME.tmp`` next to the target and renames it over the target; when the writer
 fails (a full disk, a permission error, an interruption) the temporary file is removed and the
@@ -7,10 +7,20 @@ target keeps its previous contents, so the last good checkpoint stays valid.
 
 from __future__ import annotations
 
+import errno
 import json
+import os
+import re
+import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+
+from hodt.errors import UserError
+
+# torch's and h5py's writers report a failed write as a RuntimeError; these phrases mark one
+_WRITE_FAILURES = ("unexpected pos", "file write failed", "unable to extend file", "write failed",
+                   "errno = ")
 
 
 def temporary_path(path: Path) -> Path:
@@ -20,17 +30,35 @@ def temporary_path(path: Path) -> Path:
     return path.with_name(f"{path.stem}.tmp{path.suffix}")
 
 
+def _as_os_error(error: BaseException, path: Path) -> OSError | None:
+    """``error`` as an ``OSError`` naming ``path`` when it is a failed write, else None."""
+    if isinstance(error, OSError):
+        if error.filename is not None:
+            return None
+        return OSError(error.errno, error.strerror or str(error), str(path))
+    if isinstance(error, RuntimeError) and any(text in str(error) for text in _WRITE_FAILURES):
+        code = re.search(r"errno = (\d+)", str(error))
+        number = int(code.group(1)) if code else errno.EIO
+        return OSError(number, os.strerror(number) if code else "the write failed", str(path))
+    return None
+
+
 @contextmanager
 def atomic_path(path: Path) -> Iterator[Path]:
-    """Yields a temporary path to write; on success it replaces ``path``, on failure it is removed."""
+    """Yields a temporary path to write; on success it replaces ``path``, on failure it is removed.
+
+    A failed write surfaces as an ``OSError`` that names ``path``, whichever library wrote."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = temporary_path(path)
     try:
         yield tmp
         tmp.replace(path)
-    except BaseException:
+    except BaseException as error:
         tmp.unlink(missing_ok=True)
+        converted = _as_os_error(error, path)
+        if converted is not None:
+            raise converted from error
         raise
 
 
@@ -42,3 +70,109 @@ def write_text(text: str, path: Path) -> None:
 def write_json(data, path: Path) -> None:
     """JSON with two-space indentation; NaN is refused (a missing value is ``None``)."""
     write_text(json.dumps(data, indent=2, allow_nan=False) + "\n", path)
+
+
+def _first_existing(path: Path) -> Path:
+    for candidate in (path, *path.parents):
+        if candidate.exists():
+            return candidate
+    return Path(".")
+
+
+def _check_place(folder: Path, flag: str, target: Path) -> None:
+    """``folder`` (which need not exist yet) can hold what hodt writes for ``flag target``."""
+    base = _first_existing(folder)
+    if not base.is_dir():
+        raise UserError(f"{flag} {target} lies under {base}, which is a file; choose another {flag}")
+    try:
+        with tempfile.TemporaryFile(dir=base):
+            pass
+    except OSError as error:
+        reason = (error.strerror or str(error)).lower()
+        raise UserError(f"{flag} {target}: cannot write in {base} ({reason}); choose another {flag}") \
+            from None
+
+
+def check_output_folder(path: Path, flag: str = "--out") -> None:
+    """Refuse, before any work, a folder hodt could not write: a file, under a file, unwritable."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise UserError(f"{flag} {path} is a file, not a folder; choose another {flag} or remove the file")
+    _check_place(path, flag, path)
+
+
+def check_output_file(path: Path, flag: str = "--out") -> None:
+    """Refuse, before any work, a file hodt could not write: a folder, under a file, unwritable."""
+    path = Path(path)
+    if path.is_dir():
+        raise UserError(f"{flag} {path} is a folder, not a file; give a file name such as {path / 'data.h5'}")
+    _check_place(path.parent, flag, path)
+
+
+_OS_ADVICE = {
+    errno.ENOSPC: "free disk space",
+    errno.EFBIG: "free disk space or lift the file-size limit (ulimit -f)",
+    errno.EDQUOT: "free space within your disk quota",
+    errno.EACCES: "choose another --out or fix its permissions",
+    errno.EPERM: "choose another --out or fix its permissions",
+    errno.EROFS: "choose an --out on a writable file system",
+    errno.EISDIR: "a folder stands where hodt writes a file; move it or choose another --out",
+    errno.ENOTDIR: "a file stands where hodt needs a folder; move it or choose another --out",
+    errno.EEXIST: "something already stands there; move it or choose another --out",
+}
+_RETRYABLE = {errno.ENOSPC, errno.EFBIG, errno.EDQUOT, errno.EIO}
+
+
+def describe_os_error(error: OSError, rerun: str = "") -> str:
+    """One line: which path failed and why, and what to do. ``rerun``: how to continue afterwards."""
+    where = f"{error.filename}: " if error.filename is not None else ""
+    reason = error.strerror or " ".join(str(error).split()) or type(error).__name__
+    advice = _OS_ADVICE.get(error.errno, "")
+    if error.errno in _RETRYABLE and rerun:
+        advice = f"{advice or 'fix the cause'}, then {rerun}"
+    return f"{where}{reason}" + (f"; {advice}" if advice else "")
+
+
+def available_memory() -> int | None:
+    """Bytes this process can still allocate: MemAvailable, capped by a cgroup limit (None: unknown)."""
+    limits = []
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                limits.append(int(line.split()[1]) * 1024)
+    except (OSError, ValueError, IndexError):
+        pass
+    limits.append(_cgroup_headroom())
+    limits = [limit for limit in limits if limit is not None]
+    if not limits:
+        try:
+            limits.append(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+        except (ValueError, OSError, AttributeError):
+            return None
+    return max(0, min(limits))
+
+
+def _cgroup_headroom() -> int | None:
+    """The cgroup's limit less what it holds, page cache aside (reclaimable); None without a limit."""
+    cgroup = Path("/sys/fs/cgroup")
+    try:
+        cap = (cgroup / "memory.max").read_text().strip()
+        if cap == "max":
+            return None
+        used = int((cgroup / "memory.current").read_text())
+        stat = dict(line.split() for line in (cgroup / "memory.stat").read_text().splitlines())
+        return int(cap) - used + int(stat.get("file", 0))
+    except (OSError, ValueError):
+        return None
+
+
+def check_memory(estimate: int, what: str, advice: str) -> None:
+    """Refuse, before allocating, work that needs more memory than the machine has available."""
+    available = available_memory()
+    if available is not None and estimate > available:
+        raise UserError(f"{what} needs about {_gib(estimate)} of memory, {_gib(available)} is available; "
+                        f"{advice}")
+
+
+def _gib(size: int) -> str:
+    return f"{size / 2**30:.1f} GiB" if size >= 2**28 else f"{size / 2**20:.0f} MiB"

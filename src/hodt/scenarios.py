@@ -1,15 +1,19 @@
-"""The registry of scenarios: how to build each simulator and its baselines by name."""
+"""The registry of scenarios: how to build each simulator and its baselines by name, and the
+config defaults each scenario brings (the layer between the preset and the user's ``--set``)."""
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any
 
+from hodt import config as configuration
 from hodt.baselines.beam import BEAM_METHODS, make_beam_policy
 from hodt.baselines.power import POWER_METHODS, make_power_policy
 from hodt.config import Config
 from hodt.envs.beam import SHARED_FEATURES, BeamEnv, own_feature_names
 from hodt.envs.power import OWN_FEATURES, PowerEnv
+from hodt.errors import UserError
 
 
 @dataclass(frozen=True)
@@ -22,6 +26,7 @@ class Scenario:
     section: str  # the config section of the scenario
     own_features: Callable  # (section config) -> names of O_k's entries
     shared_features: Callable  # (section config) -> names of what a neighbor shares
+    defaults: dict[str, Any] = field(default_factory=dict)  # dotted config overrides of this scenario
 
     @property
     def slots_field(self) -> str:
@@ -47,6 +52,13 @@ SCENARIOS = {
         section="power",
         own_features=lambda section: OWN_FEATURES,
         shared_features=lambda section: OWN_FEATURES,
+        # the trust region, the team reward and a stronger RL term fine-tune best (docs/finetuning.md)
+        defaults={
+            "finetune.lambda_kl": 1.0,
+            "finetune.lambda_rl": 6.0,
+            "finetune.critic_reward_scope": "team",
+            "finetune.kl_reference": "selected",
+        },
     ),
     "beam": Scenario(
         name="beam",
@@ -57,5 +69,28 @@ SCENARIOS = {
         section="beam",
         own_features=own_feature_names,
         shared_features=lambda section: SHARED_FEATURES,
+        # a near-deterministic max-gain policy needs a stronger RL term; 8 validation episodes make
+        # the selection more than noise (docs/finetuning.md)
+        defaults={"finetune.lambda_rl": 5.0, "finetune.validation_episodes": 8},
     ),
 }
+
+
+def get(name: str) -> Scenario:
+    """The registered scenario ``name``; an unknown name is a one-line ``UserError``."""
+    if name not in SCENARIOS:
+        raise UserError(f"unknown scenario {name!r}; expected one of {', '.join(SCENARIOS)}")
+    return SCENARIOS[name]
+
+
+def config_layers(preset: str = "paper", overrides: dict[str, Any] | None = None,
+                  scenario: str | None = None) -> list[tuple[str, dict[str, Any]]]:
+    """The named config layers (preset, the scenario's defaults, the overrides) for ``scenario``."""
+    defaults = get(scenario).defaults if scenario is not None else None
+    return configuration.layers(preset, overrides, defaults, scenario or "")
+
+
+def load_config(preset: str = "paper", overrides: dict[str, Any] | None = None,
+                scenario: str | None = None) -> Config:
+    """The resolved, validated config: the preset, then ``scenario``'s defaults, then the overrides."""
+    return configuration.resolve(config_layers(preset, overrides, scenario))[0]

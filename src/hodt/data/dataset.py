@@ -1,6 +1,6 @@
 """Offline datasets: what every agent could know, recorded while a baseline runs.
 
-HDF5 schema (version 1), one file per dataset; N episodes, T slots, K agents:
+HDF5 schema (version 2), one file per dataset; N episodes, T slots, K agents:
 
     own            (N, T, K, F)      float32  O_k, raw units (features: attr own_features)
     neighbors      (N, T, K, Nn, Fs) float32  what each neighbor shares, by local index, 0-padded
@@ -15,7 +15,8 @@ HDF5 schema (version 1), one file per dataset; N episodes, T slots, K agents:
 
 Attributes: schema_version, scenario, policy, seed, purpose ("dataset"), slots, num_agents,
 num_actions, own_features, shared_features, scenario_config (JSON of the resolved section),
-hodt_version, checksum (SHA-256 over every dataset's bytes in name order).
+hodt_version, checksum (SHA-256 over every array's bytes in name order, then every other attribute
+as sorted JSON: an edited attribute fails it like an edited array).
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ from hodt.config import Config
 from hodt.errors import UserError
 from hodt.files import atomic_path
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 ARRAYS = ("own", "neighbors", "neighbor_mask", "neighbor_index", "actions", "rewards",
           "returns_to_go", "episode_returns", "episodes")
 
@@ -59,7 +60,7 @@ class Dataset:
     own_features: tuple[str, ...]
     shared_features: tuple[str, ...]
     scenario_config: dict
-    checksum: str = ""  # SHA-256 of the arrays, set when saved or loaded
+    checksum: str = ""  # SHA-256 of the arrays and attributes, set when saved or loaded
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -122,7 +123,16 @@ def collect(config: Config, scenario, policy_name: str, episodes: int, seed: int
     )
 
 
-def _checksum(arrays: dict[str, np.ndarray]) -> str:
+def _plain(value):
+    """An HDF5 attribute as the Python value it was written from (for a stable digest)."""
+    if isinstance(value, bytes):
+        return value.decode()
+    if isinstance(value, np.ndarray | np.generic):
+        return value.tolist()
+    return value
+
+
+def _checksum(arrays: dict[str, np.ndarray], attrs: dict) -> str:
     digest = hashlib.sha256()
     for name in ARRAYS:
         array = np.ascontiguousarray(arrays[name])
@@ -130,35 +140,42 @@ def _checksum(arrays: dict[str, np.ndarray]) -> str:
         digest.update(str(array.dtype).encode())
         digest.update(str(array.shape).encode())
         digest.update(array.tobytes())
+    declared = {key: _plain(value) for key, value in attrs.items() if key != "checksum"}
+    digest.update(json.dumps(declared, sort_keys=True).encode())
     return digest.hexdigest()
+
+
+def _attributes(dataset: Dataset) -> dict:
+    from hodt import __version__
+
+    return {
+        "schema_version": SCHEMA_VERSION, "scenario": dataset.scenario, "policy": dataset.policy,
+        "seed": dataset.seed, "purpose": "dataset", "slots": dataset.shape[1],
+        "num_agents": dataset.shape[2], "num_actions": dataset.num_actions,
+        "own_features": json.dumps(list(dataset.own_features)),
+        "shared_features": json.dumps(list(dataset.shared_features)),
+        "scenario_config": json.dumps(dataset.scenario_config), "hodt_version": __version__,
+    }
 
 
 def save(dataset: Dataset, path: Path) -> None:
     """Write atomically (temporary file, then rename)."""
-    from hodt import __version__
-
     arrays = {name: getattr(dataset, name) for name in ARRAYS}
     with atomic_path(Path(path)) as tmp, h5py.File(tmp, "w") as f:
         for name, array in arrays.items():
             big = array.ndim >= 3
             compress = {"compression": "gzip", "compression_opts": 4, "shuffle": True} if big else {}
             f.create_dataset(name, data=array, **compress)
-        attrs = {
-            "schema_version": SCHEMA_VERSION, "scenario": dataset.scenario, "policy": dataset.policy,
-            "seed": dataset.seed, "purpose": "dataset", "slots": dataset.shape[1],
-            "num_agents": dataset.shape[2], "num_actions": dataset.num_actions,
-            "own_features": json.dumps(list(dataset.own_features)),
-            "shared_features": json.dumps(list(dataset.shared_features)),
-            "scenario_config": json.dumps(dataset.scenario_config), "hodt_version": __version__,
-            "checksum": _checksum(arrays),
-        }
+        attrs = _attributes(dataset)
+        attrs["checksum"] = _checksum(arrays, attrs)
         dataset.checksum = attrs["checksum"]
         f.attrs.update(attrs)
 
 
-def load(path: Path, scenario: str | None = None) -> Dataset:
-    """Read and validate a dataset; any mismatch or corruption is a one-line ``UserError``."""
-    path = Path(path)
+def _read(path: Path) -> tuple[dict, dict]:
+    """The attributes and arrays of the file at ``path``."""
+    if path.is_dir():
+        raise UserError(f"dataset {path} is a directory; give the .h5 file that `hodt collect --out` wrote")
     if not path.is_file():
         raise UserError(f"dataset {path} does not exist")
     try:
@@ -167,18 +184,16 @@ def load(path: Path, scenario: str | None = None) -> Dataset:
             missing = [name for name in ARRAYS if name not in f]
             if missing:
                 raise UserError(f"dataset {path} is missing {', '.join(missing)}; re-run hodt collect")
-            arrays = {name: f[name][()] for name in ARRAYS}
+            return attrs, {name: f[name][()] for name in ARRAYS}
     except UserError:
         raise
     except (OSError, KeyError, ValueError) as error:
-        raise UserError(f"dataset {path} is not a readable hodt HDF5 file ({error}); re-run hodt collect") \
+        reason = " ".join(str(error).split())
+        raise UserError(f"dataset {path} is not a readable hodt HDF5 file ({reason}); re-run hodt collect") \
             from None
-    version = attrs.get("schema_version")
-    if version != SCHEMA_VERSION:
-        raise UserError(f"dataset {path} has schema version {version}, this hodt reads version "
-                        f"{SCHEMA_VERSION}; re-run hodt collect")
-    if scenario is not None and attrs.get("scenario") != scenario:
-        raise UserError(f"dataset {path} is for scenario {attrs.get('scenario')!r}, not {scenario!r}")
+
+
+def _check_shapes(path: Path, arrays: dict, attrs: dict) -> None:
     N, T, K = arrays["actions"].shape
     expected = {"own": (N, T, K), "neighbors": (N, T, K), "rewards": (N, T, K),
                 "returns_to_go": (N, T, K), "episode_returns": (N, K), "neighbor_mask": (N, K),
@@ -189,7 +204,20 @@ def load(path: Path, scenario: str | None = None) -> Dataset:
     if attrs.get("slots") != T or attrs.get("num_agents") != K:
         raise UserError(f"dataset {path}: attributes say {attrs.get('slots')} slots x "
                         f"{attrs.get('num_agents')} agents, arrays hold {T} x {K}")
-    if _checksum(arrays) != attrs.get("checksum"):
+
+
+def load(path: Path, scenario: str | None = None) -> Dataset:
+    """Read and validate a dataset; any mismatch or corruption is a one-line ``UserError``."""
+    path = Path(path)
+    attrs, arrays = _read(path)
+    version = attrs.get("schema_version")
+    if version != SCHEMA_VERSION:
+        raise UserError(f"dataset {path} has schema version {version}, this hodt reads version "
+                        f"{SCHEMA_VERSION}; re-run hodt collect")
+    if scenario is not None and attrs.get("scenario") != scenario:
+        raise UserError(f"dataset {path} is for scenario {attrs.get('scenario')!r}, not {scenario!r}")
+    _check_shapes(path, arrays, attrs)
+    if _checksum(arrays, attrs) != attrs.get("checksum"):
         raise UserError(f"dataset {path} fails its checksum (corrupt or edited); re-run hodt collect")
     try:
         return Dataset(

@@ -5,6 +5,7 @@ A claim compares two methods' mean delays as a relative change, ours beside the 
 
 from __future__ import annotations
 
+import operator
 from dataclasses import dataclass
 
 # Table II (power allocation) and Table III (beamforming): mean, 90th and 99th percentile (ms).
@@ -56,7 +57,7 @@ class Claim:
     text: str
     method: str  # ours = mean(method) / mean(reference) - 1
     reference: str | tuple[str, ...]  # a tuple: the best (lowest) of these; for `method`, the worst DT
-    holds_if: str  # "<=" or ">=" against `bound`
+    holds_if: str  # "<", "<=", ">" or ">=" against `bound`; "below" and "beats" are strict
     bound: float
 
     def relative(self, means: dict[str, float | None]) -> float | None:
@@ -72,7 +73,10 @@ class Claim:
     def holds(self, relative: float | None) -> bool:
         if relative is None:
             return False
-        return relative <= self.bound if self.holds_if == "<=" else relative >= self.bound
+        return _COMPARE[self.holds_if](relative, self.bound)
+
+
+_COMPARE = {"<": operator.lt, "<=": operator.le, ">": operator.gt, ">=": operator.ge}
 
 
 CLAIMS: dict[str, list[Claim]] = {
@@ -105,14 +109,14 @@ CLAIMS: dict[str, list[Claim]] = {
             "fine-tuned (Medium) below pretrained (Medium)",
             "dt_finetuned_medium",
             "dt_pretrained_medium",
-            "<=",
+            "<",
             0.0,
         ),
         Claim(
             "every DT variant beats full power, ITLinQ and random power",
             "worst_dt",
             ("full_power", "itlinq", "random_power"),
-            "<=",
+            "<",
             0.0,
         ),
     ],
@@ -138,14 +142,14 @@ CLAIMS: dict[str, list[Claim]] = {
             "fine-tuned (Medium) below pretrained (Medium)",
             "dt_finetuned_medium",
             "dt_pretrained_medium",
-            "<=",
+            "<",
             0.0,
         ),
         Claim(
             "DT pretrained (Expert) stays above the centralized expert (the partial-information gap)",
             "dt_pretrained_expert",
             "coordinate_descent",
-            ">=",
+            ">",
             0.0,
         ),
     ],

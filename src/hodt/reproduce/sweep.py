@@ -17,10 +17,10 @@ from pathlib import Path
 import numpy as np
 from scipy import stats as scipy_stats
 
-from hodt import config as configuration
 from hodt.errors import UserError
 from hodt.report.claims import CLAIMS, check_claims
 from hodt.report.markdown import write_sweep_report
+from hodt.scenarios import load_config
 
 
 def interval(values: list[float | None]) -> dict:
@@ -85,8 +85,37 @@ def _task(scenario: str, preset: str, overrides: dict, seed: int, out: str, devi
     from hodt.reproduce.pipeline import reproduce
 
     torch.set_num_threads(1)  # one core per task; Ray schedules one task per CPU
-    config = configuration.load(preset, overrides, scenario)
+    config = load_config(preset, overrides, scenario)
     return reproduce(scenario, config, seed, Path(out), device, preset=preset, show_progress=False)
+
+
+def task_options(device: str) -> dict:
+    """Ray resources of one seed's task: one CPU, and one GPU when it trains on CUDA."""
+    return {"num_cpus": 1, "num_gpus": 1 if device.startswith("cuda") else 0}
+
+
+def _client_missing(address: str | None) -> bool:
+    """A ``ray://`` address needs Ray's client, which the minimal Ray lacks."""
+    if not (address or "").startswith("ray://"):
+        return False
+    from ray._private.utils import get_ray_client_dependency_error
+
+    return get_ray_client_dependency_error() is not None
+
+
+def _start_ray(address: str | None) -> None:
+    import ray
+
+    if _client_missing(address):
+        raise UserError(f"--address {address} needs Ray's client; install it with `uv sync --extra cluster`")
+    try:
+        if address:
+            ray.init(address=address, log_to_driver=False)
+        else:
+            ray.init(num_cpus=os.cpu_count(), include_dashboard=False, log_to_driver=False)
+    except (ConnectionError, RuntimeError, ValueError) as error:
+        message = f"cannot start or reach Ray ({address or 'local'}): {error}".splitlines()[0]
+        raise UserError(message) from None
 
 
 def sweep(
@@ -103,22 +132,14 @@ def sweep(
 
     if seeds < 1:
         raise UserError(f"--seeds must be >= 1, got {seeds}")
-    configuration.load(preset, overrides, scenario)  # fail here, not inside a worker
+    load_config(preset, overrides, scenario)  # fail here, not inside a worker
     out = Path(out).resolve()
     out.mkdir(parents=True, exist_ok=True)
     started_here = not ray.is_initialized()
     if started_here:
-        try:
-            if address:
-                ray.init(address=address, log_to_driver=False)
-            else:
-                ray.init(num_cpus=os.cpu_count(), include_dashboard=False, log_to_driver=False)
-        except (ConnectionError, RuntimeError, ValueError) as error:
-            raise UserError(
-                f"cannot start or reach Ray ({address or 'local'}): {error}".splitlines()[0]
-            ) from None
+        _start_ray(address)
     try:
-        task = ray.remote(num_cpus=1)(_task)
+        task = ray.remote(**task_options(device))(_task)
         seed_list = list(range(seeds))
         pending = {
             task.remote(scenario, preset, overrides, s, str(out / f"seed_{s}"), device): s for s in seed_list

@@ -35,3 +35,37 @@ def check_run_folder(run_dir: Path, resume: bool) -> Path:
     if resume and not path.exists():
         raise UserError(f"--resume: no checkpoint in {run_dir}")
     return path
+
+
+def differences(saved, current, prefix: str = "") -> list[str]:
+    """``path: old -> new`` for every leaf where two nested dicts differ (missing leaves as None)."""
+    if not (isinstance(saved, dict) and isinstance(current, dict)):
+        return [] if saved == current else [f"{prefix or 'value'}: {saved!r} -> {current!r}"]
+    lines = []
+    for key in sorted(set(saved) | set(current), key=str):
+        path = f"{prefix}.{key}" if prefix else str(key)
+        lines += differences(saved.get(key), current.get(key), path)
+    return lines
+
+
+def refuse_changed_resume(run_dir: Path, saved: dict, current: dict, what: str = "config") -> None:
+    """A ``--resume`` must continue the run it names: refuse one whose inputs differ, naming them."""
+    changed = differences(saved, current)
+    if changed:
+        shown = "; ".join(changed[:4]) + (f"; and {len(changed) - 4} more" if len(changed) > 4 else "")
+        raise UserError(f"--resume: {run_dir} was started with a different {what} ({shown}); "
+                        "resume with the same settings or choose another --out")
+
+
+def torch_threads() -> int:
+    """The intra-op thread count training runs with; it is recorded in a run's config.json because
+    another count changes the order of floating-point sums, so the weights drift apart."""
+    return torch.get_num_threads()
+
+
+def warn_thread_change(run_dir: Path, saved: dict, console) -> None:
+    recorded = saved.get("torch_threads")
+    if recorded is not None and recorded != torch_threads():
+        console.print(f"warning: {run_dir} ran with {recorded} torch thread(s), this process has "
+                      f"{torch_threads()}: the resumed weights will drift from an uninterrupted run "
+                      f"(set OMP_NUM_THREADS={recorded} to continue exactly)", markup=False, soft_wrap=True)

@@ -1,5 +1,1 @@
-"""Scoring any policy on the common evaluation episode(s)."""
-
-from hodt.evaluate.rollout import EpisodeResult, delay_stats, rollout
-
-__all__ = ["EpisodeResult", "delay_stats", "rollout"]
+"""Scoring policies on sets of episodes: delay statistics, the one scoring path, the baselines' table."""

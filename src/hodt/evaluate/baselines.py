@@ -9,10 +9,11 @@ from rich.progress import Progress
 from rich.table import Table
 
 from hodt.config import Config
-from hodt.evaluate.rollout import delay_stats, rollout, save_delays
+from hodt.evaluate.delays import delay_stats, save_delays
+from hodt.evaluate.scoring import play_policy
 from hodt.files import write_json
 from hodt.progress import stage_progress
-from hodt.report.figures import beam_deployment, delay_distribution
+from hodt.figures import beam_deployment, delay_distribution
 from hodt.scenarios import Scenario
 
 
@@ -38,7 +39,7 @@ def run_baselines(config: Config, scenario: Scenario, methods: list[str], device
             env = scenario.make_env(config, "evaluation", seed, range(episodes), device)
             policy = scenario.make_policy(name, env, config, seed)
             task = progress.add_task(name, total=env.traffic.slots, status="")
-            result = rollout(env, policy, on_slot=lambda slot, t=task: progress.update(t, completed=slot))
+            result = play_policy(env, policy, device, lambda slot, t=task: progress.update(t, completed=slot))
             summary["methods"][name] = delay_stats(result.delays)
             delays_ms[name] = (result.delays.delay_s * 1e3).cpu().numpy()
             if hasattr(policy, "optimal_slots"):

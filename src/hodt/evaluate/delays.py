@@ -1,43 +1,14 @@
-"""Roll a policy through a batched simulator and summarize packet delays."""
+"""Packet-delay statistics, and the per-packet delays saved beside a report."""
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from hodt.baselines.policy import act
 from hodt.envs.traffic import PacketDelays
 from hodt.files import atomic_path
-
-
-@dataclass
-class EpisodeResult:
-    delays: PacketDelays
-    returns: torch.Tensor  # (E, K) sum of r_k over the episode
-    actions: torch.Tensor  # (T, E, K)
-
-
-def rollout(env, policy, on_slot: Callable[[int], None] | None = None) -> EpisodeResult:
-    """Run ``policy`` for one full episode of every environment in the batch."""
-    observation = env.reset()
-    returns = torch.zeros(env.num_episodes, env.num_agents, dtype=torch.float64, device=env.device)
-    actions = []
-    done = False
-    while not done:
-        action = act(policy, env, observation)
-        step = env.step(action)
-        returns += step.reward
-        if hasattr(policy, "record"):  # return-conditioned policies track their target
-            policy.record(step.reward)
-        actions.append(action)
-        observation, done = step.observation, step.done
-        if on_slot is not None:
-            on_slot(env.slot)
-    return EpisodeResult(env.delays(), returns, torch.stack(actions))
 
 
 def delay_stats(delays: PacketDelays) -> dict:

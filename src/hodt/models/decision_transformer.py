@@ -31,12 +31,12 @@ class DTConfig:
     own_features: int  # F: entries of O_k
     shared_features: int  # F_s: entries each neighbor shares
     max_neighbors: int  # N: padded neighbor slots
-    context: int = 20  # L: slots of history
-    max_slots: int = 1000  # episode length: size of the slot-index embedding
-    d_model: int = 128
-    n_layer: int = 3
-    n_head: int = 4
-    dropout: float = 0.1
+    context: int  # L: slots of history
+    max_slots: int  # episode length: size of the slot-index embedding
+    d_model: int  # embedding width
+    n_layer: int  # transformer blocks
+    n_head: int  # attention heads
+    dropout: float  # dropout probability in training
 
     @property
     def x_dim(self) -> int:

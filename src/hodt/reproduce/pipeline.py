@@ -23,18 +23,18 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from rich.console import Console
-from rich.progress import Progress
 
 from hodt import config as configuration
 from hodt.config import Config
 from hodt.data.dataset import collect, save
 from hodt.errors import UserError
 from hodt.evaluate.baselines import run_baselines
-from hodt.evaluate.held_out import compare, play_run, score_baseline, score_run
-from hodt.evaluate.rollout import delay_stats, load_delays, save_delays
+from hodt.evaluate.delays import delay_stats, load_delays, save_delays
+from hodt.evaluate.scoring import compare, play_run, score_baseline, score_run
 from hodt.files import write_json
 from hodt.progress import new_progress, stage_progress
 from hodt.report.claims import DT_METHODS, check_claims
+from hodt.report.markdown import write_report
 from hodt.scenarios import SCENARIOS
 from hodt.train.finetune import finetune
 from hodt.train.pretrain import pretrain
@@ -180,23 +180,31 @@ def evaluate_run(run_dir: Path, config: Config, device) -> tuple[dict, list]:
     return delay_stats(delays), (delays.delay_s.double() * 1e3).cpu().numpy()
 
 
-def reproduce(
-    scenario_name: str,
-    config: Config,
-    seed: int,
-    out: Path,
-    device,
-    preset: str = "custom",
-    console: Console | None = None,
-    show_progress: bool = True,
-    only: str | None = None,
-) -> dict:
-    """Run (or resume) every stage and write OUT/report.md and OUT/results.json.
+class _NoProgress:
+    """The progress interface, showing nothing (``show_progress=False``)."""
 
-    ``only="expert"`` (or ``"medium"``) runs just that dataset's collect, pretrain and fine-tune
-    stages and writes no report: two such processes fill one OUT in parallel (they touch disjoint
-    stage folders), and a final call without ``only`` finds them cached and writes the report.
-    """
+    task_ids: list = []
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+    def add_task(self, *args, **kwargs):
+        return None
+
+    def update(self, *args, **kwargs):
+        pass
+
+    def advance(self, *args, **kwargs):
+        pass
+
+    def remove_task(self, *args, **kwargs):
+        pass
+
+
+def _check_request(scenario_name: str, config: Config, only: str | None) -> None:
     if scenario_name not in SCENARIOS:
         raise UserError(f"unknown scenario {scenario_name!r}; expected one of {', '.join(SCENARIOS)}")
     if only is not None and only not in QUALITIES:
@@ -207,62 +215,111 @@ def reproduce(
             f"config reproduce.held_out_seed={config.reproduce.held_out_seed} equals evaluation.seed: "
             "the held-out episodes would replay the common evaluation episode"
         )
-    console = console or Console(stderr=True)
-    config = seeded(config, seed)
-    scenario = SCENARIOS[scenario_name]
-    out = Path(out)
-    stages = plan(config, scenario_name, seed, out)
+
+
+def _stage_order(only: str | None, held_out: bool) -> list[str]:
     qualities = QUALITIES if only is None else (only,)
-    order = ([] if only else ["baselines"]) + [
-        f"{step}-{q}" for step in ("collect", "pretrain", "finetune") for q in qualities
-    ] + (["held-out"] if held_out else [])
-    wall: dict[str, float] = {}
-    cached: list[str] = []
-    resumed_stages: list[str] = []
-    progress = new_progress(console) if show_progress else None
-    context = progress if progress is not None else _Quiet()
-    with context:
-        total = len(order) + (0 if only else 1)  # the evaluation is a step of its own
-        overall = progress.add_task("reproduce", total=total, status=scenario_name) if progress else None
-        for name in order:
-            stage = stages[name]
-            if progress:
-                progress.update(overall, status=name)
-            if stage.done:
-                cached.append(name)
-            else:
-                resumed = (stage.folder / "checkpoint.pt").is_file()
-                started = time.perf_counter()
-                _run_stage(stage, stages, config, scenario, seed, device, console, progress)
-                stage.finish(time.perf_counter() - started, resumed=resumed)
-            record = stage.record()
-            wall[name] = record["wall_seconds"]
-            if record.get("resumed"):  # stage.json files written before the flag existed lack it
-                resumed_stages.append(name)
-            if progress:
-                progress.advance(overall)
-        if only is not None:
-            return {"scenario": scenario_name, "only": only, "wall_seconds": wall, "cached_stages": cached,
-                    "resumed_stages": resumed_stages}
-        if progress:
-            progress.update(overall, status="evaluate")
+    chains = [f"{step}-{q}" for step in ("collect", "pretrain", "finetune") for q in qualities]
+    return ([] if only else ["baselines"]) + chains + (["held-out"] if held_out else [])
+
+
+@dataclass
+class _Runner:
+    """Runs (or finds cached) the stages of one reproduction, keeping their wall-clock times."""
+
+    stages: dict[str, Stage]
+    config: Config
+    scenario: object
+    seed: int
+    device: object
+    console: Console
+    progress: object
+    tensorboard: bool = False
+    wall: dict[str, float] = field(default_factory=dict)
+    cached: list[str] = field(default_factory=list)
+    resumed: list[str] = field(default_factory=list)
+
+    def run(self, name: str) -> None:
+        stage = self.stages[name]
+        if stage.done:
+            self.cached.append(name)
+        else:
+            resumed = (stage.folder / "checkpoint.pt").is_file()
+            started = time.perf_counter()
+            _run_stage(stage, self)
+            stage.finish(time.perf_counter() - started, resumed=resumed)
+        record = stage.record()
+        self.wall[name] = record["wall_seconds"]
+        if record.get("resumed"):
+            self.resumed.append(name)
+
+    def evaluate(self) -> tuple[dict, dict]:
+        """Every baseline's and DT's statistics on the common evaluation episode, and their delays."""
         started = time.perf_counter()
-        methods = json.loads((stages["baselines"].folder / "baselines.json").read_text())["methods"]
-        delays = load_delays(stages["baselines"].folder / "delays.npz")
+        baselines = self.stages["baselines"].folder
+        methods = json.loads((baselines / "baselines.json").read_text())["methods"]
+        delays = load_delays(baselines / "delays.npz")
         for name, stage_name in DT_STAGES.items():
-            folder = stages[stage_name].folder
+            folder = self.stages[stage_name].folder
             if not (folder / "evaluation_delays.npz").is_file():
-                stats, ms = evaluate_run(folder, config, device)
+                stats, ms = evaluate_run(folder, self.config, self.device)
                 write_json(stats, folder / "evaluation_stats.json")
                 save_delays({name: ms}, folder / "evaluation_delays.npz")
             methods[name] = json.loads((folder / "evaluation_stats.json").read_text())
             delays[name] = load_delays(folder / "evaluation_delays.npz")[name]
-        wall["evaluate"] = time.perf_counter() - started
-        if progress:
+        self.wall["evaluate"] = time.perf_counter() - started
+        return methods, delays
+
+
+def reproduce(
+    scenario_name: str,
+    config: Config,
+    seed: int,
+    out: Path,
+    device,
+    preset: str = "custom",
+    console: Console | None = None,
+    show_progress: bool = True,
+    only: str | None = None,
+    tensorboard: bool = False,
+) -> dict:
+    """Run (or resume) every stage and write OUT/report.md and OUT/results.json.
+
+    ``only="expert"`` (or ``"medium"``) runs just that dataset's collect, pretrain and fine-tune
+    stages and writes no report: two such processes fill one OUT in parallel (they touch disjoint
+    stage folders), and a final call without ``only`` finds them cached and writes the report.
+    """
+    _check_request(scenario_name, config, only)
+    held_out = config.reproduce.held_out_episodes > 0 and only is None
+    console = console or Console(stderr=True)
+    config = seeded(config, seed)
+    out = Path(out)
+    stages = plan(config, scenario_name, seed, out)
+    order = _stage_order(only, held_out)
+    progress = new_progress(console) if show_progress else _NoProgress()
+    runner = _Runner(stages, config, SCENARIOS[scenario_name], seed, device, console, progress, tensorboard)
+    with progress:
+        total = len(order) + (0 if only else 1)  # the evaluation is a step of its own
+        overall = progress.add_task("reproduce", total=total, status=scenario_name, log="unit")
+        for name in order:
+            progress.update(overall, status=name)
+            runner.run(name)
             progress.advance(overall)
+        if only is not None:
+            return {"scenario": scenario_name, "only": only, "wall_seconds": runner.wall,
+                    "cached_stages": runner.cached, "resumed_stages": runner.resumed}
+        progress.update(overall, status="evaluate")
+        methods, delays = runner.evaluate()
+        progress.advance(overall)
+    results = _results(scenario_name, preset, seed, config, stages, methods, runner, held_out)
+    write_report(results, config, stages, delays, out)
+    return results
 
-    from hodt.report.markdown import write_report
 
+def _results(scenario_name: str, preset: str, seed: int, config: Config, stages: dict[str, Stage],
+             methods: dict, runner: _Runner, held_out: bool) -> dict:
+    """results.json: Table II's rows, the claims on the common and the held-out episodes."""
+    scenario = SCENARIOS[scenario_name]
     results = {
         "scenario": scenario_name,
         "preset": preset,
@@ -270,16 +327,15 @@ def reproduce(
         "methods": {name: _four(methods[name]) for name in list(scenario.methods) + list(DT_METHODS)},
         "claims": check_claims(scenario_name, methods),
         "finetuned_policies": {q: kept_policy(stages[f"finetune-{q}"].folder) for q in QUALITIES},
-        "wall_seconds": wall,
-        "cached_stages": cached,
-        "resumed_stages": resumed_stages,
+        "wall_seconds": runner.wall,
+        "cached_stages": runner.cached,
+        "resumed_stages": runner.resumed,
     }
     if held_out:
         results["held_out"] = held_out_results(stages["held-out"].folder, config, scenario_name)
         again = check_claims(scenario_name, results["held_out"]["methods"])
         for claim, on_held_out in zip(results["claims"], again, strict=True):
             claim["held_out"], claim["held_out_holds"] = on_held_out["ours"], on_held_out["holds"]
-    write_report(results, config, stages, delays, out)
     return results
 
 
@@ -322,83 +378,60 @@ def _four(stats: dict) -> dict:
     return {key: stats.get(key) for key in ("mean_ms", "p90_ms", "p99_ms", "delivered")}
 
 
-class _Quiet:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        return False
+_STAGE_KINDS = {}  # filled below: the function that runs each kind of stage
 
 
-def _run_stage(
-    stage: Stage,
-    stages: dict[str, Stage],
-    config: Config,
-    scenario,
-    seed: int,
-    device,
-    console: Console,
-    progress: Progress | None,
-) -> None:
-    kind, _, quality = stage.name.partition("-")
-    folder = stage.folder
-    if stage.name == "held-out":
-        _score_held_out(stage, stages, config, scenario, device, console, progress)
-    elif kind == "baselines":
-        run_baselines(config, scenario, list(scenario.methods), device, folder, console, progress=progress)
-    elif kind == "collect":
-        policy = stage.inputs["policy"]
-        episodes = stage.inputs["episodes"]
-        folder.mkdir(parents=True, exist_ok=True)
-        task = (
-            progress.add_task(
-                f"collect {quality}", total=getattr(config, scenario.section).traffic.slots, status=policy
-            )
-            if progress
-            else None
-        )
-        dataset = collect(
-            config,
-            scenario,
-            policy,
-            episodes,
-            seed,
-            device,
-            on_slot=(lambda slot: progress.update(task, completed=slot)) if progress else None,
-        )
-        save(dataset, folder / "dataset.h5")
-        if progress:
-            progress.remove_task(task)
-    elif kind == "pretrain":
-        dataset = stages[f"collect-{quality}"].folder / "dataset.h5"
-        resume = (folder / "checkpoint.pt").is_file()
-        if folder.exists() and not resume:
-            shutil.rmtree(folder)  # an interrupted start with nothing to resume from
-        pretrain(config, dataset, folder, device, resume=resume, console=console, progress=progress)
-    elif kind == "finetune":
-        resume = (folder / "checkpoint.pt").is_file()
-        if folder.exists() and not resume:
-            shutil.rmtree(folder)
-        finetune(
-            config,
-            folder,
-            device,
-            pretrained=stages[f"pretrain-{quality}"].folder,
-            dataset_path=stages[f"collect-{quality}"].folder / "dataset.h5",
-            resume=resume,
-            console=console,
-            progress=progress,
-        )
-    else:  # a plan/stage-name mismatch is a bug, not a user error
-        raise AssertionError(stage.name)
+def _run_stage(stage: Stage, c: _Runner) -> None:
+    kind = "held-out" if stage.name == "held-out" else stage.name.partition("-")[0]
+    _STAGE_KINDS[kind](stage, c)
 
 
-def _score_held_out(stage: Stage, stages: dict[str, Stage], config: Config, scenario, device,
-                    console: Console, progress: Progress | None) -> None:
+def _baselines(stage: Stage, c: _Runner) -> None:
+    run_baselines(c.config, c.scenario, list(c.scenario.methods), c.device, stage.folder, c.console,
+                  progress=c.progress)
+
+
+def _collect(stage: Stage, c: _Runner) -> None:
+    quality, policy = stage.name.partition("-")[2], stage.inputs["policy"]
+    stage.folder.mkdir(parents=True, exist_ok=True)
+    slots = getattr(c.config, c.scenario.section).traffic.slots
+    task = c.progress.add_task(f"collect {quality}", total=slots, status=policy)
+    dataset = collect(c.config, c.scenario, policy, stage.inputs["episodes"], c.seed, c.device,
+                      on_slot=lambda slot: c.progress.update(task, completed=slot))
+    save(dataset, stage.folder / "dataset.h5")
+    c.progress.remove_task(task)
+
+
+def _fresh_or_resumed(folder: Path) -> bool:
+    """True when the training run in ``folder`` resumes; an interrupted start with nothing to
+    resume from is removed."""
+    resume = (folder / "checkpoint.pt").is_file()
+    if folder.exists() and not resume:
+        shutil.rmtree(folder)
+    return resume
+
+
+def _pretrain(stage: Stage, c: _Runner) -> None:
+    dataset = c.stages[f"collect-{stage.name.partition('-')[2]}"].folder / "dataset.h5"
+    resume = _fresh_or_resumed(stage.folder)
+    pretrain(c.config, dataset, stage.folder, c.device, resume=resume, console=c.console, progress=c.progress,
+             tensorboard=c.tensorboard)
+
+
+def _finetune(stage: Stage, c: _Runner) -> None:
+    quality = stage.name.partition("-")[2]
+    resume = _fresh_or_resumed(stage.folder)
+    finetune(c.config, stage.folder, c.device, pretrained=c.stages[f"pretrain-{quality}"].folder,
+             dataset_path=c.stages[f"collect-{quality}"].folder / "dataset.h5", resume=resume,
+             console=c.console, progress=c.progress, tensorboard=c.tensorboard)
+
+
+def _score_held_out(stage: Stage, c: _Runner) -> None:
+    stages, config, scenario, device = c.stages, c.config, c.scenario, c.device
     seed, episodes = stage.inputs["seed"], stage.inputs["episodes"]
     slots = getattr(config, scenario.section).traffic.slots
     scored: dict[str, dict] = {}
-    with stage_progress(console, progress) as progress:
+    with stage_progress(c.console, c.progress) as progress:
         for name in [*scenario.methods, *DT_STAGES]:
             task = progress.add_task(f"held-out {name}", total=slots, status=f"{episodes} episodes")
 
@@ -413,3 +446,7 @@ def _score_held_out(stage: Stage, stages: dict[str, Stage], config: Config, scen
             progress.remove_task(task)
     summary = {"seed": seed, "episodes": episodes, "slots": slots, "methods": scored}
     write_json(summary, stage.folder / "held_out.json")
+
+
+_STAGE_KINDS.update(baselines=_baselines, collect=_collect, pretrain=_pretrain, finetune=_finetune)
+_STAGE_KINDS["held-out"] = _score_held_out

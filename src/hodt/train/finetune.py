@@ -1,42 +1,44 @@
 """Online fine-tuning of a pretrained decision transformer (paper Sec. II-C, II-D), or online
 training from scratch.
 
-One iteration:
-  1. one vectorized rollout of the exploratory episode (fresh channel/traffic, exploration on) and
-     the common evaluation episode (greedy), both with the KV-cache path and the current return
-     target;
-  2. the exploratory episode, relabelled with its realized returns-to-go, enters the replay buffer;
-  3. ``actor_steps`` times: ``critic_steps_per_actor_step`` critic updates (TD onto the target
-     critics and the target actor), then one actor update with the hybrid loss; every update is
-     followed by a Polyak step of its target network. During the critic warm-up the actor is
-     frozen, and lambda_RL then ramps linearly from 0. The cross-entropy imitates the actions the
-     policy chose and the anchors' actions, not the exploratory ones (``imitate_exploration``);
-     the critics learn from every action.
+One iteration of ``finetune`` (``OnlineRun.iteration``):
+  1. **collect**: one batched rollout, with the KV-cache path and the current return target, of
+     the exploratory episode (fresh channel and traffic, exploration on), the common evaluation
+     episode(s) and the validation episodes (both greedy); the exploratory episode, relabelled with
+     its realized returns-to-go, enters the replay buffer;
+  2. **validate and select**: the validation score of the policy that just played; the best
+     policy so far is kept, before this iteration's updates change it (with ``kl_reference =
+     selected`` the KL trust region is recentred on it before those updates);
+  3. **critic and actor updates**: ``actor_steps`` times, ``critic_steps_per_actor_step`` critic
+     updates (TD onto the target critics and the target actor), then one actor update with the
+     hybrid loss; each update is followed by a Polyak step of its target network. During the
+     critic warm-up the actor is frozen, and lambda_RL then ramps linearly from 0. The
+     cross-entropy imitates the actions the policy chose and the anchors' actions, not the
+     exploratory ones (``imitate_exploration``); the critics learn from every action;
+  4. **log and checkpoint**.
 
 Row i of metrics.jsonl holds the collection of iteration i and the evaluation of the policy that
 collected it (after i - 1 iterations of updates). The evaluation episode never enters the replay
 buffer, the return target, any update or the model selection.
 
-Model selection: the same rollout plays ``validation_episodes`` greedy episodes of their own seed
-purpose (disjoint from evaluation and exploration by construction). With
-``select_on_validation``, model.pt is the policy with the best validation score over every policy
-the run played (the pretrained one first) and the last one. ``validation_criterion`` scores the
-mean return, or the per-episode return relative to the run's first policy, averaged. summary.json
-holds the scores of the kept policy ("final"), of the last policy ("last") and which was kept
-("selected"). With ``kl_reference = selected`` the KL trust region (``lambda_kl``) is centred on the
-policy validation selected last instead of the pretrained one; a resumed run rebuilds that centre
-from the checkpoint's selected weights.
+Model selection: validation episodes have their own seed purpose (disjoint from evaluation and
+exploration by construction). With ``select_on_validation``, model.pt is the policy with the best
+validation score over every policy the run played (the pretrained one first) and the last one.
+``validation_criterion`` scores the mean return, or the per-episode return relative to the run's
+first policy, averaged. summary.json holds the scores of the kept policy ("final"), of the last
+policy ("last"), which was kept ("selected"), and every episode played in the network
+("online_episodes": validation episodes count, since they steer the selection).
 
 The return target starts at the pretrained policy's (the dataset's top-quartile episode return,
 Sec. II-B) and, with ``running_max_target``, becomes the running maximum of the exploratory
 episodes' returns; an episode's return is the mean over its agents of R_k(0) throughout.
 
 Run folder: config.json, metrics.jsonl, checkpoint.pt (networks, target networks, optimizers,
-target, RNG; every ``checkpoint_every`` iterations and at the end), replay/ (the online episodes of
-the buffer, one file per iteration), model.pt (the kept actor, loadable by ``hodt evaluate``;
-rewritten at every checkpoint with the policy kept so far, so that an unfinished run has one),
-last/model.pt (the last actor, when validation kept an earlier one), learning_curve.png,
-summary.json.
+target, RNG, selection; every ``checkpoint_every`` iterations and at the end), replay/ (the
+online episodes of the buffer, one file per iteration), model.pt (the kept actor, loadable by
+``hodt evaluate``; rewritten at every checkpoint with the policy kept so far, so that an
+unfinished run has one), last/model.pt (the last actor, when validation kept an earlier one),
+learning_curve.png, summary.json.
 """
 
 from __future__ import annotations
@@ -48,6 +50,7 @@ import hashlib
 import json
 import time
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -55,6 +58,7 @@ import torch
 from rich.console import Console
 from rich.progress import Progress
 
+from hodt import checkpoint
 from hodt import config as configuration
 from hodt.baselines.policy import LocalPolicy, UniformRandom
 from hodt.config import Config
@@ -64,43 +68,48 @@ from hodt.data.replay import Batch, Episode, ReplayBuffer
 from hodt.envs.seeding import stream_seed
 from hodt.envs.traffic import PacketDelays
 from hodt.errors import UserError
-from hodt.evaluate.rollout import delay_stats, rollout
-from hodt.files import write_json
+from hodt.evaluate.delays import delay_stats
+from hodt.evaluate.scoring import evaluate_model, validation_returns
+from hodt.files import write_json, write_text
+from hodt.metrics import MetricsLog
 from hodt.models.critic import TwinCritics, polyak_update
-from hodt.models.decision_transformer import DecisionTransformer, DTConfig
+from hodt.models.decision_transformer import DecisionTransformer
 from hodt.models.dt_policy import DecisionTransformerPolicy, rollout_threads
+from hodt.models.io import load_policy, new_model, save_policy
 from hodt.progress import stage_progress
+from hodt.figures import learning_curve
+from hodt.rollout import EpisodeResult, rollout
 from hodt.scenarios import SCENARIOS
-from hodt.train import checkpoint
 from hodt.train.exploration import NeighborhoodExploration
 from hodt.train.losses import critic_regression, hybrid_actor_loss, td_target
-from hodt.train.pretrain import evaluate_model, load_policy, save_policy
 
 
 class ExploringPolicy(LocalPolicy):
     """The actor on every row; the first ``explore_rows`` rows get the exploration process on top.
-    The transformer's history records the played action."""
+    The transformer's history records the played action; ``exploring`` logs, slot by slot, which
+    agents played an exploratory action."""
 
     def __init__(self, actor: DecisionTransformerPolicy, explore_rows: int, make_exploration):
         self.actor = actor
         self.explore_rows = explore_rows
-        self.make_exploration = make_exploration  # (observation-free) called after reset
+        self.make_exploration = make_exploration  # called at the start of the episode
         self.exploration: NeighborhoodExploration | None = None
         self.explored = 0
-        self.last_exploring: torch.Tensor | None = None  # (E, K) who played an exploratory action
+        self.exploring: list[torch.Tensor] = []  # per slot (E, K) bool, on the CPU
 
     def act(self, observation):
         actions = self.actor.act(observation)
         if observation.slot == 0:
             self.exploration = self.make_exploration()
-        self.last_exploring = torch.zeros(actions.shape, dtype=torch.bool, device=actions.device)
+            self.exploring = []
+        exploring = torch.zeros(actions.shape, dtype=torch.bool, device=actions.device)
         if self.exploration is not None and self.explore_rows:
             rows = slice(0, self.explore_rows)
-            explored, exploring = self.exploration(actions[rows])
+            explored, exploring[rows] = self.exploration(actions[rows])
             actions = torch.cat([explored, actions[self.explore_rows :]])
-            self.last_exploring[rows] = exploring
             self.explored += int(exploring.sum())
             self.actor.played(actions)
+        self.exploring.append(exploring.cpu())
         return actions
 
     def record(self, reward):
@@ -160,45 +169,18 @@ def critic_rewards(rewards: torch.Tensor, scale: float, transform: str, scope: s
     return scaled.float()
 
 
-def _episode_arrays(record: dict, row: int) -> dict:
+def episode_arrays(played: EpisodeResult, exploring: list[torch.Tensor] | None, row: int) -> dict:
+    """Row ``row`` of a recorded rollout as the arrays of one replay episode (on the CPU)."""
+    T, _, K = played.actions.shape
+    explored = torch.zeros(T, K, dtype=torch.bool) if exploring is None else torch.stack(exploring)[:, row]
     return {
-        "own": record["own"][:, row].contiguous(),
-        "neighbors": record["neighbors"][:, row].contiguous(),
-        "neighbor_mask": record["neighbor_mask"][row].contiguous(),
-        "neighbor_index": record["neighbor_index"][row].contiguous(),
-        "actions": record["actions"][:, row].contiguous(),
-        "rewards": record["rewards"][:, row].contiguous(),
-        "explored": record["explored"][:, row].contiguous(),
-    }
-
-
-def run_episodes(env, policy, record_rows: int) -> dict:
-    """One batched episode; records the first ``record_rows`` rows' observations, actions, rewards."""
-    observation = env.reset()
-    own, neighbors, actions, rewards, explored = [], [], [], [], []
-    done = False
-    while not done:
-        action = policy.act(observation)
-        exploring = getattr(policy, "last_exploring", None)
-        explored.append(torch.zeros(action.shape, dtype=torch.bool) if exploring is None else exploring.cpu())
-        own.append(observation.own[:record_rows].float().cpu())
-        neighbors.append(observation.neighbors[:record_rows].float().cpu())
-        step = env.step(action)
-        policy.record(step.reward)
-        actions.append(action.cpu())
-        rewards.append(step.reward.cpu())
-        observation, done = step.observation, step.done
-    rewards_t = torch.stack(rewards)  # (T, E, K)
-    return {
-        "own": torch.stack(own),
-        "neighbors": torch.stack(neighbors),
-        "neighbor_mask": env.neighbor_mask.cpu(),
-        "neighbor_index": env.neighbor_index.cpu(),
-        "explored": torch.stack(explored),
-        "actions": torch.stack(actions),
-        "rewards": rewards_t,
-        "returns": rewards_t.sum(0),
-        "delays": env.delays(),
+        "own": played.own[:, row].contiguous(),
+        "neighbors": played.neighbors[:, row].contiguous(),
+        "neighbor_mask": played.neighbor_mask[row].contiguous(),
+        "neighbor_index": played.neighbor_index[row].contiguous(),
+        "actions": played.actions[:, row].cpu().contiguous(),
+        "rewards": played.rewards[:, row].contiguous(),
+        "explored": explored.contiguous(),
     }
 
 
@@ -296,8 +278,14 @@ class FineTuner:
                 reference_logits = self.reference_actor(batch.returns, batch.x, batch.actions, batch.slots)
         imitate = None if self.f.imitate_exploration else ~batch.explored
         loss, info = hybrid_actor_loss(
-            logits, batch.actions, q_values, lambda_rl, self.f.lambda_entropy, imitate,
-            reference_logits, self.f.lambda_kl,
+            logits,
+            batch.actions,
+            q_values,
+            lambda_rl,
+            self.f.lambda_entropy,
+            imitate,
+            reference_logits,
+            self.f.lambda_kl,
         )
         self.actor_optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -323,16 +311,6 @@ class FineTuner:
         self.critic_optimizer.load_state_dict(state["critic_optimizer"])
 
 
-def _validation_returns(model, config: Config, scenario_name: str, target: float, keys, device) -> list:
-    """Per-agent mean return of the greedy policy on each validation episode."""
-    env = SCENARIOS[scenario_name].make_env(config, "validation", config.finetune.seed, keys, device)
-    was_training = model.training
-    with rollout_threads(device):
-        result = rollout(env, DecisionTransformerPolicy(model, target))
-    model.train(was_training)
-    return result.returns.double().mean(dim=-1).tolist()
-
-
 def validation_score(returns: list, reference: list, criterion: str) -> float:
     """Higher is better. ``mean``: the mean return, dominated by the heaviest episode (returns are
     negative and scale with the load); ``relative``: the mean over episodes of return / |reference
@@ -355,46 +333,77 @@ def _file_digest(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
-def _model_from_env(config: Config, scenario_name: str) -> tuple[DecisionTransformer, dict]:
-    """A randomly initialized DT sized for the scenario, and a uniform-random episode to fit its
-    feature scaler on (online data: it enters the replay buffer and the interaction budget)."""
-    scenario = SCENARIOS[scenario_name]
-    env = scenario.make_env(config, "exploration", config.finetune.seed, [0], "cpu")
-    record = run_episodes(env, _Recorded(UniformRandom(env, config.finetune.seed)), 1)
-    m = config.model
-    T, _, K, F = record["own"].shape
-    dt_config = DTConfig(
-        num_actions=env.num_actions,
-        own_features=F,
-        shared_features=record["neighbors"].shape[-1],
-        max_neighbors=record["neighbors"].shape[-2],
-        context=m.context,
-        max_slots=T,
-        d_model=m.d_model,
-        n_layer=m.n_layer,
-        n_head=m.n_head,
-        dropout=m.dropout,
+@dataclass
+class Source:
+    """Where a run starts: the actor, its scenario, the config with the pretrained run's network
+    sections, the offline data for the anchors, and what identifies the start in config.json."""
+
+    model: DecisionTransformer
+    scenario_name: str
+    config: Config
+    identity: dict
+    initial_target: float
+    dataset: Dataset | None = None
+    dataset_return: float | None = None
+    first_episode: dict | None = None  # from scratch: the uniform-random episode the scaler was fitted on
+
+    @property
+    def stage(self) -> str:
+        return "scratch" if self.first_episode is not None else "finetuned"
+
+
+def _from_pretrained(config: Config, pretrained: Path, dataset_path: Path | None) -> Source:
+    model, state = load_policy(pretrained / "model.pt")
+    saved = configuration.from_dict(type(config), json.loads(state["config"]))
+    scenario_name = state["scenario"]
+    section = SCENARIOS[scenario_name].section
+    # the network and the scenario are the pretrained run's; everything else comes from here
+    config = dataclasses.replace(
+        config, model=saved.model, pretrain=saved.pretrain, **{section: getattr(saved, section)}
     )
-    torch.manual_seed(config.pretrain.seed)
-    model = DecisionTransformer(dt_config)
-    arrays = _episode_arrays(record, 0)
+    identity = {
+        "pretrained": str(pretrained),
+        "pretrained_model_sha256": _file_digest(pretrained / "model.pt"),
+        "dataset_policy": state["dataset_policy"],
+    }
+    dataset = None
+    if config.finetune.anchor_episodes > 0:
+        if dataset_path is None:
+            dataset_path = Path(json.loads((pretrained / "config.json").read_text())["dataset"])
+        if not Path(dataset_path).is_file():
+            raise UserError(
+                f"anchor episodes need the offline dataset; {dataset_path} does not exist "
+                "(pass --dataset, or --set finetune.anchor_episodes=0)"
+            )
+        dataset = load_dataset(Path(dataset_path), scenario_name)
+        identity["dataset_checksum"] = dataset.checksum
+    dataset_return = (
+        float(dataset.episode_returns.mean())
+        if dataset is not None
+        else float(state.get("dataset_average_return", np.nan))
+    )
+    return Source(
+        model, scenario_name, config, identity, float(state["target_return"]), dataset, dataset_return
+    )
+
+
+def _from_scratch(config: Config, scenario_name: str) -> Source:
+    """A randomly initialized DT sized for the scenario, its feature scaler fitted on one
+    uniform-random episode (online data: it enters the replay buffer and the interaction budget)."""
+    if scenario_name not in SCENARIOS:
+        raise UserError(f"unknown scenario {scenario_name!r}; expected one of {', '.join(SCENARIOS)}")
+    env = SCENARIOS[scenario_name].make_env(config, "exploration", config.finetune.seed, [0], "cpu")
+    played = rollout(env, UniformRandom(env, config.finetune.seed), record_rows=1, keep_rewards=True)
+    arrays = episode_arrays(played, None, 0)
+    T, K, F = arrays["own"].shape
+    model = new_model(
+        config, env.num_actions, F, arrays["neighbors"].shape[-1], arrays["neighbors"].shape[-2], T
+    )
     mask = arrays["neighbor_mask"][None].expand(T, K, -1)
-    rtg0 = arrays["rewards"].sum(0)
-    model.scaler.fit(arrays["own"], arrays["neighbors"][mask], rtg0[None])
-    return model, arrays
-
-
-class _Recorded(LocalPolicy):
-    """A local policy with the ``record`` hook the episode runner calls."""
-
-    def __init__(self, policy):
-        self.policy = policy
-
-    def act(self, observation):
-        return self.policy.act(observation)
-
-    def record(self, reward):
-        pass
+    model.scaler.fit(arrays["own"], arrays["neighbors"][mask], arrays["rewards"].sum(0)[None])
+    initial_target = float(arrays["rewards"].sum(0).double().mean())
+    identity = {"scratch": scenario_name, "dataset_policy": "scratch"}
+    return Source(model, scenario_name, config, identity, initial_target, first_episode=arrays)
 
 
 def _anchors(dataset: Dataset, model, count: int, critic_view) -> list[Episode]:
@@ -414,6 +423,393 @@ def _anchors(dataset: Dataset, model, count: int, critic_view) -> list[Episode]:
     ]
 
 
+def _resumable(identity: dict) -> dict:
+    """What a resumed run must share with the run it continues. The reproduction's dataset list is
+    not an input of fine-tuning, and a run may be extended: resumed with more iterations, it
+    continues exactly as a run started with that many."""
+    kept = json.loads(json.dumps(identity))
+    kept.pop("torch_threads", None)
+    kept["config"].pop("reproduce", None)
+    kept["config"]["finetune"].pop("iterations", None)
+    return kept
+
+
+def _open_run(run_dir: Path, source: Source, resume: bool, console: Console) -> Path:
+    """The checkpoint path, after refusing a start over a run or a resume of a different one;
+    config.json holds the run's identity."""
+    checkpoint_path = checkpoint.check_run_folder(run_dir, resume)
+    identity = {
+        "config": configuration.to_dict(source.config),
+        "source": source.identity,
+        "scenario": source.scenario_name,
+        "torch_threads": checkpoint.torch_threads(),
+    }
+    if resume:
+        saved = json.loads((run_dir / "config.json").read_text())
+        checkpoint.refuse_changed_resume(run_dir, _resumable(saved), _resumable(identity), "config or source")
+        checkpoint.warn_thread_change(run_dir, saved, console)
+    write_json(identity, run_dir / "config.json")
+    return checkpoint_path
+
+
+@dataclass
+class LoopState:
+    """What the online loop carries from one iteration to the next, besides the networks."""
+
+    target_return: float  # the return the actor is conditioned on when it collects
+    iteration: int = 0  # iterations done
+    selected: dict | None = None  # the policy with the best validation score so far, and its scores
+    selected_weights: dict | None = None  # its weights (None: the current policy)
+    validation_reference: list | None = None  # per-episode validation returns of the first policy
+
+    def state_dict(self) -> dict:
+        return {
+            "target_return": self.target_return,
+            "iteration": self.iteration,
+            "selected": self.selected,
+            "selected_weights": self.selected_weights,
+            "validation_reference": self.validation_reference,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.target_return, self.iteration = state["target_return"], state["iteration"]
+        self.selected, self.selected_weights = state["selected"], state["selected_weights"]
+        self.validation_reference = state["validation_reference"]
+
+
+@dataclass
+class Collected:
+    """What one iteration's rollout tells: every row's return, the evaluation rows' delays."""
+
+    returns: torch.Tensor  # (E, K): row 0 exploratory, then evaluation, then validation rows
+    delays: PacketDelays
+    explored_fraction: float
+    validation: dict = field(default_factory=dict)  # validation_return(s) and score, once validated
+
+
+class OnlineRun:
+    """Actor, critics, replay buffer, sampling RNG and loop state of one fine-tuning run; one
+    iteration of the paper's online algorithm; ``state_dict`` is the run's checkpoint."""
+
+    def __init__(self, source: Source, run_dir: Path, device):
+        config = source.config
+        f = config.finetune
+        self.config, self.f, self.source, self.run_dir, self.device = config, f, source, run_dir, device
+        self.model = source.model.to(device)
+        self.scenario = SCENARIOS[source.scenario_name]
+        slots = getattr(config, self.scenario.section).traffic.slots
+        self.critic_view = functools.partial(
+            critic_rewards,
+            scale=float(self.model.scaler.return_scale) / slots,
+            transform=f.critic_reward,
+            scope=f.critic_reward_scope,
+        )
+        torch.manual_seed(f.seed)  # critic initialization
+        self.tuner = FineTuner(self.model, config)
+        self.replay = ReplayBuffer(
+            self.model.config.context,
+            f.replay_episodes,
+            f.anchor_fraction,
+            f.return_weighted,
+            f.return_temperature,
+        )
+        if source.dataset is not None:
+            for episode in _anchors(source.dataset, self.model, f.anchor_episodes, self.critic_view):
+                self.replay.add_anchor(episode)
+        self.generator = torch.Generator().manual_seed(stream_seed("exploration", f.seed, 0, "actions"))
+        self.state = LoopState(source.initial_target)
+        self.evaluation_keys = [
+            ("evaluation", config.evaluation.seed, j) for j in range(config.evaluation.episodes)
+        ]
+        self.validation_keys = [("validation", f.seed, j) for j in range(f.validation_episodes)]
+        self.eval_rows = list(range(1, 1 + len(self.evaluation_keys)))
+        self.validation_rows = list(
+            range(1 + len(self.eval_rows), 1 + len(self.eval_rows) + f.validation_episodes)
+        )
+
+    @property
+    def replay_dir(self) -> Path:
+        return self.run_dir / "replay"
+
+    def state_dict(self) -> dict:
+        return {
+            "tuner": self.tuner.state_dict(),
+            "sampler_rng": self.generator.get_state(),
+            "torch_rng": torch.get_rng_state(),
+            **self.state.state_dict(),
+        }
+
+    def load_state_dict(self, saved: dict) -> None:
+        self.tuner.load_state_dict(saved["tuner"])
+        self.generator.set_state(saved["sampler_rng"])
+        torch.set_rng_state(saved["torch_rng"])
+        self.state.load_state_dict(saved)
+        if self.state.selected_weights is not None:
+            self.tuner.recentre_trust_region(self.state.selected_weights)
+
+    def start(self) -> None:
+        """A new run: from scratch, its first (uniform-random) episode is online data."""
+        if self.source.first_episode is not None:
+            checkpoint.save(self.source.first_episode, self.replay_dir / "episode_0000.pt")
+            self.replay.add(
+                make_episode(self.model, **self.source.first_episode, critic_view=self.critic_view)
+            )
+
+    def restore_replay(self) -> None:
+        """A resumed run: the online episodes the buffer held at the checkpoint."""
+        done, keep = self.state.iteration, self.f.replay_episodes
+        stored = [0] if self.source.first_episode is not None else []
+        stored += list(range(max(1, done + 1 - keep), done + 1))
+        for index in stored[-keep:]:
+            arrays = checkpoint.load(self.replay_dir / f"episode_{index:04d}.pt")
+            self.replay.add(make_episode(self.model, **arrays, critic_view=self.critic_view))
+
+    def iteration(self, iteration: int, started: float) -> dict:
+        """One iteration of the online algorithm; returns its metrics row."""
+        played = self.collect(iteration)
+        self.validate_and_select(iteration, played)
+        explored_return = float(played.returns[0].double().mean())
+        if self.f.running_max_target:
+            self.state.target_return = max(self.state.target_return, explored_return)
+        critic_losses, actor_infos = self.update(iteration)
+        self.state.iteration = iteration
+        return self._row(iteration, played, critic_losses, actor_infos, time.perf_counter() - started)
+
+    def collect(self, iteration: int) -> Collected:
+        """The exploratory, evaluation and validation episodes in one batched rollout; the
+        exploratory episode enters the replay buffer (and replay/, for a resume)."""
+        f = self.f
+        keys = [("exploration", f.seed, iteration)] + self.evaluation_keys + self.validation_keys
+        env = self.scenario.make_env(self.config, "exploration", f.seed, keys, self.device)
+        explore_rng = torch.Generator().manual_seed(stream_seed("exploration", f.seed, iteration, "actions"))
+
+        def exploration():
+            return NeighborhoodExploration(
+                env.neighbor_index[:1],
+                env.neighbor_mask[:1],
+                env.num_actions,
+                f.exploration_epsilon,
+                f.exploration_hold_slots,
+                f.exploration_correlated,
+                explore_rng,
+            )
+
+        policy = ExploringPolicy(
+            DecisionTransformerPolicy(self.model, self.state.target_return), 1, exploration
+        )
+        with rollout_threads(self.device):
+            played = rollout(env, policy, record_rows=1, keep_rewards=True)
+        arrays = episode_arrays(played, policy.exploring, 0)
+        checkpoint.save(arrays, self.replay_dir / f"episode_{iteration:04d}.pt")
+        self.replay.add(make_episode(self.model, **arrays, critic_view=self.critic_view))
+        # summed over the recorded slots, not accumulated during the rollout: the order of the sum
+        # is part of what makes a run reproduce exactly
+        return Collected(played.rewards.sum(0), played.delays, policy.explored / arrays["actions"].numel())
+
+    def validate_and_select(self, iteration: int, played: Collected) -> None:
+        """Score the policy that played on the validation rows; keep it if it is the best so far.
+        It runs before the updates, so the weights kept are those that played."""
+        state, f = self.state, self.f
+        returns = played.returns[self.validation_rows].double().mean(dim=-1).tolist()
+        score = None
+        if self.validation_rows:
+            state.validation_reference = state.validation_reference or returns
+            score = validation_score(returns, state.validation_reference, f.validation_criterion)
+        played.validation = {
+            "validation_return": float(np.mean(returns)) if returns else None,
+            "validation_returns": returns,
+            "validation_score": score,
+        }
+        better = score is not None and (state.selected is None or score > state.selected["validation_score"])
+        if not better:
+            return
+        evaluation = delay_stats(_select(played.delays, self.eval_rows))
+        eval_return = float(played.returns[self.eval_rows].double().mean())
+        state.selected = {
+            "policy_iteration": iteration - 1,
+            "validation_return": played.validation["validation_return"],
+            "validation_score": score,
+            "target_return": state.target_return,
+            "eval": {"return": eval_return, **evaluation},
+        }
+        state.selected_weights = {k: v.detach().cpu().clone() for k, v in self.model.state_dict().items()}
+        self.tuner.recentre_trust_region(self.model.state_dict())
+
+    def update(self, iteration: int) -> tuple[list[float], list[dict]]:
+        """``actor_steps`` times: ``critic_steps_per_actor_step`` critic updates, then one actor
+        update (none while the critics warm up)."""
+        f = self.f
+        lambda_rl = lambda_rl_at(f, iteration)
+        frozen = iteration <= f.critic_warmup_iterations
+        critic_losses, actor_infos = [], []
+        for _ in range(f.actor_steps):
+            for _ in range(f.critic_steps_per_actor_step):
+                critic_losses.append(self.tuner.critic_step(self.replay.sample(f.batch_size, self.generator)))
+            if not frozen:
+                actor_infos.append(
+                    self.tuner.actor_step(self.replay.sample(f.batch_size, self.generator), lambda_rl)
+                )
+        return critic_losses, actor_infos
+
+    def _row(
+        self, iteration: int, played: Collected, critic_losses: list, actor_infos: list, wall: float
+    ) -> dict:
+        def mean(key):
+            return float(np.mean([info[key] for info in actor_infos])) if actor_infos else None
+
+        evaluation = delay_stats(_select(played.delays, self.eval_rows))
+        return {
+            "iteration": iteration,
+            "policy_iteration": iteration - 1,
+            "exploratory_return": float(played.returns[0].double().mean()),
+            "eval_return": float(played.returns[self.eval_rows].double().mean()),
+            "eval_mean_delay_ms": evaluation["mean_ms"],
+            "eval_p90_ms": evaluation["p90_ms"],
+            "eval_p99_ms": evaluation["p99_ms"],
+            "eval_delivered": evaluation["delivered"],
+            **played.validation,
+            "critic_loss": float(np.mean(critic_losses)) if critic_losses else None,
+            **{key: mean(key) for key in ("ce", "rl_loss", "entropy", "sigma_a", "max_advantage", "kl")},
+            "lambda_rl": lambda_rl_at(self.f, iteration),
+            "actor_frozen": iteration <= self.f.critic_warmup_iterations,
+            "target_return": self.state.target_return,
+            "explored_fraction": played.explored_fraction,
+            "wall_seconds": wall,
+        }
+
+    def checkpoint_if_due(self, iteration: int) -> None:
+        """Every ``checkpoint_every`` iterations and at the end: checkpoint.pt, the model.pt kept so
+        far, and the replay files no checkpoint needs any more."""
+        f = self.f
+        if iteration % f.checkpoint_every and iteration != f.iterations:
+            return
+        checkpoint.save(self.state_dict(), self.run_dir / "checkpoint.pt")
+        self.save_kept_so_far()
+        # a resume restarts from the last checkpoint and reloads the buffer it had, so an online
+        # episode is deleted only once that checkpoint no longer needs it
+        for stale in self.replay_dir.glob("episode_*.pt"):
+            if 1 <= int(stale.stem.removeprefix("episode_")) <= iteration - f.replay_episodes:
+                stale.unlink()
+
+    def save(self, path: Path, target_return: float, actor: DecisionTransformer | None = None) -> None:
+        save_policy(
+            actor or self.model,
+            path,
+            target_return,
+            self.source.scenario_name,
+            self.source.identity["dataset_policy"],
+            self.config,
+            stage=self.source.stage,
+            dataset_average_return=self.source.dataset_return,
+        )
+
+    def save_kept_so_far(self) -> None:
+        """So that a run killed or still going has a policy ``hodt evaluate`` can read; the end of
+        the run overwrites it with the final choice."""
+        state = self.state
+        if self.f.select_on_validation and state.selected_weights is not None:
+            kept = copy.deepcopy(self.model)
+            kept.load_state_dict(state.selected_weights)
+            self.save(self.run_dir / "model.pt", state.selected["target_return"], kept)
+        else:
+            self.save(self.run_dir / "model.pt", state.target_return)
+
+    def final_scores(self) -> dict:
+        """The last policy on the evaluation and validation episodes; it competes in the selection."""
+        state, f = self.state, self.f
+        final = evaluate_model(
+            self.model, self.config, self.source.scenario_name, state.target_return, self.device
+        )
+        if not self.validation_keys:
+            return final
+        returns = validation_returns(self.model, self.config, self.source.scenario_name, state.target_return,
+                                     self.validation_keys, self.device)
+        score = validation_score(returns, state.validation_reference or returns, f.validation_criterion)
+        final["validation_return"], final["validation_score"] = float(np.mean(returns)), score
+        if state.selected is None or score > state.selected["validation_score"]:
+            state.selected = {
+                "policy_iteration": f.iterations,
+                "validation_return": final["validation_return"],
+                "validation_score": score,
+                "target_return": state.target_return,
+                "eval": final,
+            }
+            state.selected_weights = None
+        return final
+
+    def online_episodes(self) -> dict:
+        """Every episode the policy played in the network that fed training or selection."""
+        f = self.f
+        exploratory = f.iterations + (1 if self.source.first_episode is not None else 0)
+        validation = (f.iterations + 1) * f.validation_episodes
+        return {"exploratory": exploratory, "validation": validation, "total": exploratory + validation}
+
+    def finish(self, metrics: list[dict], started: float) -> dict:
+        """model.pt (the kept policy), last/model.pt, the learning curve and summary.json."""
+        f, state = self.f, self.state
+        last = self.final_scores()
+        final, saved_target = last, state.target_return
+        if f.select_on_validation and state.selected_weights is not None:
+            self.save(
+                self.run_dir / "last" / "model.pt", state.target_return
+            )  # `hodt evaluate --run RUN/last`
+            self.model.load_state_dict(state.selected_weights)
+            final, saved_target = state.selected["eval"], state.selected["target_return"]
+        self.save(self.run_dir / "model.pt", saved_target)
+        self._learning_curve(metrics, last)
+        episodes = self.online_episodes()
+        summary = {
+            "scenario": self.source.scenario_name,
+            "stage": self.source.stage,
+            "dataset_policy": self.source.identity["dataset_policy"],
+            "iterations": f.iterations,
+            "final": final,
+            "last": last,
+            "selected": state.selected,
+            "model": "selected" if f.select_on_validation else "last",
+            "target_return": state.target_return,
+            "initial_target_return": self.source.initial_target,
+            "dataset_average_return": self.source.dataset_return,
+            "interaction_episodes": episodes["total"],
+            "online_episodes": episodes,
+            "wall_seconds": time.perf_counter() - started,
+        }
+        write_json(summary, self.run_dir / "summary.json")
+        return summary
+
+    def _learning_curve(self, metrics: list[dict], last: dict) -> None:
+        # row i was played by the policy after i - 1 iterations; the final policy gets its own point
+        curve = [{**row, "iteration": row["policy_iteration"]} for row in metrics]
+        curve.append(
+            {
+                "iteration": self.f.iterations,
+                "exploratory_return": float("nan"),
+                "eval_return": last["return"],
+                "eval_mean_delay_ms": last["mean_ms"],
+            }
+        )
+        selected, source = self.state.selected, self.source
+        learning_curve(
+            curve,
+            self.source.dataset_return,
+            self.run_dir / "learning_curve.png",
+            title=f"online {source.stage} on {source.scenario_name} / {source.identity['dataset_policy']}",
+            x_label="iteration",
+            exploratory_key="exploratory_return",
+            selected=selected["policy_iteration"] if self.f.select_on_validation and selected else None,
+        )
+
+
+def _earlier_rows(run_dir: Path, before_iteration: int) -> list[dict]:
+    """The metrics rows of the iterations a resumed run keeps (later ones are replayed)."""
+    lines = (run_dir / "metrics.jsonl").read_text().splitlines() if before_iteration > 1 else []
+    return [
+        json.loads(line)
+        for line in lines
+        if line.strip() and json.loads(line)["iteration"] < before_iteration
+    ]
+
+
 def finetune(
     config: Config,
     run_dir: Path,
@@ -424,318 +820,40 @@ def finetune(
     resume: bool = False,
     console: Console | None = None,
     progress: Progress | None = None,
+    tensorboard: bool = False,
 ) -> dict:
     """Fine-tune the policy of ``pretrained`` (a ``hodt pretrain`` run folder), or train from
     scratch on ``scratch_scenario`` when ``pretrained`` is None."""
     console = console or Console(stderr=True)
     run_dir = Path(run_dir)
-    f = config.finetune
     if (pretrained is None) == (scratch_scenario is None):
         raise UserError("give either a pretrained run or a scenario to train from scratch")
-    dataset = None
-    if pretrained is not None:
-        model, state = load_policy(Path(pretrained) / "model.pt")
-        saved = configuration.from_dict(type(config), json.loads(state["config"]))
-        scenario_name = state["scenario"]
-        section = SCENARIOS[scenario_name].section
-        # the network and the scenario are the pretrained run's; everything else comes from here
-        config = dataclasses.replace(
-            config, model=saved.model, pretrain=saved.pretrain, **{section: getattr(saved, section)}
-        )
-        source = {
-            "pretrained": str(pretrained),
-            "pretrained_model_sha256": _file_digest(Path(pretrained) / "model.pt"),
-            "dataset_policy": state["dataset_policy"],
-        }
-        initial_target = float(state["target_return"])
-        if f.anchor_episodes > 0:
-            if dataset_path is None:
-                identity = json.loads((Path(pretrained) / "config.json").read_text())
-                dataset_path = Path(identity["dataset"])
-            if not Path(dataset_path).is_file():
-                raise UserError(
-                    f"anchor episodes need the offline dataset; {dataset_path} does not exist "
-                    "(pass --dataset, or --set finetune.anchor_episodes=0)"
-                )
-            dataset = load_dataset(Path(dataset_path), scenario_name)
-            source["dataset_checksum"] = dataset.checksum
-        dataset_return = float(state.get("dataset_average_return", np.nan))
-    else:
-        scenario_name = scratch_scenario
-        if scenario_name not in SCENARIOS:
-            raise UserError(f"unknown scenario {scenario_name!r}; expected one of {', '.join(SCENARIOS)}")
-        model, first_episode = _model_from_env(config, scenario_name)
-        source = {"scratch": scenario_name, "dataset_policy": "scratch"}
-        initial_target = float(first_episode["rewards"].sum(0).double().mean())
-        dataset_return = None
-    if dataset is not None:
-        dataset_return = float(dataset.episode_returns.mean())
-    scenario = SCENARIOS[scenario_name]
-    model = model.to(device)
-    slots = getattr(config, scenario.section).traffic.slots
-    reward_scale = float(model.scaler.return_scale) / slots
-    critic_view = functools.partial(critic_rewards, scale=reward_scale, transform=f.critic_reward,
-                                    scope=f.critic_reward_scope)
-    identity = {"config": configuration.to_dict(config), "source": source, "scenario": scenario_name}
-
-    checkpoint_path = checkpoint.check_run_folder(run_dir, resume)
-    if resume:
-        saved_identity = json.loads((run_dir / "config.json").read_text())
-        current = json.loads(json.dumps(identity))
-        # The reproduction's dataset list is not an input of fine-tuning, and a run may be extended:
-        # resumed with more iterations, it continues exactly as a run started with that many.
-        for entry in (saved_identity, current):
-            entry["config"].pop("reproduce", None)
-            entry["config"]["finetune"].pop("iterations", None)
-        if saved_identity != current:
-            raise UserError(f"--resume: {run_dir} was started with a different config or source")
-        saved_state = checkpoint.load(checkpoint_path)
-        done = saved_state["iteration"]
-        if f.iterations < done:
-            raise UserError(f"--resume: {run_dir} has run {done} iterations; finetune.iterations = "
-                            f"{f.iterations} cannot shorten it")
-        write_json(identity, run_dir / "config.json")
-    else:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        write_json(identity, run_dir / "config.json")
-
-    torch.manual_seed(f.seed)  # critic initialization
-    tuner = FineTuner(model, config)
-    replay = ReplayBuffer(
-        model.config.context, f.replay_episodes, f.anchor_fraction, f.return_weighted, f.return_temperature
+    source = (
+        _from_pretrained(config, Path(pretrained), dataset_path)
+        if pretrained is not None
+        else _from_scratch(config, scratch_scenario)
     )
-    if dataset is not None:
-        for episode in _anchors(dataset, model, f.anchor_episodes, critic_view):
-            replay.add_anchor(episode)
-    replay_dir = run_dir / "replay"
-    generator = torch.Generator().manual_seed(stream_seed("exploration", f.seed, 0, "actions"))
-    target = initial_target
-    metrics: list[dict] = []
-    first_iteration = 1
-    # the policy with the best validation score so far: which one, its scores, its weights
-    selected: dict | None = None
-    selected_weights: dict | None = None
-    validation_reference: list | None = None  # per-episode validation returns of the first policy
+    checkpoint_path = _open_run(run_dir, source, resume, console)
+    run = OnlineRun(source, run_dir, device)
     if resume:
-        tuner.load_state_dict(saved_state["tuner"])
-        generator.set_state(saved_state["sampler_rng"])
-        torch.set_rng_state(saved_state["torch_rng"])
-        target = saved_state["target_return"]
-        first_iteration = saved_state["iteration"] + 1
-        selected, selected_weights = saved_state["selected"], saved_state["selected_weights"]
-        validation_reference = saved_state.get("validation_reference")  # absent before session 5
-        if selected_weights is not None:
-            tuner.recentre_trust_region(selected_weights)
-        metrics = [
-            json.loads(line)
-            for line in (run_dir / "metrics.jsonl").read_text().splitlines()
-            if line.strip() and json.loads(line)["iteration"] < first_iteration
-        ]
-        stored = [0] if scratch_scenario else []
-        stored += list(range(max(1, first_iteration - f.replay_episodes), first_iteration))
-        for index in stored[-f.replay_episodes :]:
-            replay.add(
-                make_episode(
-                    model,
-                    **checkpoint.load(replay_dir / f"episode_{index:04d}.pt"),
-                    critic_view=critic_view,
-                )
-            )
+        run.load_state_dict(checkpoint.load(checkpoint_path))
+        run.restore_replay()
     else:
-        if scratch_scenario:
-            checkpoint.save(first_episode, replay_dir / "episode_0000.pt")
-            replay.add(
-                make_episode(model, **first_episode, critic_view=critic_view)
-            )
-    (run_dir / "metrics.jsonl").write_text("".join(json.dumps(m) + "\n" for m in metrics))
-
-    stage = "finetuned" if pretrained is not None else "scratch"
-    policy_name = source["dataset_policy"]
-
-    def save(path: Path, target_return: float, actor: DecisionTransformer = model) -> None:
-        save_policy(actor, path, target_return, scenario_name, policy_name, config, stage=stage,
-                    dataset_average_return=dataset_return)
-
-    def save_kept_so_far() -> None:
-        # so that a run killed or still going has a policy `hodt evaluate` can read; the end of the
-        # run overwrites it with the final choice
-        if f.select_on_validation and selected_weights is not None:
-            kept = copy.deepcopy(model)
-            kept.load_state_dict(selected_weights)
-            save(run_dir / "model.pt", selected["target_return"], kept)
-        else:
-            save(run_dir / "model.pt", target)
-
+        run.start()
+    metrics = _earlier_rows(run_dir, run.state.iteration + 1)
+    write_text("".join(json.dumps(row) + "\n" for row in metrics), run_dir / "metrics.jsonl")
     started = time.perf_counter() - (metrics[-1]["wall_seconds"] if metrics else 0.0)
-    eval_rows = list(range(1, 1 + config.evaluation.episodes))
-    validation_keys = [("validation", f.seed, j) for j in range(f.validation_episodes)]
-    validation_rows = list(range(1 + len(eval_rows), 1 + len(eval_rows) + len(validation_keys)))
-    with stage_progress(console, progress) as progress:
-        task = progress.add_task("fine-tune", total=f.iterations, completed=first_iteration - 1, status="")
-        for iteration in range(first_iteration, f.iterations + 1):
-            keys = [("exploration", f.seed, iteration)] + [
-                ("evaluation", config.evaluation.seed, j) for j in range(config.evaluation.episodes)
-            ] + validation_keys
-            env = scenario.make_env(config, "exploration", f.seed, keys, device)
-            explore_rng = torch.Generator().manual_seed(
-                stream_seed("exploration", f.seed, iteration, "actions")
-            )
-
-            def exploration(env=env, explore_rng=explore_rng):
-                return NeighborhoodExploration(
-                    env.neighbor_index[:1],
-                    env.neighbor_mask[:1],
-                    env.num_actions,
-                    f.exploration_epsilon,
-                    f.exploration_hold_slots,
-                    f.exploration_correlated,
-                    explore_rng,
-                )
-
-            policy = ExploringPolicy(DecisionTransformerPolicy(model, target), 1, exploration)
-            with rollout_threads(device):
-                record = run_episodes(env, policy, 1)
-            arrays = _episode_arrays(record, 0)
-            checkpoint.save(arrays, replay_dir / f"episode_{iteration:04d}.pt")
-            episode = make_episode(model, **arrays, critic_view=critic_view)
-            replay.add(episode)
-            explored_return = record["returns"][0].double()
-            evaluation = delay_stats(_select(record["delays"], eval_rows))
-            eval_return = float(record["returns"][eval_rows].double().mean())
-            validation_returns = record["returns"][validation_rows].double().mean(dim=-1).tolist()
-            validation_return = float(np.mean(validation_returns)) if validation_rows else None
-            score = None
-            if validation_rows:
-                validation_reference = validation_reference or validation_returns
-                score = validation_score(validation_returns, validation_reference, f.validation_criterion)
-            if score is not None and (selected is None or score > selected["validation_score"]):
-                # the updates of this iteration come below: the weights are still those that played
-                selected = {"policy_iteration": iteration - 1, "validation_return": validation_return,
-                            "validation_score": score, "target_return": target,
-                            "eval": {"return": eval_return, **evaluation}}
-                selected_weights = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
-                tuner.recentre_trust_region(model.state_dict())
-            if f.running_max_target:
-                target = max(target, float(explored_return.mean()))
-
-            lambda_rl = lambda_rl_at(f, iteration)
-            frozen = iteration <= f.critic_warmup_iterations
-            critic_losses, actor_infos = [], []
-            for _ in range(f.actor_steps):
-                for _ in range(f.critic_steps_per_actor_step):
-                    critic_losses.append(tuner.critic_step(replay.sample(f.batch_size, generator)))
-                if not frozen:
-                    actor_infos.append(tuner.actor_step(replay.sample(f.batch_size, generator), lambda_rl))
-
-            def mean(key, infos=actor_infos):
-                return float(np.mean([info[key] for info in infos])) if infos else None
-
-            row = {
-                "iteration": iteration,
-                "policy_iteration": iteration - 1,
-                "exploratory_return": float(explored_return.mean()),
-                "eval_return": eval_return,
-                "eval_mean_delay_ms": evaluation["mean_ms"],
-                "eval_p90_ms": evaluation["p90_ms"],
-                "eval_p99_ms": evaluation["p99_ms"],
-                "eval_delivered": evaluation["delivered"],
-                "validation_return": validation_return,
-                "validation_returns": validation_returns,
-                "validation_score": score,
-                "critic_loss": float(np.mean(critic_losses)) if critic_losses else None,
-                "ce": mean("ce"),
-                "rl_loss": mean("rl_loss"),
-                "entropy": mean("entropy"),
-                "sigma_a": mean("sigma_a"),
-                "max_advantage": mean("max_advantage"),
-                "kl": mean("kl"),
-                "lambda_rl": lambda_rl,
-                "actor_frozen": frozen,
-                "target_return": target,
-                "explored_fraction": policy.explored / record["actions"][:, 0].numel(),
-                "wall_seconds": time.perf_counter() - started,
-            }
-            metrics.append(row)
-            with (run_dir / "metrics.jsonl").open("a") as handle:
-                handle.write(json.dumps(row) + "\n")
-            if iteration % f.checkpoint_every == 0 or iteration == f.iterations:
-                checkpoint.save(
-                    {
-                        "tuner": tuner.state_dict(),
-                        "sampler_rng": generator.get_state(),
-                        "torch_rng": torch.get_rng_state(),
-                        "target_return": target,
-                        "iteration": iteration,
-                        "selected": selected,
-                        "selected_weights": selected_weights,
-                        "validation_reference": validation_reference,
-                    },
-                    checkpoint_path,
-                )
-                save_kept_so_far()
-                # a resume restarts from the last checkpoint and reloads the buffer it had, so an
-                # online episode is deleted only once that checkpoint no longer needs it (deleting
-                # it as it left the buffer broke resuming a run killed between two checkpoints)
-                for stale in replay_dir.glob("episode_*.pt"):
-                    if 1 <= int(stale.stem.removeprefix("episode_")) <= iteration - f.replay_episodes:
-                        stale.unlink()
-            delay = evaluation["mean_ms"]
+    f = source.config.finetune
+    with MetricsLog(run_dir, tensorboard) as log, stage_progress(console, progress) as progress:
+        task = progress.add_task(
+            "fine-tune", total=f.iterations, completed=run.state.iteration, status="", log="unit"
+        )
+        for iteration in range(run.state.iteration + 1, f.iterations + 1):
+            metrics.append(run.iteration(iteration, started))
+            log.append(metrics[-1])
+            run.checkpoint_if_due(iteration)
+            delay = metrics[-1]["eval_mean_delay_ms"]
             progress.update(
                 task, advance=1, status=f"eval delay {delay if delay is not None else float('nan'):.1f} ms"
             )
-
-    final = evaluate_model(model, config, scenario_name, target, device)
-    if validation_keys:
-        returns = _validation_returns(model, config, scenario_name, target, validation_keys, device)
-        final_score = validation_score(returns, validation_reference or returns, f.validation_criterion)
-        final["validation_return"] = float(np.mean(returns))
-        final["validation_score"] = final_score
-        if selected is None or final_score > selected["validation_score"]:
-            selected = {"policy_iteration": f.iterations, "validation_return": final["validation_return"],
-                        "validation_score": final_score, "target_return": target, "eval": final}
-            selected_weights = None
-    last, saved_target = final, target
-
-    if f.select_on_validation and selected_weights is not None:
-        save(run_dir / "last" / "model.pt", target)  # so that `hodt evaluate --run RUN/last` scores it
-        model.load_state_dict(selected_weights)
-        final, saved_target = selected["eval"], selected["target_return"]
-    save(run_dir / "model.pt", saved_target)
-    from hodt.report.figures import learning_curve
-
-    # row i was played by the policy after i - 1 iterations; the final policy gets its own point
-    curve = [{**row, "iteration": row["policy_iteration"]} for row in metrics]
-    curve.append(
-        {
-            "iteration": f.iterations,
-            "exploratory_return": float("nan"),
-            "eval_return": last["return"],
-            "eval_mean_delay_ms": last["mean_ms"],
-        }
-    )
-    learning_curve(
-        curve,
-        dataset_return,
-        run_dir / "learning_curve.png",
-        title=f"online {stage} on {scenario_name} / {policy_name}",
-        x_label="iteration",
-        exploratory_key="exploratory_return",
-        selected=selected["policy_iteration"] if f.select_on_validation and selected else None,
-    )
-    summary = {
-        "scenario": scenario_name,
-        "stage": stage,
-        "dataset_policy": policy_name,
-        "iterations": f.iterations,
-        "final": final,
-        "last": last,
-        "selected": selected,
-        "model": "selected" if f.select_on_validation else "last",
-        "target_return": target,
-        "initial_target_return": initial_target,
-        "dataset_average_return": dataset_return,
-        "interaction_episodes": f.iterations + (1 if scratch_scenario else 0),
-        "wall_seconds": time.perf_counter() - started,
-    }
-    write_json(summary, run_dir / "summary.json")
-    return summary
+    return run.finish(metrics, started)

@@ -24,18 +24,19 @@ import torch.nn.functional as F
 from rich.console import Console
 from rich.progress import Progress
 
+from hodt import checkpoint
 from hodt import config as configuration
 from hodt.config import Config
 from hodt.data.dataset import Dataset
 from hodt.data.dataset import load as load_dataset
-from hodt.errors import UserError
-from hodt.evaluate.rollout import delay_stats, rollout
-from hodt.files import write_json
-from hodt.models.decision_transformer import DecisionTransformer, DTConfig
-from hodt.models.dt_policy import DecisionTransformerPolicy, rollout_threads
+from hodt.evaluate.scoring import evaluate_model
+from hodt.files import write_json, write_text
+from hodt.metrics import MetricsLog
+from hodt.models.decision_transformer import DecisionTransformer
+from hodt.models.io import new_model, save_policy
 from hodt.progress import stage_progress
+from hodt.figures import learning_curve
 from hodt.scenarios import SCENARIOS
-from hodt.train import checkpoint
 
 
 class WindowSampler:
@@ -67,16 +68,10 @@ class WindowSampler:
 
 
 def build_model(config: Config, dataset: Dataset) -> DecisionTransformer:
+    """A new DT sized for the dataset, its feature scaler fitted on the dataset's features."""
     N, T, K = dataset.shape
-    m = config.model
-    dt_config = DTConfig(
-        num_actions=dataset.num_actions, own_features=dataset.own.shape[-1],
-        shared_features=dataset.neighbors.shape[-1], max_neighbors=dataset.neighbors.shape[-2],
-        context=m.context, max_slots=T, d_model=m.d_model, n_layer=m.n_layer, n_head=m.n_head,
-        dropout=m.dropout,
-    )
-    torch.manual_seed(config.pretrain.seed)
-    model = DecisionTransformer(dt_config)
+    model = new_model(config, dataset.num_actions, dataset.own.shape[-1], dataset.neighbors.shape[-1],
+                      dataset.neighbors.shape[-2], T)
     shared = torch.from_numpy(dataset.neighbors)[torch.from_numpy(dataset.neighbor_mask)[:, None]
                                                  .expand(N, T, K, -1)]
     model.scaler.fit(torch.from_numpy(dataset.own), shared, torch.from_numpy(dataset.episode_returns))
@@ -89,19 +84,6 @@ def scenario_config(dataset: Dataset, config: Config) -> Config:
     section_type = type(getattr(config, scenario.section))
     section = configuration.from_dict(section_type, dataset.scenario_config)
     return dataclasses.replace(config, **{scenario.section: section})
-
-
-def evaluate_model(model: DecisionTransformer, config: Config, scenario_name: str, target_return: float,
-                   device, use_cache: bool = True) -> dict:
-    """Greedy rollout on the common evaluation episode(s): mean per-agent return and delays."""
-    scenario = SCENARIOS[scenario_name]
-    env = scenario.make_env(config, "evaluation", config.evaluation.seed,
-                            range(config.evaluation.episodes), device)
-    was_training = model.training
-    with rollout_threads(device):
-        result = rollout(env, DecisionTransformerPolicy(model, target_return, use_cache=use_cache))
-    model.train(was_training)
-    return {"return": float(result.returns.mean()), **delay_stats(result.delays)}
 
 
 def _schedule(config: Config):
@@ -120,110 +102,137 @@ def _schedule(config: Config):
 def _identity(config: Config, dataset_path: Path, dataset: Dataset) -> dict:
     return {"config": configuration.to_dict(config), "dataset": str(dataset_path),
             "dataset_policy": dataset.policy, "dataset_scenario": dataset.scenario,
-            "dataset_shape": list(dataset.shape), "dataset_checksum": dataset.checksum}
+            "dataset_shape": list(dataset.shape), "dataset_checksum": dataset.checksum,
+            "torch_threads": checkpoint.torch_threads()}
+
+
+def _resumable_part(identity: dict, scenario_name: str) -> dict:
+    """What a resumed run must share with the run it continues: the dataset and the config sections
+    pretraining reads (a later stage's settings may change)."""
+    sections = (SCENARIOS[scenario_name].section, "model", "pretrain", "evaluation")
+    return {"dataset_shape": identity.get("dataset_shape"),
+            "dataset_checksum": identity.get("dataset_checksum"),
+            "config": {name: identity["config"].get(name) for name in sections}}
+
+
+class Pretrainer:
+    """The model, its AdamW optimizer, the warmup-cosine schedule and the window-sampling RNG."""
+
+    def __init__(self, model: DecisionTransformer, config: Config):
+        p = config.pretrain
+        self.p = p
+        self.model = model
+        self.optimizer = torch.optim.AdamW(model.parameters(), lr=p.learning_rate,
+                                           weight_decay=p.weight_decay)
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, _schedule(config))
+        self.generator = torch.Generator().manual_seed(p.seed)
+        torch.manual_seed(p.seed)
+
+    def step(self, sampler: WindowSampler) -> float:
+        """One cross-entropy step (Eq. offline loss) on a batch of windows."""
+        returns, x, actions, slots = sampler.sample(self.p.batch_size, self.generator)
+        logits = self.model(returns, x, actions, slots)
+        loss = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), actions.reshape(-1))
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.p.grad_clip)
+        self.optimizer.step()
+        self.scheduler.step()
+        return loss.item()
+
+    def state_dict(self, epoch: int) -> dict:
+        return {"model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
+                "scheduler": self.scheduler.state_dict(), "sampler_rng": self.generator.get_state(),
+                "torch_rng": torch.get_rng_state(), "epoch": epoch}
+
+    def load_state_dict(self, state: dict) -> int:
+        """Restores a checkpoint; returns the epoch it ended."""
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        self.generator.set_state(state["sampler_rng"])
+        torch.set_rng_state(state["torch_rng"])
+        return state["epoch"]
+
+
+def _open_run(run_dir: Path, identity: dict, scenario_name: str, resume: bool, console: Console) -> Path:
+    """The checkpoint path, after refusing a start over a run or a resume of a different one."""
+    checkpoint_path = checkpoint.check_run_folder(run_dir, resume)
+    if resume:
+        saved = json.loads((run_dir / "config.json").read_text())
+        checkpoint.refuse_changed_resume(run_dir, _resumable_part(saved, scenario_name),
+                                         _resumable_part(identity, scenario_name), "config or dataset")
+        checkpoint.warn_thread_change(run_dir, saved, console)
+    else:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        write_json(identity, run_dir / "config.json")
+    return checkpoint_path
+
+
+def _earlier_rows(run_dir: Path, before_epoch: int) -> list[dict]:
+    """The metrics rows of the epochs a resumed run keeps (later ones are replayed)."""
+    lines = (run_dir / "metrics.jsonl").read_text().splitlines() if before_epoch > 1 else []
+    return [json.loads(line) for line in lines if line.strip() and json.loads(line)["epoch"] < before_epoch]
+
+
+def _epoch_row(epoch: int, p, losses: list[float], learning_rate: float, evaluation: dict,
+               wall: float) -> dict:
+    return {"epoch": epoch, "step": epoch * p.steps_per_epoch, "loss": float(np.mean(losses)),
+            "learning_rate": learning_rate, "eval_return": evaluation["return"],
+            "eval_mean_delay_ms": evaluation["mean_ms"], "eval_p90_ms": evaluation["p90_ms"],
+            "eval_p99_ms": evaluation["p99_ms"], "eval_delivered": evaluation["delivered"],
+            "wall_seconds": wall}
 
 
 def pretrain(config: Config, dataset_path: Path, run_dir: Path, device, resume: bool = False,
-             console: Console | None = None, progress: Progress | None = None) -> dict:
+             console: Console | None = None, progress: Progress | None = None,
+             tensorboard: bool = False) -> dict:
+    """Pretrain a DT on ``dataset_path`` in ``run_dir`` (or continue it there with ``resume``)."""
     console = console or Console(stderr=True)
     dataset = load_dataset(dataset_path)
     config = scenario_config(dataset, config)
     run_dir = Path(run_dir)
-    identity = _identity(config, dataset_path, dataset)
-    checkpoint_path = checkpoint.check_run_folder(run_dir, resume)
-    if resume:
-        saved = json.loads((run_dir / "config.json").read_text())
-        same = all(saved.get(key) == identity[key] for key in ("dataset_shape", "dataset_checksum"))
-        # only the sections pretraining reads must match: a later stage's settings may change
-        sections = (SCENARIOS[dataset.scenario].section, "model", "pretrain", "evaluation")
-        same = same and all(saved["config"].get(name) == identity["config"][name] for name in sections)
-        if not same:
-            raise UserError(f"--resume: {run_dir} was started with a different config or dataset")
-
+    checkpoint_path = _open_run(run_dir, _identity(config, dataset_path, dataset), dataset.scenario, resume,
+                                console)
     model = build_model(config, dataset).to(device)
-    p = config.pretrain
-    optimizer = torch.optim.AdamW(model.parameters(), lr=p.learning_rate, weight_decay=p.weight_decay)
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, _schedule(config))
-    generator = torch.Generator().manual_seed(p.seed)
-    torch.manual_seed(p.seed)
+    trainer = Pretrainer(model, config)
+    first_epoch = trainer.load_state_dict(checkpoint.load(checkpoint_path)) + 1 if resume else 1
+    metrics = _earlier_rows(run_dir, first_epoch)
+    write_text("".join(json.dumps(row) + "\n" for row in metrics), run_dir / "metrics.jsonl")
     target_return = dataset.top_quartile_return()
-    dataset_return = float(dataset.episode_returns.mean())
-    metrics: list[dict] = []
-    first_epoch = 1
-    if resume:
-        state = checkpoint.load(checkpoint_path)
-        model.load_state_dict(state["model"])
-        optimizer.load_state_dict(state["optimizer"])
-        scheduler.load_state_dict(state["scheduler"])
-        generator.set_state(state["sampler_rng"])
-        torch.set_rng_state(state["torch_rng"])
-        first_epoch = state["epoch"] + 1
-        metrics = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()
-                   if line.strip() and json.loads(line)["epoch"] < first_epoch]
-    else:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        write_json(identity, run_dir / "config.json")
-    (run_dir / "metrics.jsonl").write_text("".join(json.dumps(m) + "\n" for m in metrics))
-
     sampler = WindowSampler(model, dataset, device)
+    p = config.pretrain
     started = time.perf_counter() - (metrics[-1]["wall_seconds"] if metrics else 0.0)
-    with stage_progress(console, progress) as progress:
-        epochs = progress.add_task("epochs", total=p.epochs, completed=first_epoch - 1, status="")
+    with MetricsLog(run_dir, tensorboard) as log, stage_progress(console, progress) as progress:
+        epochs = progress.add_task("epochs", total=p.epochs, completed=first_epoch - 1, status="", log="unit")
         steps = progress.add_task("steps ", total=p.steps_per_epoch, status="")
         for epoch in range(first_epoch, p.epochs + 1):
             model.train()
             progress.reset(steps)
             losses = []
             for _ in range(p.steps_per_epoch):
-                returns, x, actions, slots = sampler.sample(p.batch_size, generator)
-                logits = model(returns, x, actions, slots)
-                loss = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), actions.reshape(-1))
-                optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                torch.nn.utils.clip_grad_norm_(model.parameters(), p.grad_clip)
-                optimizer.step()
-                scheduler.step()
-                losses.append(loss.item())
-                progress.update(steps, advance=1, status=f"loss {loss.item():.4f}")
+                losses.append(trainer.step(sampler))
+                progress.update(steps, advance=1, status=f"loss {losses[-1]:.4f}")
             evaluation = evaluate_model(model, config, dataset.scenario, target_return, device)
-            row = {"epoch": epoch, "step": epoch * p.steps_per_epoch, "loss": float(np.mean(losses)),
-                   "learning_rate": scheduler.get_last_lr()[0], "eval_return": evaluation["return"],
-                   "eval_mean_delay_ms": evaluation["mean_ms"], "eval_p90_ms": evaluation["p90_ms"],
-                   "eval_p99_ms": evaluation["p99_ms"], "eval_delivered": evaluation["delivered"],
-                   "wall_seconds": time.perf_counter() - started}
-            metrics.append(row)
-            with (run_dir / "metrics.jsonl").open("a") as f:
-                f.write(json.dumps(row) + "\n")
-            checkpoint.save({"model": model.state_dict(), "optimizer": optimizer.state_dict(),
-                             "scheduler": scheduler.state_dict(), "sampler_rng": generator.get_state(),
-                             "torch_rng": torch.get_rng_state(), "epoch": epoch}, checkpoint_path)
+            metrics.append(_epoch_row(epoch, p, losses, trainer.scheduler.get_last_lr()[0], evaluation,
+                                      time.perf_counter() - started))
+            log.append(metrics[-1])
+            checkpoint.save(trainer.state_dict(epoch), checkpoint_path)
             progress.update(epochs, advance=1, status=f"delay {evaluation['mean_ms'] or float('nan'):.1f} ms")
+    return _finish(model, run_dir, config, dataset, target_return, metrics)
 
+
+def _finish(model: DecisionTransformer, run_dir: Path, config: Config, dataset: Dataset,
+            target_return: float, metrics: list[dict]) -> dict:
+    """model.pt, the learning curve and summary.json of a finished run."""
+    dataset_return = float(dataset.episode_returns.mean())
     save_policy(model, run_dir / "model.pt", target_return, dataset.scenario, dataset.policy, config,
                 dataset_average_return=dataset_return)
-    from hodt.report.figures import learning_curve
-
     learning_curve(metrics, dataset_return, run_dir / "learning_curve.png",
                    title=f"offline pretraining on {dataset.scenario} / {dataset.policy}", x_label="epoch")
-    summary = {"scenario": dataset.scenario, "dataset_policy": dataset.policy, "epochs": p.epochs,
-               "final": metrics[-1], "target_return": target_return, "dataset_average_return": dataset_return,
+    summary = {"scenario": dataset.scenario, "dataset_policy": dataset.policy,
+               "epochs": config.pretrain.epochs, "final": metrics[-1], "target_return": target_return,
+               "dataset_average_return": dataset_return,
                "wall_seconds": metrics[-1]["wall_seconds"]}
     write_json(summary, run_dir / "summary.json")
     return summary
-
-
-def save_policy(model: DecisionTransformer, path: Path, target_return: float, scenario: str,
-                dataset_policy: str, config: Config, stage: str = "pretrained",
-                dataset_average_return: float | None = None) -> None:
-    """The actor alone, with what ``hodt evaluate`` needs: target return, scenario, config."""
-    checkpoint.save({"model_config": dataclasses.asdict(model.config), "state_dict": model.state_dict(),
-                     "target_return": target_return, "scenario": scenario, "dataset_policy": dataset_policy,
-                     "stage": stage, "dataset_average_return": dataset_average_return,
-                     "config": json.dumps(configuration.to_dict(config))}, path)
-
-
-def load_policy(path: Path) -> tuple[DecisionTransformer, dict]:
-    state = checkpoint.load(path)
-    model = DecisionTransformer(DTConfig(**state["model_config"]))
-    model.load_state_dict(state["state_dict"])
-    return model.eval(), state

@@ -1,0 +1,1 @@
+"""Views of hodt's simulators for other libraries (PettingZoo)."""

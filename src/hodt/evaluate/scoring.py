@@ -1,0 +1,109 @@
+"""Scoring a policy on a set of episodes: every score hodt reports goes through ``play_policy``.
+
+A set of episodes is a seed purpose (``evaluation``, ``validation``), a seed and episode indices;
+every method scored on the same set sees the identical layout, fading and traffic. The common
+evaluation episode is ``evaluation.seed``'s; the report's held-out episodes have their own seed; a
+fine-tuning run's validation episodes have the ``validation`` purpose (disjoint by construction).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from hodt.config import Config
+from hodt.envs.traffic import PacketDelays
+from hodt.evaluate.delays import delay_stats
+from hodt.models.decision_transformer import DecisionTransformer
+from hodt.models.dt_policy import DecisionTransformerPolicy, rollout_threads
+from hodt.models.io import load_policy
+from hodt.rollout import EpisodeResult, rollout
+from hodt.scenarios import SCENARIOS, Scenario
+
+OnSlot = Callable[[int], None] | None
+
+
+def play_policy(env, policy, device, on_slot: OnSlot = None) -> EpisodeResult:
+    """One batched episode of ``policy``; a decision transformer decides on one CPU thread
+    (``rollout_threads``: its per-slot matmuls are too small to gain from more)."""
+    if isinstance(policy, DecisionTransformerPolicy):
+        with rollout_threads(device):
+            return rollout(env, policy, on_slot)
+    return rollout(env, policy, on_slot)
+
+
+def play_model(model: DecisionTransformer, target_return: float, scenario: Scenario, config: Config,
+               purpose: str, seed: int, episodes: Sequence, device, on_slot: OnSlot = None,
+               use_cache: bool = True) -> EpisodeResult:
+    """The DT greedy from ``target_return`` on the episodes; the model's train/eval mode is kept."""
+    env = scenario.make_env(config, purpose, seed, episodes, device)
+    was_training = model.training
+    result = play_policy(env, DecisionTransformerPolicy(model, target_return, use_cache=use_cache), device,
+                         on_slot)
+    model.train(was_training)
+    return result
+
+
+def evaluate_model(model: DecisionTransformer, config: Config, scenario_name: str, target_return: float,
+                   device, use_cache: bool = True) -> dict:
+    """Greedy rollout on the common evaluation episode(s): mean per-agent return and delays."""
+    evaluation = config.evaluation
+    result = play_model(model, target_return, SCENARIOS[scenario_name], config, "evaluation",
+                        evaluation.seed, range(evaluation.episodes), device, use_cache=use_cache)
+    return {"return": float(result.returns.mean()), **delay_stats(result.delays)}
+
+
+def episode_scores(delays: PacketDelays, episodes: int) -> dict:
+    """Pooled mean/p90/p99 (ms) and deliveries, plus ``episodes``: each episode's mean delay (ms;
+    None where it delivered nothing)."""
+    ms = delays.delay_s.double() * 1e3
+    per_episode = [ms[delays.episode == e] for e in range(episodes)]
+    return {**delay_stats(delays), "episodes": [float(m.mean()) if m.numel() else None for m in per_episode]}
+
+
+def score_baseline(config: Config, scenario: Scenario, name: str, seed: int, episodes: int, device,
+                   on_slot: OnSlot = None) -> dict:
+    """Baseline ``name`` on evaluation episodes 0..episodes-1 of ``seed``, episode by episode."""
+    env = scenario.make_env(config, "evaluation", seed, range(episodes), device)
+    delays = play_policy(env, scenario.make_policy(name, env, config, seed), device, on_slot).delays
+    return episode_scores(delays, episodes)
+
+
+def play_run(model_path: Path, config: Config, seed: int, episodes: int, device,
+             on_slot: OnSlot = None) -> PacketDelays:
+    """A trained DT (``model_path`` = its model.pt), greedy from its own target return, on evaluation
+    episodes 0..episodes-1 of ``seed`` in the scenario it was trained for."""
+    model, state = load_policy(model_path)
+    scenario = SCENARIOS[state["scenario"]]
+    return play_model(model.to(device), state["target_return"], scenario, config, "evaluation", seed,
+                      range(episodes), device, on_slot).delays
+
+
+def score_run(model_path: Path, config: Config, seed: int, episodes: int, device,
+              on_slot: OnSlot = None) -> dict:
+    """``play_run``, episode by episode."""
+    return episode_scores(play_run(model_path, config, seed, episodes, device, on_slot), episodes)
+
+
+def validation_returns(model: DecisionTransformer, config: Config, scenario_name: str, target_return: float,
+                       keys: Sequence, device) -> list[float]:
+    """Per-agent mean return of the greedy policy on each validation episode (``keys``)."""
+    played = play_model(model, target_return, SCENARIOS[scenario_name], config, "validation",
+                        config.finetune.seed, keys, device)
+    return played.returns.double().mean(dim=-1).tolist()
+
+
+def compare(row: dict, reference: dict) -> dict:
+    """Median over episodes of row's change of mean delay against ``reference``'s (a fraction),
+    and in how many episodes row is lower; episodes where either delivered nothing are left out."""
+    ours = np.array([np.nan if v is None else v for v in row["episodes"]], dtype=float)
+    theirs = np.array([np.nan if v is None else v for v in reference["episodes"]], dtype=float)
+    change = ours / theirs - 1
+    known = ~np.isnan(change)
+    return {
+        "median_change": float(np.median(change[known])) if known.any() else None,
+        "episodes_better": int(np.sum(change[known] < 0)),
+        "episodes_compared": int(known.sum()),
+    }

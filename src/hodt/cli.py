@@ -362,7 +362,7 @@ def _check_run_scenario(run: Path, scenario: str) -> None:
 
 
 def _load_run(run: Path):
-    from hodt.train.pretrain import load_policy
+    from hodt.models.io import load_policy
 
     if run.is_file():
         raise UserError(f"--run {run} is a file; give the run folder that holds model.pt")
@@ -383,7 +383,7 @@ def evaluate(
 ) -> None:
     """Score a trained policy on the common evaluation episode, like `hodt baselines`."""
     from hodt.evaluate.baselines import print_table
-    from hodt.train.pretrain import evaluate_model
+    from hodt.evaluate.scoring import evaluate_model
 
     model, state = _load_run(run)
     if (run / "checkpoint.pt").is_file() and not (run / "summary.json").is_file():

@@ -11,6 +11,7 @@ import errno
 import json
 import os
 import re
+import shutil
 import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -33,14 +34,38 @@ def temporary_path(path: Path) -> Path:
 def _as_os_error(error: BaseException, path: Path) -> OSError | None:
     """``error`` as an ``OSError`` naming ``path`` when it is a failed write, else None."""
     if isinstance(error, OSError):
-        if error.filename is not None:
+        if error.filename is not None and error.errno is not None:
             return None
-        return OSError(error.errno, error.strerror or str(error), str(path))
+        number = error.errno or _reported_errno(str(error))
+        reason = os.strerror(number) if number else " ".join(str(error).split())
+        return OSError(number, reason, str(path))
     if isinstance(error, RuntimeError) and any(text in str(error) for text in _WRITE_FAILURES):
-        code = re.search(r"errno = (\d+)", str(error))
-        number = int(code.group(1)) if code else errno.EIO
-        return OSError(number, os.strerror(number) if code else "the write failed", str(path))
+        number = _reported_errno(str(error)) or _likely_cause(path)
+        return OSError(number, os.strerror(number), str(path))
     return None
+
+
+def _reported_errno(message: str) -> int | None:
+    """The errno an HDF5 message quotes ("errno = 28"), if any."""
+    code = re.search(r"errno = (\d+)", message)
+    return int(code.group(1)) if code else None
+
+
+def _likely_cause(path: Path) -> int:
+    """The errno behind a failed write whose library did not say (torch's writer does not)."""
+    try:
+        import resource
+
+        if resource.getrlimit(resource.RLIMIT_FSIZE)[0] != resource.RLIM_INFINITY:
+            return errno.EFBIG
+    except ImportError:  # not on every platform
+        pass
+    try:
+        if shutil.disk_usage(path.parent).free < 2**26:
+            return errno.ENOSPC
+    except OSError:
+        pass
+    return errno.EIO
 
 
 @contextmanager

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import io
 import json
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -30,12 +31,11 @@ from pathlib import Path
 
 import h5py
 import numpy as np
-import torch
 
-from hodt.baselines.policy import act
 from hodt.config import Config
 from hodt.errors import UserError
 from hodt.files import atomic_path
+from hodt.rollout import rollout
 
 SCHEMA_VERSION = 2
 ARRAYS = ("own", "neighbors", "neighbor_mask", "neighbor_index", "actions", "rewards",
@@ -87,28 +87,16 @@ def collect(config: Config, scenario, policy_name: str, episodes: int, seed: int
                         f"{', '.join(scenario.methods)}")
     env = scenario.make_env(config, "dataset", seed, range(episodes), device)
     policy = scenario.make_policy(policy_name, env, config, seed)
-    observation = env.reset()
-    own, neighbors, actions, rewards = [], [], [], []
-    done = False
-    while not done:
-        action = act(policy, env, observation)
-        own.append(observation.own.float().cpu())
-        neighbors.append(observation.neighbors.float().cpu())
-        step = env.step(action)
-        actions.append(action.cpu())
-        rewards.append(step.reward.cpu())
-        observation, done = step.observation, step.done
-        if on_slot is not None:
-            on_slot(env.slot)
-    rewards_t = torch.stack(rewards, dim=1)  # (N, T, K)
+    played = rollout(env, policy, on_slot, record_rows=episodes, keep_rewards=True)
+    rewards_t = played.rewards.permute(1, 0, 2).contiguous()  # (N, T, K)
     returns_to_go = rewards_t.flip(1).cumsum(1).flip(1)
     section = getattr(config, scenario.section)
     return Dataset(
-        own=torch.stack(own, dim=1).numpy(),
-        neighbors=torch.stack(neighbors, dim=1).numpy(),
+        own=played.own.transpose(0, 1).contiguous().numpy(),
+        neighbors=played.neighbors.transpose(0, 1).contiguous().numpy(),
         neighbor_mask=env.neighbor_mask.cpu().numpy(),
         neighbor_index=env.neighbor_index.cpu().numpy().astype(np.int16),
-        actions=torch.stack(actions, dim=1).numpy().astype(np.int16),
+        actions=played.actions.transpose(0, 1).cpu().numpy().astype(np.int16),
         rewards=rewards_t.numpy(),
         returns_to_go=returns_to_go.numpy(),
         episode_returns=returns_to_go[:, 0].numpy(),
@@ -159,17 +147,23 @@ def _attributes(dataset: Dataset) -> dict:
 
 
 def save(dataset: Dataset, path: Path) -> None:
-    """Write atomically (temporary file, then rename)."""
+    """Write atomically (temporary file, then rename).
+
+    The HDF5 image is built in memory and written by Python: a full disk then fails one plain
+    write, where HDF5 writing the file itself would leave a half-closed file behind."""
     arrays = {name: getattr(dataset, name) for name in ARRAYS}
-    with atomic_path(Path(path)) as tmp, h5py.File(tmp, "w") as f:
+    image = io.BytesIO()
+    with h5py.File(image, "w") as f:
         for name, array in arrays.items():
             big = array.ndim >= 3
             compress = {"compression": "gzip", "compression_opts": 4, "shuffle": True} if big else {}
             f.create_dataset(name, data=array, **compress)
         attrs = _attributes(dataset)
         attrs["checksum"] = _checksum(arrays, attrs)
-        dataset.checksum = attrs["checksum"]
         f.attrs.update(attrs)
+    with atomic_path(Path(path)) as tmp:
+        tmp.write_bytes(image.getbuffer())
+    dataset.checksum = attrs["checksum"]
 
 
 def _read(path: Path) -> tuple[dict, dict]:

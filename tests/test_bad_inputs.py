@@ -79,7 +79,8 @@ BAD_INPUTS = [
     (["evaluate", "--run", "{w}/run", "--out", "{w}/file/x"], "which is a file"),
     (["reproduce", "power", "--out", "{w}/file"], "is a file, not a folder"),
     (["reproduce", "power", "--out", "{w}/file/x"], "which is a file"),
-    (["sweep", "power", "--out", "{w}/file"], "is a file, not a folder"),
+    pytest.param(["sweep", "power", "--out", "{w}/file"], "is a file, not a folder",
+                 marks=pytest.mark.slow),  # imports Ray's side of hodt
     # sizes against the machine
     (["collect", "power", "--policy", "itlinq", "--episodes", "100000000", "--out", "{w}/big.h5", *COLLECT],
      "of memory"),
@@ -139,7 +140,12 @@ def assert_one_error_line(captured, needle: str) -> str:
     return lines[0]
 
 
-@pytest.mark.parametrize("template,needle", BAD_INPUTS, ids=[" ".join(t[:3]) for t, _ in BAD_INPUTS])
+def _id(case) -> str:
+    template = case.values[0] if hasattr(case, "values") else case[0]
+    return " ".join(template[:3])
+
+
+@pytest.mark.parametrize("template,needle", BAD_INPUTS, ids=[_id(case) for case in BAD_INPUTS])
 def test_bad_input_is_one_line_and_writes_nothing(world, template, needle, capsys):
     before = _tree(world)
     code = main(_fill(template, world))

@@ -22,7 +22,8 @@ import torch
 from hodt.baselines.beam import make_beam_policy
 from hodt.config import load
 from hodt.envs.beam import BeamEnv
-from hodt.evaluate.rollout import delay_stats, rollout
+from hodt.evaluate.delays import delay_stats
+from hodt.rollout import rollout
 
 METHODS = ("max_gain", "coordinate_descent")
 

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hodt.report.figures import plt, save_figure
+from hodt.figures import plt, save_figure
 from hodt.train.finetune import validation_score
 
 

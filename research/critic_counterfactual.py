@@ -28,12 +28,12 @@ from pathlib import Path
 
 import torch
 
+from hodt import checkpoint
 from hodt import config as configuration
 from hodt.models.critic import TwinCritics
 from hodt.models.dt_policy import DecisionTransformerPolicy, rollout_threads
+from hodt.models.io import load_policy
 from hodt.scenarios import SCENARIOS
-from hodt import checkpoint
-from hodt.train.pretrain import load_policy
 
 
 def main() -> None:

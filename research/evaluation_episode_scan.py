@@ -15,7 +15,7 @@ import statistics
 from hodt.baselines.power import POWER_METHODS, make_power_policy
 from hodt.config import load
 from hodt.envs.power import PowerEnv
-from hodt.evaluate import rollout
+from hodt.rollout import rollout
 
 
 def per_episode_mean_ms(config, method: str, seed: int, episodes: int) -> list[float]:

@@ -22,10 +22,10 @@ import json
 from pathlib import Path
 
 from hodt import config as configuration
-from hodt.evaluate.held_out import compare, score_baseline, score_run
+from hodt.evaluate.scoring import compare, score_baseline, score_run
+from hodt.models.io import load_policy
 from hodt.report.claims import percent
 from hodt.scenarios import SCENARIOS
-from hodt.train.pretrain import load_policy
 
 
 def main() -> None:

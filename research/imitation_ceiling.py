@@ -31,7 +31,7 @@ import torch.nn.functional as F
 
 from hodt.baselines.policy import act
 from hodt.config import load
-from hodt.evaluate.rollout import delay_stats
+from hodt.evaluate.delays import delay_stats
 from hodt.models.decision_transformer import FeatureScaler
 from hodt.scenarios import SCENARIOS
 

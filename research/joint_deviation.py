@@ -28,8 +28,8 @@ import torch
 
 from hodt import config as configuration
 from hodt.models.dt_policy import DecisionTransformerPolicy, rollout_threads
+from hodt.models.io import load_policy
 from hodt.scenarios import SCENARIOS
-from hodt.train.pretrain import load_policy
 
 
 def main() -> None:

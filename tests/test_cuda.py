@@ -15,7 +15,6 @@ import pytest
 import torch
 
 from hodt.baselines.wmmse import wmmse
-from hodt.config import load
 from hodt.data.dataset import collect, save
 from hodt.envs.beam import BeamEnv
 from hodt.envs.power import PowerEnv
@@ -61,9 +60,9 @@ def play(env, actions):
 
 
 @pytest.mark.parametrize("scenario", ["power", "beam"])
-def test_simulators_agree_with_the_cpu(scenario):
+def test_simulators_agree_with_the_cpu(scenario, tiny_config):
     slots = 40
-    config = load(overrides={"power.rings": 1, "power.traffic.slots": slots, "beam.traffic.slots": slots})
+    config = tiny_config(**{"power.traffic.slots": slots, "beam.traffic.slots": slots})
     make = (lambda device: PowerEnv(config.power, "evaluation", 0, [0, 1], device)) if scenario == "power" \
         else (lambda device: BeamEnv(config.beam, "evaluation", 0, [0, 1], device))
     cpu_env = make("cpu")
@@ -115,16 +114,9 @@ def test_kv_cache_equals_full_context_on_the_device():
             torch.testing.assert_close(step, full, atol=1e-4, rtol=1e-4)
 
 
-def test_pretraining_and_fine_tuning_run_on_the_device(tmp_path):
-    overrides = {
-        "power.rings": 1, "power.traffic.slots": 24, "pretrain.epochs": 1, "pretrain.steps_per_epoch": 3,
-        "pretrain.batch_size": 8, "pretrain.warmup_steps": 1, "model.d_model": 16, "model.n_layer": 1,
-        "model.n_head": 2, "model.context": 4, "finetune.iterations": 2, "finetune.actor_steps": 2,
-        "finetune.batch_size": 4, "finetune.critic_warmup_iterations": 1,
-        "finetune.lambda_rl_ramp_iterations": 1, "finetune.anchor_episodes": 1,
-        "finetune.critic_hidden": 16, "finetune.validation_episodes": 1,
-    }
-    config = load("quick", overrides)
+def test_pretraining_and_fine_tuning_run_on_the_device(tmp_path, tiny_config):
+    config = tiny_config(**{"pretrain.epochs": 1, "pretrain.warmup_steps": 1, "finetune.iterations": 2,
+                            "finetune.lambda_rl_ramp_iterations": 1, "finetune.validation_episodes": 1})
     dataset = tmp_path / "power.h5"
     save(collect(config, SCENARIOS["power"], "wmmse", 2, 0, DEVICE), dataset)
     summary = pretrain(config, dataset, tmp_path / "pretrained", DEVICE)

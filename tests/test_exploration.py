@@ -62,11 +62,17 @@ def test_commitments_last_hold_slots_with_one_action_and_ignore_new_triggers():
                 t += hold
 
 
-def test_no_exploration_at_zero_epsilon_and_switches_change_behaviour():
+def test_no_exploration_at_zero_epsilon():
     actions, exploring = run(process(0.0, 3), 500)
     assert not exploring.any() and not actions.any()
-    _, correlated = run(process(0.05, 3, correlated=True), 3000)
-    _, independent = run(process(0.05, 3, correlated=False), 3000)
-    _, no_hold = run(process(0.05, 1, correlated=True), 3000)
-    assert correlated.float().mean() > 1.5 * independent.float().mean()  # a trigger reaches 3 agents
-    assert correlated.float().mean() > 1.5 * no_hold.float().mean()  # commitments extend in time
+
+
+def test_without_correlation_exactly_the_centres_explore():
+    epsilon, slots = 0.1, 2000
+    actions, exploring = run(process(epsilon, hold=1, correlated=False), slots)
+    replay = torch.Generator().manual_seed(0)  # the same draws, in the same order
+    for t in range(slots):
+        centres = torch.rand(2, K, generator=replay) < epsilon
+        draws = torch.randint(ACTIONS, (2, K), generator=replay)
+        assert torch.equal(exploring[t], centres)  # no neighbor is triggered
+        assert torch.equal(actions[t], torch.where(centres, draws, 0))

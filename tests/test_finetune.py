@@ -10,53 +10,38 @@ import pytest
 import torch
 
 import hodt.train.finetune as finetune_module
+from hodt import checkpoint
 from hodt.cli import main
-from hodt.config import load as load_config
 from hodt.data.dataset import collect, save
 from hodt.data.replay import Episode, ReplayBuffer
 from hodt.envs.seeding import generators
+from hodt.evaluate.scoring import evaluate_model
 from hodt.models.critic import Critic, TwinCritics, polyak_update
+from hodt.models.decision_transformer import DecisionTransformer, DTConfig
+from hodt.models.io import load_policy
 from hodt.scenarios import SCENARIOS
-from hodt.train import checkpoint
-from hodt.train.finetune import finetune
+from hodt.train.finetune import FineTuner, finetune, lambda_rl_at
 from hodt.train.losses import critic_regression, hybrid_actor_loss, td_target
-from hodt.train.pretrain import evaluate_model, load_policy, pretrain
+from hodt.train.pretrain import pretrain
 
-SLOTS = 24
-OVERRIDES = {
-    "power.rings": 1,
-    "power.traffic.slots": SLOTS,
-    "beam.traffic.slots": SLOTS,
-    "pretrain.epochs": 2,
-    "pretrain.steps_per_epoch": 3,
-    "pretrain.batch_size": 8,
-    "pretrain.warmup_steps": 2,
-    "model.d_model": 16,
-    "model.n_layer": 1,
-    "model.n_head": 2,
-    "model.context": 4,
+# what fine-tuning adds to the shared tiny config (tests/conftest.py)
+FINETUNE = {
     "finetune.iterations": 4,
-    "finetune.actor_steps": 2,
-    "finetune.batch_size": 4,
-    "finetune.critic_warmup_iterations": 1,
-    "finetune.lambda_rl_ramp_iterations": 2,
-    "finetune.anchor_episodes": 1,
     "finetune.checkpoint_every": 2,
-    "finetune.critic_hidden": 16,
     "finetune.exploration_epsilon": 0.2,
-    # the kept policy is the last one, so every switch below shows in model.pt; selection has its test
+    # the kept policy is the last one, so that each switch shows in model.pt; selection has its tests
     "finetune.validation_episodes": 1,
     "finetune.select_on_validation": False,
 }
-SETS = [arg for key, value in OVERRIDES.items() for arg in ("--set", f"{key}={value}")]
-
-
-def tiny_config(**extra):
-    return load_config("quick", {**OVERRIDES, **extra})
 
 
 @pytest.fixture(scope="module")
-def pretrained(tmp_path_factory):
+def tiny_config(tiny_config):
+    return tiny_config.but(**FINETUNE)
+
+
+@pytest.fixture(scope="module")
+def pretrained(tmp_path_factory, tiny_config):
     folder = tmp_path_factory.mktemp("pretrained")
     runs = {}
     for scenario, policy in (("power", "itlinq"), ("beam", "max_gain")):
@@ -68,7 +53,7 @@ def pretrained(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def finished(pretrained, tmp_path_factory):
+def finished(pretrained, tmp_path_factory, tiny_config):
     run = tmp_path_factory.mktemp("finetuned") / "a"
     summary = finetune(tiny_config(), run, "cpu", pretrained=pretrained["power"])
     return run, summary
@@ -246,6 +231,7 @@ def test_replay_blocks_are_aligned_to_context_starts():
 # ---- the loop --------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_run_folder_and_metrics(finished):
     run, summary = finished
     for name in (
@@ -274,14 +260,19 @@ def test_run_folder_and_metrics(finished):
         assert key in metrics[0], key
     assert metrics[0]["actor_frozen"] and metrics[0]["ce"] is None  # critic warm-up
     assert [m["lambda_rl"] for m in metrics] == [0.0, 0.5, 1.0, 1.0]
-    assert summary["interaction_episodes"] == 4
+    # one exploratory episode per iteration, and the validation episodes of each of the 4 + 1
+    # policies scored (every iteration's and the last one)
+    validation = 5 * json.loads((run / "config.json").read_text())["config"]["finetune"]["validation_episodes"]
+    assert summary["online_episodes"] == {"exploratory": 4, "validation": validation, "total": 4 + validation}
+    assert summary["interaction_episodes"] == 4 + validation and validation > 0
     assert sorted(p.name for p in (run / "replay").iterdir()) == [f"episode_{i:04d}.pt" for i in range(1, 5)]
     explored = [checkpoint.load(run / "replay" / f"episode_{i:04d}.pt")["explored"] for i in range(1, 5)]
     fractions = [float(e.float().mean()) for e in explored]
     assert fractions == pytest.approx([m["explored_fraction"] for m in metrics])
 
 
-def test_first_evaluation_is_the_pretrained_policy_on_the_common_episode(pretrained, finished):
+@pytest.mark.slow
+def test_first_evaluation_is_the_pretrained_policy_on_the_common_episode(pretrained, finished, tiny_config):
     """The evaluation rows of the batched rollout see no exploration and no other episode."""
     run, _ = finished
     model, state = load_policy(pretrained["power"] / "model.pt")
@@ -291,15 +282,8 @@ def test_first_evaluation_is_the_pretrained_policy_on_the_common_episode(pretrai
     assert first["eval_return"] == pytest.approx(alone["return"], rel=1e-12)
 
 
-def test_saved_policy_is_the_actor_alone(finished):
-    run, _ = finished
-    state = torch.load(run / "model.pt", weights_only=True)
-    assert state["stage"] == "finetuned"
-    model, _ = load_policy(run / "model.pt")
-    assert set(state["state_dict"]) == set(model.state_dict())  # no critic travels with the policy
-
-
-def test_running_max_target_follows_the_exploratory_episodes(pretrained, finished, tmp_path):
+@pytest.mark.slow
+def test_running_max_target_follows_the_exploratory_episodes(pretrained, finished, tmp_path, tiny_config):
     run, summary = finished
     best = summary["initial_target_return"]
     for row in rows(run):
@@ -317,7 +301,7 @@ def test_running_max_target_follows_the_exploratory_episodes(pretrained, finishe
 
 def killed_in_iteration_four(config, run, pretrained_run, monkeypatch) -> None:
     """Fine-tune into ``run`` and interrupt it in iteration 4, after the checkpoint of iteration 2."""
-    real = finetune_module.run_episodes
+    real = finetune_module.rollout
     calls = []
 
     def crash_in_iteration_four(*args, **kwargs):
@@ -326,11 +310,11 @@ def killed_in_iteration_four(config, run, pretrained_run, monkeypatch) -> None:
             raise KeyboardInterrupt
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(finetune_module, "run_episodes", crash_in_iteration_four)
+    monkeypatch.setattr(finetune_module, "rollout", crash_in_iteration_four)
     with pytest.raises(KeyboardInterrupt):
         finetune(config, run, "cpu", pretrained=pretrained_run)
     assert checkpoint.load(run / "checkpoint.pt")["iteration"] == 2  # checkpoint_every = 2
-    monkeypatch.setattr(finetune_module, "run_episodes", real)
+    monkeypatch.setattr(finetune_module, "rollout", real)
 
 
 def killed_in_iteration_four_and_resumed(config, run, pretrained_run, monkeypatch) -> None:
@@ -338,7 +322,8 @@ def killed_in_iteration_four_and_resumed(config, run, pretrained_run, monkeypatc
     finetune(config, run, "cpu", pretrained=pretrained_run, resume=True)
 
 
-def test_resume_after_interruption_is_exact(pretrained, finished, tmp_path, monkeypatch):
+@pytest.mark.slow
+def test_resume_after_interruption_is_exact(pretrained, finished, tmp_path, monkeypatch, tiny_config):
     run_a, _ = finished
     run_b = tmp_path / "b"
     killed_in_iteration_four_and_resumed(tiny_config(), run_b, pretrained["power"], monkeypatch)
@@ -351,9 +336,10 @@ def test_resume_after_interruption_is_exact(pretrained, finished, tmp_path, monk
         assert torch.equal(value, cb["tuner"]["critics"][name]), name
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("select", [True, False])
 def test_a_killed_run_leaves_the_policy_kept_at_its_last_checkpoint(pretrained, tmp_path, monkeypatch,
-                                                                    capsys, select):
+                                                                    capsys, select, tiny_config):
     config = tiny_config(**{"finetune.select_on_validation": select})
     run = tmp_path / "killed"
     killed_in_iteration_four(config, run, pretrained["power"], monkeypatch)
@@ -369,7 +355,10 @@ def test_a_killed_run_leaves_the_policy_kept_at_its_last_checkpoint(pretrained, 
     assert "has not finished" in capsys.readouterr().err
 
 
-def test_resume_after_interruption_with_a_small_replay_buffer_is_exact(pretrained, tmp_path, monkeypatch):
+@pytest.mark.slow
+def test_resume_after_interruption_with_a_small_replay_buffer_is_exact(
+    pretrained, tmp_path, monkeypatch, tiny_config
+):
     # one online episode in replay: iteration 3 drops episode 2 from the buffer, but a run killed in
     # iteration 4 resumes from iteration 2's checkpoint, whose buffer holds it
     config = tiny_config(**{"finetune.replay_episodes": 1})
@@ -382,7 +371,10 @@ def test_resume_after_interruption_with_a_small_replay_buffer_is_exact(pretraine
     assert without_wall_clock(rows(run_a)) == without_wall_clock(rows(run_b))
 
 
-def test_a_finished_run_extended_with_more_iterations_equals_the_longer_run(pretrained, finished, tmp_path):
+@pytest.mark.slow
+def test_a_finished_run_extended_with_more_iterations_equals_the_longer_run(
+    pretrained, finished, tmp_path, tiny_config
+):
     run_a, _ = finished  # 4 iterations
     run_b = tmp_path / "short"
     finetune(tiny_config(**{"finetune.iterations": 2}), run_b, "cpu", pretrained=pretrained["power"])
@@ -397,7 +389,8 @@ def test_a_finished_run_extended_with_more_iterations_equals_the_longer_run(pret
     assert json.loads((run_b / "config.json").read_text())["config"]["finetune"]["iterations"] == 4
 
 
-def test_resume_with_another_config_is_refused(pretrained, finished):
+@pytest.mark.slow
+def test_resume_with_another_config_is_refused(pretrained, finished, tiny_config):
     run, _ = finished
     with pytest.raises(Exception, match="different config"):
         finetune(
@@ -409,37 +402,13 @@ def test_resume_with_another_config_is_refused(pretrained, finished):
         )
 
 
-SWITCHES = {
-    "finetune.neighbor_actions": False,
-    "finetune.twin_critics": False,
-    "finetune.polyak": 1.0,
-    "finetune.critic_warmup_iterations": 0,
-    "finetune.lambda_rl_ramp_iterations": 0,
-    "finetune.anchor_episodes": 0,
-    "finetune.return_weighted": False,
-    "finetune.exploration_hold_slots": 1,
-    "finetune.exploration_correlated": False,
-    "finetune.lambda_rl": 0.0,
-    "finetune.lambda_entropy": 0.0,
-    "finetune.exploration_epsilon": 0.0,
-    "finetune.imitate_exploration": True,
-    "finetune.lambda_kl": 1.0,
-    "finetune.critic_reward_scope": "team",
-}
-
-
-@pytest.mark.parametrize("field", sorted(SWITCHES))
-def test_every_ablation_switch_changes_the_result(pretrained, finished, tmp_path, field):
-    run, _ = finished
-    other = tmp_path / "ablation"
-    finetune(tiny_config(**{field: SWITCHES[field]}), other, "cpu", pretrained=pretrained["power"])
-    a, b = actor_weights(run), actor_weights(other)
-    assert any(not torch.equal(a[name], b[name]) for name in a), f"{field} changed nothing"
-
-
+@pytest.mark.slow
 @pytest.mark.parametrize("criterion", ["mean", "relative"])
-def test_selection_keeps_the_policy_with_the_best_validation_score(pretrained, tmp_path, criterion):
-    from hodt.train.finetune import _validation_returns, validation_score
+def test_selection_keeps_the_policy_with_the_best_validation_score(
+    pretrained, tmp_path, criterion, tiny_config
+):
+    from hodt.evaluate.scoring import validation_returns
+    from hodt.train.finetune import validation_score
 
     run = tmp_path / "selected"
     config = tiny_config(**{"finetune.select_on_validation": True, "finetune.validation_episodes": 2,
@@ -464,7 +433,7 @@ def test_selection_keeps_the_policy_with_the_best_validation_score(pretrained, t
     again = evaluate_model(model, config, "power", state["target_return"], "cpu")
     assert again["mean_ms"] == pytest.approx(summary["final"]["mean_ms"], rel=1e-9)
     keys = [("validation", 0, j) for j in range(2)]
-    returns = _validation_returns(model, config, "power", state["target_return"], keys, "cpu")
+    returns = validation_returns(model, config, "power", state["target_return"], keys, "cpu")
     score = validation_score(returns, reference, criterion)
     assert score == pytest.approx(selected["validation_score"], rel=1e-9)
     if selected["policy_iteration"] == 0:  # nothing beat the pretrained policy: it is kept unchanged
@@ -486,8 +455,11 @@ def _reference_matches_actor(tuner) -> bool:
     return all(torch.equal(actor[name], reference[name]) for name in actor)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("reference", ["initial", "selected"])
-def test_the_kl_trust_region_is_centred_where_kl_reference_says(pretrained, tmp_path, monkeypatch, reference):
+def test_the_kl_trust_region_is_centred_where_kl_reference_says(
+    pretrained, tmp_path, monkeypatch, reference, tiny_config
+):
     # every policy scores higher than the one before, so validation selects each in turn
     scores = iter(range(1000))
     monkeypatch.setattr(finetune_module, "validation_score", lambda *args: float(next(scores)))
@@ -510,7 +482,8 @@ def test_the_kl_trust_region_is_centred_where_kl_reference_says(pretrained, tmp_
         assert centred == [True] + [False] * 5
 
 
-def test_resume_rebuilds_the_selected_kl_reference(pretrained, tmp_path, monkeypatch):
+@pytest.mark.slow
+def test_resume_rebuilds_the_selected_kl_reference(pretrained, tmp_path, monkeypatch, tiny_config):
     # validation prefers the policy after iteration 1 to every later one, so the reference a resumed
     # run needs in iterations 3 and 4 is the one the checkpoint of iteration 2 stores
     by_returns: dict = {}
@@ -549,7 +522,10 @@ def test_relative_validation_score_weighs_every_episode_alike():
     assert validation_score(lighter_heavy, reference, "relative") == pytest.approx(-0.95)
 
 
-def test_a_selected_kl_reference_without_a_trust_region_changes_nothing(pretrained, finished, tmp_path):
+@pytest.mark.slow
+def test_a_selected_kl_reference_without_a_trust_region_changes_nothing(
+    pretrained, finished, tmp_path, tiny_config
+):
     # power's scenario default is kl_reference = selected; turning the trust region off must still run
     run, _ = finished  # lambda_kl = 0, kl_reference = initial
     other = tmp_path / "selected"
@@ -559,10 +535,11 @@ def test_a_selected_kl_reference_without_a_trust_region_changes_nothing(pretrain
     assert all(torch.equal(a[name], b[name]) for name in a)
 
 
-def test_validation_episodes_only_watch_training(pretrained, finished, tmp_path):
+@pytest.mark.slow
+def test_validation_episodes_only_watch_training(pretrained, finished, tmp_path, tiny_config):
     """More validation episodes change which policy is kept, never the training itself: the
-    exploration, evaluation and updates of every iteration stay the same (session 14 compares the
-    two selection rules on one trajectory this way)."""
+    exploration, evaluation and updates of every iteration stay the same, so that two selection
+    rules can be compared on one trajectory."""
     run, _ = finished
     watched = tmp_path / "three_validation_episodes"
     config = tiny_config(**{"finetune.validation_episodes": 3})
@@ -576,16 +553,17 @@ def test_validation_episodes_only_watch_training(pretrained, finished, tmp_path)
             assert three[key] == one[key], key
 
 
-def test_selection_without_validation_episodes_is_refused():
+def test_selection_without_validation_episodes_is_refused(tiny_config):
     with pytest.raises(Exception, match="validation_episodes"):
         tiny_config(**{"finetune.select_on_validation": True, "finetune.validation_episodes": 0})
 
 
-def test_beam_finetuning_and_training_from_scratch(pretrained, tmp_path):
+@pytest.mark.slow
+def test_beam_finetuning_and_training_from_scratch(pretrained, tmp_path, tiny_config):
     beam = finetune(tiny_config(), tmp_path / "beam", "cpu", pretrained=pretrained["beam"])
     assert beam["scenario"] == "beam" and beam["final"]["delivered"] > 0
     scratch = finetune(tiny_config(), tmp_path / "scratch", "cpu", scratch_scenario="power")
-    assert scratch["stage"] == "scratch" and scratch["interaction_episodes"] == 5
+    assert scratch["stage"] == "scratch" and scratch["online_episodes"]["exploratory"] == 5
     assert (tmp_path / "scratch" / "replay" / "episode_0000.pt").is_file()
 
 
@@ -614,6 +592,166 @@ def test_mixed_batch_episode_draws_what_it_draws_alone():
     assert torch.equal(torch.randn(5, generator=mixed[1]), torch.randn(5, generator=alone[0]))
 
 
+# ---- each switch's own effect ----------------------------------------------------------------
+
+ACTIONS, NEIGHBORS = 4, 2
+
+
+def toy_tuner(tiny_config, **switches) -> FineTuner:
+    """A FineTuner of a tiny random transformer; the same weights for the same switches."""
+    torch.manual_seed(0)
+    model = DecisionTransformer(DTConfig(num_actions=ACTIONS, own_features=3, shared_features=2,
+                                         max_neighbors=NEIGHBORS, context=4, max_slots=8, d_model=16,
+                                         n_layer=1, n_head=2, dropout=0.0))
+    return FineTuner(model, tiny_config(**switches))
+
+
+def toy_batch(tuner, seed=0, explored=False, size=8, T=8, K=3):
+    """A batch of one random episode of K agents on a ring, every action exploratory or none."""
+    g = torch.Generator().manual_seed(seed)
+    ring = torch.stack([(torch.arange(K) - 1) % K, (torch.arange(K) + 1) % K], dim=-1)
+    episode = Episode(
+        x=torch.randn(T, K, tuner.actor.config.x_dim, generator=g),
+        returns=torch.randn(T, K, generator=g),
+        actions=torch.randint(ACTIONS, (T, K), generator=g),
+        rewards=torch.randn(T, K, generator=g),
+        neighbor_index=ring,
+        neighbor_mask=torch.ones(K, NEIGHBORS, dtype=torch.bool),
+        episode_return=0.0,
+        explored=torch.full((T, K), explored),
+    )
+    replay = ReplayBuffer(context=4, capacity=1, anchor_fraction=0.0, return_weighted=False, temperature=1.0)
+    replay.add(episode)
+    return replay.sample(size, g)
+
+
+def weights(module) -> dict:
+    return {name: value.detach().clone() for name, value in module.state_dict().items()}
+
+
+def same(a: dict, b: dict) -> bool:
+    return a.keys() == b.keys() and all(torch.equal(a[name], b[name]) for name in a)
+
+
+def critic_inputs(batch):
+    mask = batch.neighbor_mask[:, None].expand_as(batch.neighbor_actions)
+    return batch.x, batch.neighbor_actions, mask
+
+
+def test_kl_is_zero_at_lambda_kl_zero_and_positive_once_the_actor_moved(tiny_config):
+    fast = {"finetune.actor_learning_rate": 1e-2}  # so that a few steps move the actor visibly
+    off = toy_tuner(tiny_config, **fast, **{"finetune.lambda_kl": 0.0})
+    on = toy_tuner(tiny_config, **fast, **{"finetune.lambda_kl": 1.0})
+    batch = toy_batch(on)
+    assert off.reference_actor is None
+    off_kl = [off.actor_step(batch, 0.0)["kl"] for _ in range(3)]
+    on_kl = [on.actor_step(batch, 0.0)["kl"] for _ in range(3)]
+    assert off_kl == [0.0] * 3
+    assert on_kl[0] == pytest.approx(0.0, abs=1e-7)  # the actor starts at the reference
+    assert on_kl[-1] > 1e-4
+
+
+def test_one_critic_without_twin_critics(tiny_config):
+    single = toy_tuner(tiny_config, **{"finetune.twin_critics": False})
+    twin = toy_tuner(tiny_config, **{"finetune.twin_critics": True})
+    assert len(single.critics.online) == len(single.critics.target) == 1
+    assert len(twin.critics.online) == len(twin.critics.target) == 2
+    inputs = critic_inputs(toy_batch(single))
+    # the bootstrap is the one target critic's value, and the twins' minimum with two
+    assert torch.equal(single.critics.target_minimum(*inputs), single.critics.target[0](*inputs))
+    both = torch.stack([critic(*inputs) for critic in twin.critics.target])
+    assert torch.equal(twin.critics.target_minimum(*inputs), both.amin(0))
+    assert not torch.equal(both[0], both[1])
+
+
+@pytest.mark.parametrize("reads", [True, False])
+def test_the_critic_reads_neighbor_actions_only_with_neighbor_actions(tiny_config, reads):
+    tuner = toy_tuner(tiny_config, **{"finetune.neighbor_actions": reads})
+    x, neighbor_actions, mask = critic_inputs(toy_batch(tuner))
+    other = (neighbor_actions + 1) % ACTIONS  # every neighbor plays another action
+    for critic in tuner.critics.online:
+        assert torch.equal(critic(x, neighbor_actions, mask), critic(x, other, mask)) != reads
+
+
+def test_cross_entropy_leaves_exploratory_actions_out_unless_imitate_exploration(tiny_config):
+    left_out = toy_tuner(tiny_config, **{"finetune.imitate_exploration": False})
+    imitated = toy_tuner(tiny_config, **{"finetune.imitate_exploration": True})
+    batch = toy_batch(left_out, explored=True)  # every action of the batch is exploratory
+    assert left_out.actor_step(batch, 0.0)["ce"] == 0.0
+    assert imitated.actor_step(batch, 0.0)["ce"] > 0.0
+
+
+@pytest.mark.parametrize("lambda_rl", [0.0, 1.0])
+def test_the_critic_reaches_the_actor_only_through_lambda_rl(tiny_config, lambda_rl):
+    a, b = toy_tuner(tiny_config), toy_tuner(tiny_config)
+    with torch.no_grad():  # b's critics are another function altogether
+        for parameter in b.critics.online.parameters():
+            parameter.normal_()
+    batch = toy_batch(a)
+    info = a.actor_step(batch, lambda_rl)
+    b.actor_step(batch, lambda_rl)
+    assert same(weights(a.actor), weights(b.actor)) == (lambda_rl == 0.0)
+    assert (info["sigma_a"] > 0) == (lambda_rl > 0)
+
+
+@pytest.mark.parametrize("polyak", [1.0, 0.01])
+def test_polyak_one_makes_the_targets_copies_of_the_online_networks(tiny_config, polyak):
+    tuner = toy_tuner(tiny_config, **{"finetune.polyak": polyak})
+    batch = toy_batch(tuner)
+    tuner.critic_step(batch)
+    tuner.actor_step(batch, 1.0)
+    copies = same(weights(tuner.critics.target), weights(tuner.critics.online))
+    assert copies == same(weights(tuner.target_actor), weights(tuner.actor)) == (polyak == 1.0)
+
+
+def test_lambda_rl_is_zero_in_the_critic_warm_up_then_ramps_linearly(tiny_config):
+    ramp = {"finetune.lambda_rl": 6.0, "finetune.critic_warmup_iterations": 2}
+    f = tiny_config(**ramp, **{"finetune.lambda_rl_ramp_iterations": 4}).finetune
+    assert [lambda_rl_at(f, i) for i in range(1, 9)] == [0.0, 0.0, 1.5, 3.0, 4.5, 6.0, 6.0, 6.0]
+    f = tiny_config(**ramp, **{"finetune.lambda_rl_ramp_iterations": 0}).finetune
+    assert [lambda_rl_at(f, i) for i in range(1, 5)] == [0.0, 0.0, 6.0, 6.0]
+
+
+@pytest.mark.slow
+def test_the_actor_is_frozen_during_the_critic_warm_up(pretrained, finished, tmp_path, tiny_config):
+    run = tmp_path / "warm_up_only"
+    config = tiny_config(**{"finetune.iterations": 2, "finetune.critic_warmup_iterations": 2})
+    finetune(config, run, "cpu", pretrained=pretrained["power"])
+    start = torch.load(pretrained["power"] / "model.pt", weights_only=True)["state_dict"]
+    assert same(actor_weights(run), start)  # model.pt is the last actor (select_on_validation off)
+    assert all(row["actor_frozen"] and row["ce"] is None and row["critic_loss"] for row in rows(run))
+    assert not same(actor_weights(finished[0]), start)  # one warm-up iteration of four: it moved
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("anchors", [0, 1])
+def test_batches_hold_anchor_episodes_only_with_anchor_episodes(
+    pretrained, tmp_path, monkeypatch, tiny_config, anchors
+):
+    real = ReplayBuffer.sample
+    drawn = []
+
+    def spy(self, batch, generator):
+        sample = real(self, batch, generator)
+        drawn.append(int(sample.anchor.sum()))
+        return sample
+
+    monkeypatch.setattr(ReplayBuffer, "sample", spy)
+    config = tiny_config(**{"finetune.anchor_episodes": anchors, "finetune.anchor_fraction": 0.5})
+    finetune(config, tmp_path / "run", "cpu", pretrained=pretrained["power"])
+    assert drawn and set(drawn) == {config.finetune.batch_size // 2 if anchors else 0}
+
+
+@pytest.mark.slow
+def test_no_exploratory_action_at_exploration_epsilon_zero(pretrained, finished, tmp_path, tiny_config):
+    run = tmp_path / "greedy"
+    finetune(tiny_config(**{"finetune.exploration_epsilon": 0.0}), run, "cpu", pretrained=pretrained["power"])
+    for folder, explores in ((run, False), (finished[0], True)):  # the fixture's run explores at 0.2
+        played = [checkpoint.load(folder / "replay" / f"episode_{i:04d}.pt")["explored"] for i in range(1, 5)]
+        assert any(bool(flags.any()) for flags in played) == explores
+        assert any(row["explored_fraction"] > 0 for row in rows(folder)) == explores
+
+
 # ---- CLI -------------------------------------------------------------------------------------
 
 
@@ -636,18 +774,23 @@ def test_cli_from_a_folder_without_a_model_exits_2(tmp_path, capsys):
     one_error_line(capsys, "no model.pt")
 
 
-def test_cli_used_folder_and_missing_checkpoint_exit_2(pretrained, finished, tmp_path, capsys):
+@pytest.mark.slow
+def test_cli_used_folder_and_missing_checkpoint_exit_2(pretrained, finished, tmp_path, capsys, tiny_config):
     run, _ = finished
-    args = ["finetune", "--from", str(pretrained["power"]), "--preset", "quick", *SETS]
+    # --from brings the network and the scenario; the user's fields are fine-tuning's
+    args = ["finetune", "--from", str(pretrained["power"]), "--preset", "quick",
+            *tiny_config.sets("finetune")]
     assert main([*args, "--out", str(run)]) == 2
     one_error_line(capsys, "already holds a run")
     assert main([*args, "--out", str(tmp_path / "empty"), "--resume"]) == 2
     one_error_line(capsys, "no checkpoint")
 
 
-def test_cli_finetune_then_evaluate(pretrained, tmp_path, capsys):
+@pytest.mark.slow
+def test_cli_finetune_then_evaluate(pretrained, tmp_path, capsys, tiny_config):
     run = tmp_path / "cli"
-    args = ["finetune", "--from", str(pretrained["beam"]), "--out", str(run), "--preset", "quick", *SETS]
+    args = ["finetune", "--from", str(pretrained["beam"]), "--out", str(run), "--preset", "quick",
+            *tiny_config.sets("finetune")]
     assert main(args) == 0
     assert main(["evaluate", "--run", str(run)]) == 0
     resolved = json.loads((run / "config.json").read_text())["config"]["finetune"]
@@ -660,14 +803,14 @@ def test_cli_finetune_then_evaluate(pretrained, tmp_path, capsys):
     )
 
 
-def test_held_out_diagnostic_scores_every_method_on_the_same_episodes(
-    pretrained, finished, capsys, monkeypatch
-):
+@pytest.mark.slow
+def test_held_out_study_scores_every_method_on_the_same_episodes(
+    pretrained, finished, capsys, monkeypatch, tiny_config):
     import runpy
     import sys
     from pathlib import Path
 
-    script = Path(__file__).parents[1] / "diagnostics" / "held_out_episodes.py"
+    script = Path(__file__).parents[1] / "research" / "held_out_episodes.py"
     run, _ = finished
     argv = [str(script), "--seed", "7", "--episodes", "3", "--run", f"pt={pretrained['power']}",
             "--run", f"again={pretrained['power']}", "--run", f"ft={run}", "--baselines", "full_power"]
@@ -684,14 +827,15 @@ def test_held_out_diagnostic_scores_every_method_on_the_same_episodes(
     assert all(len(row["episodes"]) == 3 for row in methods.values())
 
 
-def test_held_out_diagnostic_refuses_an_unfinished_run_before_scoring_any(
+@pytest.mark.slow
+def test_held_out_study_refuses_an_unfinished_run_before_scoring_any(
     pretrained, tmp_path, capsys, monkeypatch
 ):
     import runpy
     import sys
     from pathlib import Path
 
-    script = Path(__file__).parents[1] / "diagnostics" / "held_out_episodes.py"
+    script = Path(__file__).parents[1] / "research" / "held_out_episodes.py"
     argv = [str(script), "--run", f"pt={pretrained['power']}", "--run", f"unfinished={tmp_path}"]
     monkeypatch.setattr(sys, "argv", argv)
     with pytest.raises(SystemExit) as stop:
@@ -702,12 +846,13 @@ def test_held_out_diagnostic_refuses_an_unfinished_run_before_scoring_any(
     assert last_line.endswith(expected)
 
 
-def test_compare_runs_diagnostic_draws_and_tabulates_every_run(finished, tmp_path, capsys, monkeypatch):
+@pytest.mark.slow
+def test_compare_runs_study_draws_and_tabulates_every_run(finished, tmp_path, capsys, monkeypatch):
     import runpy
     import sys
     from pathlib import Path
 
-    script = Path(__file__).parents[1] / "diagnostics" / "compare_runs.py"
+    script = Path(__file__).parents[1] / "research" / "compare_runs.py"
     run, summary = finished
     figure = tmp_path / "compare.png"
     argv = [str(script), "--out", str(figure), "--window", "2", "--run", f"a={run}", "--run", f"b={run}"]
@@ -736,14 +881,15 @@ def test_compare_runs_diagnostic_draws_and_tabulates_every_run(finished, tmp_pat
     assert rolled.tolist() == [3.0, 2.0, 1.0, 5.0]
 
 
-def test_joint_deviation_diagnostic_matches_a_rollout_of_its_own(pretrained, capsys, monkeypatch):
+@pytest.mark.slow
+def test_joint_deviation_study_matches_a_rollout_of_its_own(pretrained, capsys, monkeypatch, tiny_config):
     import runpy
     import sys
     from pathlib import Path
 
     from hodt.models.dt_policy import DecisionTransformerPolicy
 
-    script = Path(__file__).parents[1] / "diagnostics" / "joint_deviation.py"
+    script = Path(__file__).parents[1] / "research" / "joint_deviation.py"
     run, t0s, horizon = pretrained["power"], (2, 6, 10, 14), 4
     argv = [str(script), "--run", str(run), "--slots", ",".join(map(str, t0s)), "--horizon", str(horizon),
             "--episode", "1"]

@@ -10,32 +10,30 @@ import pytest
 
 from hodt import config as configuration
 from hodt.data.dataset import collect, load, save
+from hodt.evaluate.scoring import evaluate_model
+from hodt.models.io import load_policy
 from hodt.scenarios import SCENARIOS
 from hodt.train.finetune import finetune
-from hodt.train.pretrain import evaluate_model, load_policy, pretrain
+from hodt.train.pretrain import pretrain
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
 import channel_selection  # noqa: E402
 
-TINY = {
-    "channel.links": 4, "channel.traffic.slots": 24, "pretrain.epochs": 2, "pretrain.steps_per_epoch": 3,
-    "pretrain.batch_size": 8, "pretrain.warmup_steps": 2, "model.d_model": 16, "model.n_layer": 1,
-    "model.n_head": 2, "model.context": 4, "finetune.iterations": 3, "finetune.actor_steps": 2,
-    "finetune.batch_size": 4, "finetune.critic_warmup_iterations": 1, "finetune.anchor_episodes": 1,
-    "finetune.critic_hidden": 16,
-}
+CHANNEL = {"channel.links": 4, "channel.traffic.slots": 24}
 
 
 @pytest.fixture
-def channel_config():
+def channel_config(tiny_config):
+    """The channel scenario's registered config, shrunk like every other scenario's in the tests."""
     config = channel_selection.register()
-    for key, value in TINY.items():
+    for key, value in {**tiny_config.overrides, **CHANNEL}.items():
         config = configuration.override(config, key, value)
     configuration.validate(config)
     yield config
     del SCENARIOS["channel"]
 
 
+@pytest.mark.slow
 def test_collect_pretrain_finetune_evaluate(channel_config, tmp_path):
     scenario = SCENARIOS["channel"]
     save(collect(channel_config, scenario, "round_robin", 2, 0, "cpu"), tmp_path / "rr.h5")

@@ -7,26 +7,30 @@ import pytest
 import torch
 from pettingzoo.test import parallel_api_test
 
-from hodt.config import load as load_config
-from hodt.envs.pettingzoo import parallel_env
+from hodt.adapters.pettingzoo import parallel_env
 from hodt.errors import UserError
 from hodt.scenarios import SCENARIOS
 
-CONFIG = load_config("quick", {"power.rings": 1, "power.traffic.slots": 30, "beam.traffic.slots": 30})
+SLOTS = {"power.traffic.slots": 30, "beam.traffic.slots": 30}  # past the 24 slots of the tiny config
+
+
+@pytest.fixture(scope="module")
+def config(tiny_config):
+    return tiny_config(**SLOTS)
 
 
 @pytest.mark.parametrize("scenario", ["power", "beam"])
-def test_parallel_api_test(scenario):
-    parallel_api_test(parallel_env(scenario, CONFIG, seed=1), num_cycles=40)
+def test_parallel_api_test(scenario, config):
+    parallel_api_test(parallel_env(scenario, config, seed=1), num_cycles=40)
 
 
-def test_rewards_and_observations_equal_the_batched_simulator():
-    adapter = parallel_env("power", CONFIG, seed=2)
+def test_rewards_and_observations_equal_the_batched_simulator(config):
+    adapter = parallel_env("power", config, seed=2)
     observations, _ = adapter.reset(seed=2)
-    env = SCENARIOS["power"].make_env(CONFIG, "exploration", 2, [0], "cpu")
+    env = SCENARIOS["power"].make_env(config, "exploration", 2, [0], "cpu")
     observation = env.reset()
     rng = np.random.default_rng(0)
-    for _ in range(CONFIG.power.traffic.slots - 1):
+    for _ in range(config.power.traffic.slots - 1):
         own = torch.stack(
             [torch.from_numpy(observations[a][: observation.own.shape[-1]]) for a in adapter.agents]
         )
@@ -42,8 +46,8 @@ def test_rewards_and_observations_equal_the_batched_simulator():
     assert all(truncations.values()) and adapter.agents == []
 
 
-def test_bad_actions_are_refused():
-    adapter = parallel_env("beam", CONFIG)
+def test_bad_actions_are_refused(config):
+    adapter = parallel_env("beam", config)
     adapter.reset(seed=0)
     with pytest.raises(UserError, match="missing"):
         adapter.step({})

@@ -9,33 +9,28 @@ import torch
 
 import hodt.train.pretrain as pretrain_module
 from hodt.cli import main
-from hodt.config import load as load_config
 from hodt.data.dataset import collect, save
 from hodt.errors import UserError
+from hodt.evaluate.scoring import evaluate_model
 from hodt.models.decision_transformer import DecisionTransformer
+from hodt.models.io import load_policy
 from hodt.scenarios import SCENARIOS
-from hodt.train.pretrain import evaluate_model, load_policy, pretrain
+from hodt.train.pretrain import pretrain
 
-SLOTS = 24
-# the same overrides as a dict (library) and as --set flags (CLI); the dataset fixes the scenario
-OVERRIDES = {
-    "power.rings": 1, "power.traffic.slots": SLOTS, "beam.traffic.slots": SLOTS,
-    "pretrain.epochs": 3, "pretrain.steps_per_epoch": 3, "pretrain.batch_size": 8,
-    "pretrain.warmup_steps": 2, "model.d_model": 16, "model.n_layer": 1, "model.n_head": 2,
-    "model.context": 4,
-}
-SETS = [arg for key, value in OVERRIDES.items() for arg in ("--set", f"{key}={value}")]
+SLOTS = 24  # the tiny config's episode length (tests/conftest.py)
 RUN_FILES = (
     "config.json", "metrics.jsonl", "checkpoint.pt", "model.pt", "learning_curve.png", "summary.json",
 )
 
 
-def tiny_config(**extra):
-    return load_config("quick", {**OVERRIDES, **extra})
+@pytest.fixture(scope="module")
+def tiny_config(tiny_config):
+    """Three epochs, so that a run killed after the second still has one to go."""
+    return tiny_config.but(**{"pretrain.epochs": 3})
 
 
 @pytest.fixture(scope="module")
-def datasets(tmp_path_factory):
+def datasets(tmp_path_factory, tiny_config):
     folder = tmp_path_factory.mktemp("datasets")
     config = tiny_config()
     paths = {}
@@ -46,7 +41,7 @@ def datasets(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def finished_run(datasets, tmp_path_factory):
+def finished_run(datasets, tmp_path_factory, tiny_config):
     """Run A: three epochs, uninterrupted."""
     run = tmp_path_factory.mktemp("runs") / "a"
     summary = pretrain(tiny_config(), datasets["power"], run, "cpu")
@@ -99,7 +94,7 @@ def test_checkpoints_load_with_weights_only(finished_run):
     assert not torch.equal(model.scaler.own_scale, torch.ones_like(model.scaler.own_scale))
 
 
-def test_evaluation_cached_equals_full_recompute(finished_run):
+def test_evaluation_cached_equals_full_recompute(finished_run, tiny_config):
     run, summary = finished_run
     model, meta = load_policy(run / "model.pt")
     config = pretrain_module.scenario_config(pretrain_module.load_dataset(json.loads(
@@ -110,7 +105,7 @@ def test_evaluation_cached_equals_full_recompute(finished_run):
     assert cached["return"] == pytest.approx(summary["final"]["eval_return"])
 
 
-def test_resume_after_interruption_is_exact(datasets, finished_run, tmp_path, monkeypatch):
+def test_resume_after_interruption_is_exact(datasets, finished_run, tmp_path, monkeypatch, tiny_config):
     run_a, _ = finished_run
     run_b = tmp_path / "b"
     real = pretrain_module.evaluate_model
@@ -143,7 +138,7 @@ def test_resume_after_interruption_is_exact(datasets, finished_run, tmp_path, mo
     assert ca["scheduler"] == cb["scheduler"]
 
 
-def test_resume_of_a_finished_run_changes_nothing(datasets, finished_run):
+def test_resume_of_a_finished_run_changes_nothing(datasets, finished_run, tiny_config):
     run, summary = finished_run
     before = metrics_of(run)
     weights = torch.load(run / "model.pt", weights_only=True)["state_dict"]
@@ -154,19 +149,19 @@ def test_resume_of_a_finished_run_changes_nothing(datasets, finished_run):
     assert all(torch.equal(weights[name], after[name]) for name in weights)
 
 
-def test_resume_with_another_config_is_refused(datasets, finished_run):
+def test_resume_with_another_config_is_refused(datasets, finished_run, tiny_config):
     run, _ = finished_run
     with pytest.raises(UserError, match="different config"):
         pretrain(tiny_config(**{"pretrain.learning_rate": 1e-3}), datasets["power"], run, "cpu", resume=True)
 
 
-def test_resume_ignores_settings_of_later_stages(datasets, finished_run):
+def test_resume_ignores_settings_of_later_stages(datasets, finished_run, tiny_config):
     run, summary = finished_run
     again = pretrain(tiny_config(**{"finetune.lambda_rl": 0.5}), datasets["power"], run, "cpu", resume=True)
     assert again["final"] == summary["final"]
 
 
-def test_beam_pretraining(datasets, tmp_path):
+def test_beam_pretraining(datasets, tmp_path, tiny_config):
     run = tmp_path / "beam"
     summary = pretrain(tiny_config(**{"pretrain.epochs": 1}), datasets["beam"], run, "cpu")
     assert summary["scenario"] == "beam" and summary["dataset_policy"] == "max_gain"
@@ -187,37 +182,37 @@ def one_error_line(capsys, needle):
     assert "Traceback" not in captured.err
 
 
-def test_cli_resume_without_checkpoint_exits_2(datasets, tmp_path, capsys):
+def test_cli_resume_without_checkpoint_exits_2(datasets, tmp_path, capsys, tiny_config):
     run = tmp_path / "fresh"
     code = main(["pretrain", "--dataset", str(datasets["power"]), "--out", str(run), "--resume",
-                 "--preset", "quick", *SETS])
+                 "--preset", "quick", *tiny_config.sets()])
     assert code == 2
     one_error_line(capsys, "--resume")
     assert not run.exists()
 
 
-def test_cli_second_run_into_a_used_folder_exits_2(datasets, finished_run, capsys):
+def test_cli_second_run_into_a_used_folder_exits_2(datasets, finished_run, capsys, tiny_config):
     run, _ = finished_run
     before = {name: (run / name).read_bytes() for name in ("metrics.jsonl", "model.pt", "summary.json")}
     code = main(["pretrain", "--dataset", str(datasets["power"]), "--out", str(run), "--preset", "quick",
-                 *SETS])
+                 *tiny_config.sets()])
     assert code == 2
     one_error_line(capsys, "--resume")
     assert {name: (run / name).read_bytes() for name in before} == before
 
 
-def test_cli_missing_dataset_exits_2(tmp_path, capsys):
+def test_cli_missing_dataset_exits_2(tmp_path, capsys, tiny_config):
     code = main(["pretrain", "--dataset", str(tmp_path / "nope.h5"), "--out", str(tmp_path / "r"), "--preset",
-                 "quick", *SETS])
+                 "quick", *tiny_config.sets()])
     assert code == 2
     one_error_line(capsys, "nope.h5")
     assert not (tmp_path / "r").exists()
 
 
-def test_cli_pretrain_then_evaluate(datasets, tmp_path, capsys):
+def test_cli_pretrain_then_evaluate(datasets, tmp_path, capsys, tiny_config):
     run = tmp_path / "cli"
     code = main(["pretrain", "--dataset", str(datasets["power"]), "--out", str(run), "--preset", "quick",
-                 *SETS, "--set", "pretrain.epochs=1"])
+                 *tiny_config.sets(), "--set", "pretrain.epochs=1"])
     captured = capsys.readouterr()
     assert code == 0, captured.err
     for name in RUN_FILES:
@@ -256,19 +251,19 @@ def test_cli_evaluate_without_a_run_exits_2(tmp_path, capsys):
 # --- known bugs ------------------------------------------------------------------------------------------
 
 
-def test_cli_pretrain_when_nothing_is_delivered(tmp_path, capsys):
+def test_cli_pretrain_when_nothing_is_delivered(tmp_path, capsys, tiny_config):
     config = tiny_config(**{"power.traffic.packet_bits": 1e9, "power.traffic.slots": 8})
     path = tmp_path / "heavy.h5"
     save(collect(config, SCENARIOS["power"], "full_power", 1, 0, "cpu"), path)
     run = tmp_path / "run"
-    code = main(["pretrain", "--dataset", str(path), "--out", str(run), "--preset", "quick", *SETS,
-                 "--set", "pretrain.epochs=1"])
+    code = main(["pretrain", "--dataset", str(path), "--out", str(run), "--preset", "quick",
+                 *tiny_config.sets(), "--set", "pretrain.epochs=1"])
     capsys.readouterr()
     assert json.loads((run / "summary.json").read_text())["final"]["eval_mean_delay_ms"] is None
     assert code == 0
 
 
-def test_resume_with_another_dataset_is_refused(datasets, tmp_path):
+def test_resume_with_another_dataset_is_refused(datasets, tmp_path, tiny_config):
     run = tmp_path / "run"
     pretrain(tiny_config(**{"pretrain.epochs": 1}), datasets["power"], run, "cpu")
     other = tmp_path / "other.h5"

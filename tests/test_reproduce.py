@@ -8,31 +8,13 @@ import pytest
 
 import hodt.reproduce.pipeline as pipeline
 from hodt.cli import main
-from hodt.config import load as load_config
 from hodt.errors import UserError
 from hodt.report.claims import CLAIMS, PAPER_TABLES, check_claims
 from hodt.reproduce.pipeline import reproduce
 from hodt.reproduce.sweep import aggregate, interval
 
-TINY = {
-    "power.rings": 1,
-    "power.traffic.slots": 24,
-    "beam.traffic.slots": 24,
-    "pretrain.epochs": 2,
-    "pretrain.steps_per_epoch": 3,
-    "pretrain.batch_size": 8,
-    "pretrain.warmup_steps": 2,
-    "model.d_model": 16,
-    "model.n_layer": 1,
-    "model.n_head": 2,
-    "model.context": 4,
-    "finetune.iterations": 3,
-    "finetune.actor_steps": 2,
-    "finetune.batch_size": 4,
-    "finetune.critic_warmup_iterations": 1,
-    "finetune.lambda_rl_ramp_iterations": 2,
-    "finetune.anchor_episodes": 1,
-    "finetune.critic_hidden": 16,
+# what the reproduction adds to the shared tiny config: a few episodes per dataset, short baselines
+REPRODUCE = {
     "reproduce.power_episodes": 2,
     "reproduce.beam_episodes": 2,
     "baselines.wmmse_max_iters": 10,
@@ -51,16 +33,18 @@ STAGES = [
 ]
 
 
-def tiny(**extra):
-    return load_config("quick", {**TINY, **extra})
+@pytest.fixture(scope="module")
+def tiny(tiny_config):
+    return tiny_config.but(**REPRODUCE)
 
 
 @pytest.fixture(scope="module")
-def power_run(tmp_path_factory):
+def power_run(tmp_path_factory, tiny):
     out = tmp_path_factory.mktemp("reproduce") / "power"
     return out, reproduce("power", tiny(), 0, out, "cpu", preset="tiny", show_progress=False)
 
 
+@pytest.mark.slow
 def test_every_artifact_and_the_results_shape(power_run):
     out, results = power_run
     for name in (
@@ -87,7 +71,8 @@ def test_every_artifact_and_the_results_shape(power_run):
         "dt_finetuned_medium",
     ]
     for stats in saved["methods"].values():
-        assert set(stats) == {"mean_ms", "p90_ms", "p99_ms", "delivered"}
+        assert set(stats) == {"mean_ms", "p90_ms", "p99_ms", "delivered", "undelivered"}
+        assert isinstance(stats["undelivered"], int)
     assert [c["text"] for c in saved["claims"]] == [c.text for c in CLAIMS["power"]]
     assert set(saved["wall_seconds"]) == {*STAGES, "evaluate"} and saved["cached_stages"] == []
     report = (out / "report.md").read_text()
@@ -101,7 +86,8 @@ def test_every_artifact_and_the_results_shape(power_run):
         assert f"after {kept['policy_iteration']} of 3 iterations" in report
 
 
-def test_held_out_rows_equal_independent_scoring_and_their_comparisons_recount(power_run):
+@pytest.mark.slow
+def test_held_out_rows_equal_independent_scoring_and_their_comparisons_recount(power_run, tiny):
     out, results = power_run
     held_out = results["held_out"]
     assert (held_out["seed"], held_out["episodes"]) == (100, 3)
@@ -115,7 +101,7 @@ def test_held_out_rows_equal_independent_scoring_and_their_comparisons_recount(p
     assert finetuned["mean_ms"] == pytest.approx(alone["mean_ms"], rel=1e-12)
     assert finetuned["delivered"] == alone["delivered"] and len(finetuned["episodes"]) == 3
     assert main(["baselines", "power", "--eval-seed", "100", "--episodes", "3", "--out", str(out / "held"),
-                 *[arg for key, value in TINY.items() for arg in ("--set", f"{key}={value}")]]) == 0
+                 *tiny.sets()]) == 0
     baselines = json.loads((out / "held" / "baselines.json").read_text())["methods"]
     for name in ("full_power", "wmmse", "delayed_wmmse"):
         assert held_out["methods"][name]["mean_ms"] == pytest.approx(baselines[name]["mean_ms"], rel=1e-12)
@@ -133,7 +119,8 @@ def test_held_out_rows_equal_independent_scoring_and_their_comparisons_recount(p
     assert "## Held-out episodes" in report and "evaluation seed 100" in report
 
 
-def test_no_held_out_episodes_no_section(power_run):
+@pytest.mark.slow
+def test_no_held_out_episodes_no_section(power_run, tiny):
     out, first = power_run  # every other stage is cached
     results = reproduce("power", tiny(**{"reproduce.held_out_episodes": 0}), 0, out, "cpu",
                         preset="tiny", show_progress=False)
@@ -142,6 +129,7 @@ def test_no_held_out_episodes_no_section(power_run):
     assert "Held-out episodes" not in (out / "report.md").read_text()
 
 
+@pytest.mark.slow
 def test_dt_rows_equal_hodt_evaluate_on_the_stage_runs(power_run, capsys):
     out, results = power_run
     folder = next((out / "stages").glob("finetune-medium-*"))
@@ -150,7 +138,8 @@ def test_dt_rows_equal_hodt_evaluate_on_the_stage_runs(power_run, capsys):
     assert row["mean_ms"] == pytest.approx(results["methods"]["dt_finetuned_medium"]["mean_ms"], rel=1e-12)
 
 
-def test_a_second_run_skips_every_stage_and_a_change_reruns_only_downstream(power_run):
+@pytest.mark.slow
+def test_a_second_run_skips_every_stage_and_a_change_reruns_only_downstream(power_run, tiny):
     out, first = power_run
     again = reproduce("power", tiny(), 0, out, "cpu", preset="tiny", show_progress=False)
     assert again["cached_stages"] == STAGES
@@ -167,7 +156,8 @@ def test_a_second_run_skips_every_stage_and_a_change_reruns_only_downstream(powe
     assert changed["methods"]["dt_pretrained_medium"] == first["methods"]["dt_pretrained_medium"]
 
 
-def test_resume_after_a_kill_between_stages(power_run, tmp_path, monkeypatch):
+@pytest.mark.slow
+def test_resume_after_a_kill_between_stages(power_run, tmp_path, monkeypatch, tiny):
     _, uninterrupted = power_run
     real = pipeline._run_stage
     calls = []
@@ -187,7 +177,8 @@ def test_resume_after_a_kill_between_stages(power_run, tmp_path, monkeypatch):
     assert resumed["methods"] == uninterrupted["methods"]
 
 
-def test_a_resumed_training_stage_is_timed_by_its_own_clock_over_every_invocation(power_run, tmp_path):
+@pytest.mark.slow
+def test_a_resumed_training_stage_is_timed_by_its_own_clock_over_every_invocation(power_run, tmp_path, tiny):
     out, _ = power_run
     chain = tmp_path / "chain"
     reproduce("power", tiny(), 0, chain, "cpu", preset="tiny", show_progress=False, only="medium")
@@ -204,7 +195,8 @@ def test_a_resumed_training_stage_is_timed_by_its_own_clock_over_every_invocatio
     assert fresh["resumed_stages"] == [] and "| resumed |" not in (out / "report.md").read_text()
 
 
-def test_chains_run_apart_then_a_last_call_writes_the_same_report(power_run, tmp_path):
+@pytest.mark.slow
+def test_chains_run_apart_then_a_last_call_writes_the_same_report(power_run, tmp_path, tiny):
     _, whole = power_run
     for quality in ("medium", "expert"):  # as two processes would, in either order
         chain = reproduce(
@@ -218,8 +210,9 @@ def test_chains_run_apart_then_a_last_call_writes_the_same_report(power_run, tmp
     assert final["methods"] == whole["methods"]
 
 
-def test_beam_reproduction_and_cli(tmp_path, capsys):
-    sets = [arg for key, value in TINY.items() for arg in ("--set", f"{key}={value}")]
+@pytest.mark.slow
+def test_beam_reproduction_and_cli(tmp_path, capsys, tiny):
+    sets = tiny.sets()
     assert main(["reproduce", "beam", "--out", str(tmp_path), *sets]) == 0
     results = json.loads((tmp_path / "results.json").read_text())
     assert list(results["methods"])[:4] == ["random", "max_gain", "coordinate_descent", "exhaustive"]
@@ -258,12 +251,13 @@ def test_interval_is_the_student_t_half_width():
     assert interval([None, None])["mean"] is None
 
 
-def test_sweep_on_a_local_ray(tmp_path):
+@pytest.mark.slow
+def test_sweep_on_a_local_ray(tmp_path, tiny):
     pytest.importorskip("ray")
     from hodt.reproduce.sweep import sweep
 
     try:
-        summary = sweep("power", 2, "quick", TINY, tmp_path, "cpu")
+        summary = sweep("power", 2, "quick", tiny.overrides, tmp_path, "cpu")
     except UserError as error:  # a sandbox that cannot host Ray's local processes
         if "cannot start or reach Ray" not in str(error):
             raise

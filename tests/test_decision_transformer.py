@@ -14,7 +14,6 @@ from hodt.config import load
 from hodt.data.dataset import collect
 from hodt.envs.beam import BeamEnv
 from hodt.envs.power import PowerEnv
-from hodt.evaluate.rollout import rollout
 from hodt.models.decision_transformer import (
     DecisionTransformer,
     DTConfig,
@@ -23,6 +22,7 @@ from hodt.models.decision_transformer import (
     incremental_linear,
 )
 from hodt.models.dt_policy import DecisionTransformerPolicy, rollout_threads
+from hodt.rollout import rollout
 from hodt.scenarios import SCENARIOS
 
 

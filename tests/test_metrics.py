@@ -48,7 +48,8 @@ def test_tensorboard_gets_every_numeric_field_at_the_rows_step(tmp_path, step_ke
     pytest.importorskip("tensorboard")
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    rows = [{step_key: row["iteration"], **{k: v for k, v in row.items() if k != "iteration"}} for row in ROWS]
+    rows = [{step_key: row["iteration"], **{k: v for k, v in row.items() if k != "iteration"}}
+            for row in ROWS]
     with MetricsLog(tmp_path, tensorboard=True) as log:
         for row in rows:
             log.append(row)

@@ -11,9 +11,9 @@ from rich.table import Table
 from hodt.config import Config
 from hodt.evaluate.delays import delay_stats, save_delays
 from hodt.evaluate.scoring import play_policy
+from hodt.figures import beam_deployment, delay_distribution
 from hodt.files import write_json
 from hodt.progress import stage_progress
-from hodt.figures import beam_deployment, delay_distribution
 from hodt.scenarios import Scenario
 
 

@@ -7,9 +7,9 @@ from pathlib import Path
 
 import numpy as np
 
+from hodt.figures import delay_distribution
 from hodt.files import write_json, write_text
 from hodt.report.claims import LABELS, PAPER_TABLES, percent
-from hodt.figures import delay_distribution
 from hodt.scenarios import SCENARIOS
 
 

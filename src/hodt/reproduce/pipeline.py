@@ -324,7 +324,7 @@ def _results(scenario_name: str, preset: str, seed: int, config: Config, stages:
         "scenario": scenario_name,
         "preset": preset,
         "seed": seed,
-        "methods": {name: _four(methods[name]) for name in list(scenario.methods) + list(DT_METHODS)},
+        "methods": {name: _row(methods[name]) for name in list(scenario.methods) + list(DT_METHODS)},
         "claims": check_claims(scenario_name, methods),
         "finetuned_policies": {q: kept_policy(stages[f"finetune-{q}"].folder) for q in QUALITIES},
         "wall_seconds": runner.wall,
@@ -374,8 +374,10 @@ def kept_policy(run_dir: Path) -> dict:
     }
 
 
-def _four(stats: dict) -> dict:
-    return {key: stats.get(key) for key in ("mean_ms", "p90_ms", "p99_ms", "delivered")}
+def _row(stats: dict) -> dict:
+    """A method's line of Table II; ``undelivered`` keeps a method from looking fast by never
+    delivering."""
+    return {key: stats.get(key) for key in ("mean_ms", "p90_ms", "p99_ms", "delivered", "undelivered")}
 
 
 _STAGE_KINDS = {}  # filled below: the function that runs each kind of stage

@@ -70,6 +70,7 @@ from hodt.envs.traffic import PacketDelays
 from hodt.errors import UserError
 from hodt.evaluate.delays import delay_stats
 from hodt.evaluate.scoring import evaluate_model, validation_returns
+from hodt.figures import learning_curve
 from hodt.files import write_json, write_text
 from hodt.metrics import MetricsLog
 from hodt.models.critic import TwinCritics, polyak_update
@@ -77,7 +78,6 @@ from hodt.models.decision_transformer import DecisionTransformer
 from hodt.models.dt_policy import DecisionTransformerPolicy, rollout_threads
 from hodt.models.io import load_policy, new_model, save_policy
 from hodt.progress import stage_progress
-from hodt.figures import learning_curve
 from hodt.rollout import EpisodeResult, rollout
 from hodt.scenarios import SCENARIOS
 from hodt.train.exploration import NeighborhoodExploration
@@ -434,10 +434,11 @@ def _resumable(identity: dict) -> dict:
     return kept
 
 
-def _open_run(run_dir: Path, source: Source, resume: bool, console: Console) -> Path:
-    """The checkpoint path, after refusing a start over a run or a resume of a different one;
-    config.json holds the run's identity."""
+def _open_run(run_dir: Path, source: Source, resume: bool, console: Console) -> dict | None:
+    """The checkpoint to resume from (None for a new run), after refusing a start over a run, a
+    resume of a different run and one that would shorten it; config.json holds the run's identity."""
     checkpoint_path = checkpoint.check_run_folder(run_dir, resume)
+    saved_state = None
     identity = {
         "config": configuration.to_dict(source.config),
         "source": source.identity,
@@ -447,9 +448,14 @@ def _open_run(run_dir: Path, source: Source, resume: bool, console: Console) -> 
     if resume:
         saved = json.loads((run_dir / "config.json").read_text())
         checkpoint.refuse_changed_resume(run_dir, _resumable(saved), _resumable(identity), "config or source")
+        saved_state = checkpoint.load(checkpoint_path)
+        done, wanted = saved_state["iteration"], source.config.finetune.iterations
+        if wanted < done:
+            raise UserError(f"--resume: {run_dir} has run {done} iterations; finetune.iterations = "
+                            f"{wanted} cannot shorten it")
         checkpoint.warn_thread_change(run_dir, saved, console)
     write_json(identity, run_dir / "config.json")
-    return checkpoint_path
+    return saved_state
 
 
 @dataclass
@@ -833,10 +839,10 @@ def finetune(
         if pretrained is not None
         else _from_scratch(config, scratch_scenario)
     )
-    checkpoint_path = _open_run(run_dir, source, resume, console)
+    saved_state = _open_run(run_dir, source, resume, console)
     run = OnlineRun(source, run_dir, device)
-    if resume:
-        run.load_state_dict(checkpoint.load(checkpoint_path))
+    if saved_state is not None:
+        run.load_state_dict(saved_state)
         run.restore_replay()
     else:
         run.start()

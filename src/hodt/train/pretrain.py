@@ -30,12 +30,12 @@ from hodt.config import Config
 from hodt.data.dataset import Dataset
 from hodt.data.dataset import load as load_dataset
 from hodt.evaluate.scoring import evaluate_model
+from hodt.figures import learning_curve
 from hodt.files import write_json, write_text
 from hodt.metrics import MetricsLog
 from hodt.models.decision_transformer import DecisionTransformer
 from hodt.models.io import new_model, save_policy
 from hodt.progress import stage_progress
-from hodt.figures import learning_curve
 from hodt.scenarios import SCENARIOS
 
 

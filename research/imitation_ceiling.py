@@ -30,7 +30,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from hodt.baselines.policy import act
-from hodt.config import load
+from hodt.scenarios import load_config
 from hodt.evaluate.delays import delay_stats
 from hodt.models.decision_transformer import FeatureScaler
 from hodt.scenarios import SCENARIOS
@@ -120,7 +120,7 @@ def main() -> None:
     if any(kind not in INPUTS for kind in kinds) or min(args.episodes, args.steps) < 1:
         raise SystemExit(f"--inputs must be among {', '.join(INPUTS)}; --episodes, --steps >= 1")
     torch.manual_seed(0)
-    config = load(scenario="power")
+    config = load_config("paper", scenario="power")
     started = time.perf_counter()
     _, train = play(config, args.teacher, "dataset", TRAIN_SEED, args.episodes)
     _, test = play(config, args.teacher, "dataset", TEST_SEED, 4)

@@ -1,7 +1,7 @@
 """Is more power a better response for one agent alone, and a worse one for its neighborhood together?
 
 Fine-tuning a shared power-allocation policy moves every agent toward full power at once, and the
-joint result is worse (docs/finetuning-results.md). This measures that directly, without any
+joint result is worse (docs/finetuning.md). This measures that directly, without any
 critic. A realization does not depend on the actions, so copies of one episode run side by side:
 
   copy 0        every agent follows the policy

@@ -6,7 +6,7 @@ arrival streams are drawn afresh from the same seeds (``generators`` and ``poiss
 the same chunk shapes as the simulator, so that the reference sees the identical realization.
 The geometry, gains, noise and placement bounds are re-derived here from the config.
 
-Model (paper Sec. III-B, IV-B and DESIGN.md, BF geometry):
+Model (paper Sec. III-B, IV-B and docs/model.md, beamforming geometry):
 
 * AP j sits at radius rho = ISD / (2 sin(pi/K)), polar angle phi_j = 2 pi j / K; its boresight
   points at the ring centre (phi_j + pi).

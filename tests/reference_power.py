@@ -5,7 +5,7 @@ Everything here is plain Python: loops over episodes, links and packets, ``float
 ``poisson_arrivals``, drawn afresh from the same seeds), so that the reference sees the identical
 realization; the layout (path gains, neighbor lists) is taken from a reset ``PowerEnv``.
 
-Model (paper Sec. III-A and DESIGN.md):
+Model (paper Sec. III-A and docs/model.md):
 
 * beta_{-1} is the first fading draw; beta_t = rho beta_{t-1} + sqrt(1 - rho^2) e_t, so slot 0 uses
   the second draw. g_{j->k} = alpha_{j->k} |beta_{j->k}|^2.

@@ -21,6 +21,7 @@ from rich.console import Console
 from hodt import config as configuration
 from hodt import files
 from hodt.errors import UserError
+from hodt.progress import new_progress
 from hodt.scenarios import SCENARIOS, config_layers, load_config
 from hodt.scenarios import get as get_scenario
 
@@ -171,18 +172,6 @@ def baselines(
     console.print(f"wrote {out / 'baselines.json'} and the delay plot in {out}")
 
 
-def _progress(console: Console):
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-    return Progress(
-        TextColumn("{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-        console=console,
-    )
-
-
 def _collect_config(scenario: str, policy: str, episodes: int, slots, dataset_seed: int, preset, set_):
     spec = get_scenario(scenario)
     overrides = configuration.parse_assignments(set_ or [])
@@ -197,6 +186,11 @@ def _collect_config(scenario: str, policy: str, episodes: int, slots, dataset_se
         expected = ", ".join(spec.methods)
         raise UserError(f"unknown policy {policy!r} for {spec.name}; expected one of {expected}")
     return spec, config
+
+
+TensorBoard = Annotated[
+    bool, typer.Option(help="also write TensorBoard event files beside metrics.jsonl (extra: tensorboard)")
+]
 
 
 @_command()
@@ -223,8 +217,9 @@ def collect(
         raise UserError(f"--out {out} already exists; pass --force to replace it or choose another --out")
     _check_collect_memory(config, spec, episodes, torch_device)
     console = Console(stderr=True)
-    with _progress(console) as progress:
-        task = progress.add_task(f"{policy} x {episodes}", total=getattr(config, spec.section).traffic.slots)
+    with new_progress(console) as progress:
+        task = progress.add_task(f"{policy} x {episodes}", total=getattr(config, spec.section).traffic.slots,
+                                 status="")
         dataset = collect_dataset(
             config,
             spec,
@@ -256,6 +251,7 @@ def pretrain(
     dataset: Annotated[Path, typer.Option(help="HDF5 dataset from `hodt collect`")],
     out: Annotated[Path, typer.Option(help="run folder")],
     resume: Annotated[bool, typer.Option(help="continue the run in --out")] = False,
+    tensorboard: TensorBoard = False,
     device: Device = "cpu",
     preset: Preset = "quick",
     set_: Sets = None,
@@ -267,7 +263,7 @@ def pretrain(
     torch_device = resolve_device(device)
     _check_dataset(dataset)
     files.check_output_folder(out)
-    summary = run_pretrain(config, dataset, out, torch_device, resume=resume)
+    summary = run_pretrain(config, dataset, out, torch_device, resume=resume, tensorboard=tensorboard)
     final = summary["final"]
     delay = final["eval_mean_delay_ms"]
     delay_text = "no packet delivered" if delay is None else f"{delay:.1f} ms"
@@ -309,6 +305,7 @@ def finetune(
         Path | None, typer.Option(help="offline dataset for the anchors (default: the pretrained run's)")
     ] = None,
     resume: Annotated[bool, typer.Option(help="continue the run in --out")] = False,
+    tensorboard: TensorBoard = False,
     device: Device = "cpu",
     preset: Preset = "quick",
     set_: Sets = None,
@@ -336,6 +333,7 @@ def finetune(
         scratch_scenario=scratch,
         dataset_path=dataset,
         resume=resume,
+        tensorboard=tensorboard,
     )
     final = summary["final"]
     delay = final["mean_ms"]
@@ -448,6 +446,7 @@ def reproduce(
             "two such processes fill one --out in parallel; a last call without --only writes the report"
         ),
     ] = None,
+    tensorboard: TensorBoard = False,
     set_: Sets = None,
 ) -> None:
     """The whole pipeline: baselines, datasets, pretraining, fine-tuning, evaluation, report."""
@@ -460,7 +459,8 @@ def reproduce(
     torch_device = resolve_device(device)
     out = out or Path("results") / f"reproduce-{scenario}-{preset}-seed{train_seed}"
     files.check_output_folder(out)
-    results = run_reproduce(scenario, config, train_seed, out, torch_device, preset=preset, only=only)
+    results = run_reproduce(scenario, config, train_seed, out, torch_device, preset=preset, only=only,
+                            tensorboard=tensorboard)
     if only is not None:
         Console(stderr=True).print(f"{only} chain done in {out}: {results['wall_seconds']}", markup=False)
         return
@@ -602,3 +602,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def entry() -> None:
     sys.exit(main())
+
+
+if __name__ == "__main__":
+    entry()

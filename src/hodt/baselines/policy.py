@@ -1,4 +1,4 @@
-"""The two kinds of policy, told apart by type (DESIGN.md, information structure).
+"""The two kinds of policy, told apart by type (docs/model.md, information structure).
 
 A ``LocalPolicy`` sees only the agents' aggregate information X_k (an ``Observation``). A
 ``GlobalPolicy`` is a genie: it is handed the scenario's global state explicitly (all gains,

@@ -73,7 +73,7 @@ class Dataset:
         An episode's return is the mean over its agents of R_k(0), the quantity the learning
         curves plot. (Pooling the N K per-agent returns instead gave a target 10x above what most
         agents ever collect in power allocation, so their conditioning return-to-go left the data's
-        range early in the episode: 48.2 vs 42.6 ms for the medium DT, docs/finetuning-results.md.)
+        range early in the episode; the medium DT scored 48.2 ms with it against 42.6 ms.)
         """
         returns = np.sort(self.episode_returns.mean(axis=1))
         return float(returns[int(np.floor(0.75 * returns.size)):].mean())

@@ -1,6 +1,6 @@
 """Poisson packet traffic, FIFO bit queues and exact per-packet delays (both scenarios).
 
-Timing model (DESIGN.md): slot ``t`` spans ``[t T, (t+1) T)``. Packets of ``M`` bits arrive at the
+Timing model (docs/model.md): slot ``t`` spans ``[t T, (t+1) T)``. Packets of ``M`` bits arrive at the
 start of their arrival slot. In slot ``t`` a link serves its backlog at the constant rate
 ``C_t W`` bits/s until the slot ends or the queue empties, and a packet leaves at the instant its
 last bit is served, so delays have sub-slot resolution.

@@ -20,9 +20,7 @@ def rollout_threads(device) -> Iterator[None]:
     gains nothing on an idle machine, and it loses badly as soon as anything else wants a core.
     Measured with ``benchmarks/dt_rollout.py`` on the 2-core development machine, per slot with the
     key/value cache:
-    - idle: 19 agents 4.1 ms with one thread, 3.9 ms with two (session 6, after the cache got
-      faster: 2.9 and 2.6 ms; session 8, after the step's overhead shrank: 1.8-2.4 against
-      2.3-2.7 ms);
+    - idle: 19 agents 1.8-2.4 ms with one thread against 2.3-2.7 ms with two;
     - other processes contending: 19 agents 3.9 ms against 12.0 ms; 38 agents 7.3 against 23.9;
       304 agents 37.5 against 55.6.
     Training batches are large enough to gain from threads (``dt_train_throughput``: 42 against

@@ -17,7 +17,8 @@ from hodt.baselines.power import (
 from hodt.baselines.wmmse import quantize_power, wmmse
 from hodt.config import load
 from hodt.envs.power import PowerEnv, PowerState
-from hodt.evaluate.rollout import delay_stats, rollout
+from hodt.evaluate.delays import delay_stats
+from hodt.rollout import rollout
 
 
 def tiny(**overrides):

@@ -40,3 +40,12 @@ def test_a_log_file_gets_a_line_per_epoch(dataset, tmp_path, tiny_config):
     assert done.returncode == 0
     epochs = [line for line in log.read_text().splitlines() if line.startswith("epochs")]
     assert [line.split()[1] for line in epochs] == ["1/2", "2/2"]
+
+
+def test_a_replay_buffer_larger_than_the_memory_is_refused(tmp_path, capsys, tiny_config):
+    args = ["finetune", "--scratch", "power", "--out", str(tmp_path / "run"), *tiny_config.sets(),
+            "--set", "finetune.replay_episodes=1000000000000"]
+    assert main(args) == 2
+    error = capsys.readouterr().err.strip().splitlines()[-1]
+    assert error.startswith("hodt: error: a replay buffer of") and "finetune.replay_episodes" in error
+    assert not (tmp_path / "run" / "checkpoint.pt").exists()

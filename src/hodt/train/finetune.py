@@ -58,7 +58,7 @@ import torch
 from rich.console import Console
 from rich.progress import Progress
 
-from hodt import checkpoint
+from hodt import checkpoint, files
 from hodt import config as configuration
 from hodt.baselines.policy import LocalPolicy, UniformRandom
 from hodt.config import Config
@@ -606,11 +606,23 @@ class OnlineRun:
         with rollout_threads(self.device):
             played = rollout(env, policy, record_rows=1, keep_rewards=True)
         arrays = episode_arrays(played, policy.exploring, 0)
+        if iteration == self.state.iteration + 1:  # the first of this process: before the buffer grows
+            self.check_replay_memory(*arrays["actions"].shape)
         checkpoint.save(arrays, self.replay_dir / f"episode_{iteration:04d}.pt")
         self.replay.add(make_episode(self.model, **arrays, critic_view=self.critic_view))
         # summed over the recorded slots, not accumulated during the rollout: the order of the sum
         # is part of what makes a run reproduce exactly
         return Collected(played.rewards.sum(0), played.delays, policy.explored / arrays["actions"].numel())
+
+    def check_replay_memory(self, slots: int, agents: int) -> None:
+        """A full replay buffer (online episodes and anchors) must fit in the available memory."""
+        f, shape = self.f, self.model.config
+        # per slot and agent: X_k and the return (float32), action and neighbors' actions (int64),
+        # critic reward (float32), exploration flag
+        per_episode = slots * agents * (4 * (shape.x_dim + 2) + 8 * (shape.max_neighbors + 1) + 1)
+        episodes = f.replay_episodes + (f.anchor_episodes if self.source.dataset is not None else 0)
+        files.check_memory(episodes * per_episode, f"a replay buffer of {episodes} episodes",
+                           "lower finetune.replay_episodes (or finetune.anchor_episodes)")
 
     def validate_and_select(self, iteration: int, played: Collected) -> None:
         """Score the policy that played on the validation rows; keep it if it is the best so far.

@@ -188,6 +188,9 @@ def _collect_config(scenario: str, policy: str, episodes: int, slots, dataset_se
     return spec, config
 
 
+Algorithm = Annotated[
+    str, typer.Option(help="fine-tuning algorithm: hodt (the defaults) or paper (every addition off)")
+]
 TensorBoard = Annotated[
     bool, typer.Option(help="also write TensorBoard event files beside metrics.jsonl (extra: tensorboard)")
 ]
@@ -308,6 +311,7 @@ def finetune(
     tensorboard: TensorBoard = False,
     device: Device = "cpu",
     preset: Preset = "quick",
+    algorithm: Algorithm = "hodt",
     set_: Sets = None,
 ) -> None:
     """Online fine-tuning with the hybrid loss and twin critics (or online training from scratch)."""
@@ -317,7 +321,7 @@ def finetune(
         raise UserError("give exactly one of --from PRETRAINED_RUN and --scratch SCENARIO")
     scenario_name = get_scenario(scratch).name if scratch else _pretrained_scenario(from_)
     overrides = configuration.parse_assignments(set_ or [])
-    config = load_config(preset, overrides, scenario_name)
+    config = load_config(preset, overrides, scenario_name, algorithm)
     torch_device = resolve_device(device)
     _check_dataset(dataset)
     files.check_output_folder(out)
@@ -447,6 +451,7 @@ def reproduce(
         ),
     ] = None,
     tensorboard: TensorBoard = False,
+    algorithm: Algorithm = "hodt",
     set_: Sets = None,
 ) -> None:
     """The whole pipeline: baselines, datasets, pretraining, fine-tuning, evaluation, report."""
@@ -455,12 +460,13 @@ def reproduce(
     if train_seed < 0:
         raise UserError(f"--train-seed must be >= 0, got {train_seed}")
     spec = get_scenario(scenario)
-    config = load_config(preset, configuration.parse_assignments(set_ or []), scenario)
+    config = load_config(preset, configuration.parse_assignments(set_ or []), scenario, algorithm)
     torch_device = resolve_device(device)
-    out = out or Path("results") / f"reproduce-{scenario}-{preset}-seed{train_seed}"
+    suffix = "" if algorithm == "hodt" else f"-{algorithm}"
+    out = out or Path("results") / f"reproduce-{scenario}-{preset}{suffix}-seed{train_seed}"
     files.check_output_folder(out)
     results = run_reproduce(scenario, config, train_seed, out, torch_device, preset=preset, only=only,
-                            tensorboard=tensorboard)
+                            tensorboard=tensorboard, algorithm=algorithm)
     if only is not None:
         Console(stderr=True).print(f"{only} chain done in {out}: {results['wall_seconds']}", markup=False)
         return
@@ -491,6 +497,7 @@ def sweep(
     ] = None,
     out: Annotated[Path | None, typer.Option(help="output folder (default results/sweep-...)")] = None,
     device: Device = "cpu",
+    algorithm: Algorithm = "hodt",
     set_: Sets = None,
 ) -> None:
     """Many reproductions as Ray tasks; every number as mean ± 95% interval over seeds."""
@@ -499,7 +506,8 @@ def sweep(
     get_scenario(scenario)
     overrides = configuration.parse_assignments(set_ or [])
     resolve_device(device)
-    out = out or Path("results") / f"sweep-{scenario}-{preset}"
+    suffix = "" if algorithm == "hodt" else f"-{algorithm}"
+    out = out or Path("results") / f"sweep-{scenario}-{preset}{suffix}"
     files.check_output_folder(out)
     console = Console(stderr=True)
     summary = run_sweep(
@@ -511,6 +519,7 @@ def sweep(
         device,
         address,
         on_result=lambda seed, done, total: console.print(f"seed {seed} finished ({done}/{total})"),
+        algorithm=algorithm,
     )
     Console().print((out / "sweep.md").read_text())
     console.print(f"wrote {out / 'sweep.md'} and {out / 'sweep.json'} ({summary['seeds']} seeds)")
@@ -525,10 +534,11 @@ def _shown(value) -> str:
 def config_show(
     scenario: Annotated[str | None, typer.Option(help="apply this scenario's defaults")] = None,
     preset: Preset = "quick",
+    algorithm: Algorithm = "hodt",
     set_: Sets = None,
 ) -> None:
     """Every resolved config field, its value, and the layer that set it."""
-    named = config_layers(preset, configuration.parse_assignments(set_ or []), scenario)
+    named = config_layers(preset, configuration.parse_assignments(set_ or []), scenario, algorithm)
     config, origin = configuration.resolve(named)
     rows = [(path, _shown(value), origin.get(path, "default"))
             for path, value in configuration.leaves(config)]

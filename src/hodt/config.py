@@ -241,6 +241,26 @@ class Config:
     evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
 
 
+# The two fine-tuning algorithms, as a layer after the scenario's defaults: ``hodt`` is the
+# defaults (the paper's mechanisms and hodt's additions, docs/finetuning.md); ``paper`` switches
+# every addition off: the critic learns the agent's own r_k on a linear scale, no KL trust region,
+# no validation episodes (the online budget is one episode per iteration) and the last policy is
+# kept, and the cross-entropy imitates every action of the batch. lambda_RL keeps the scenario's
+# value: the paper has the term and gives no value (docs/model.md).
+ALGORITHMS: dict[str, dict[str, Any]] = {
+    "hodt": {},
+    "paper": {
+        "finetune.critic_reward": "linear",
+        "finetune.critic_reward_scope": "own",
+        "finetune.lambda_kl": 0.0,
+        "finetune.kl_reference": "initial",
+        "finetune.select_on_validation": False,
+        "finetune.validation_episodes": 0,
+        "finetune.imitate_exploration": True,
+    },
+}
+
+
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
     "quick": {
@@ -350,14 +370,17 @@ def override(node, path: str, raw, _prefix: str = ""):
 
 def layers(
     preset: str = "paper", overrides: dict[str, Any] | None = None,
-    scenario_defaults: dict[str, Any] | None = None, scenario: str = "",
+    scenario_defaults: dict[str, Any] | None = None, scenario: str = "", algorithm: str = "hodt",
 ) -> list[tuple[str, dict[str, Any]]]:
     """The named layers of dotted overrides on top of the defaults, in the order they apply:
-    the preset, the scenario's defaults, the user's ``--set``."""
+    the preset, the scenario's defaults, the algorithm (``ALGORITHMS``), the user's ``--set``."""
     if preset not in PRESETS:
         raise UserError(f"unknown preset {preset!r}; expected one of {', '.join(PRESETS)}")
+    if algorithm not in ALGORITHMS:
+        raise UserError(f"unknown algorithm {algorithm!r}; expected one of {', '.join(ALGORITHMS)}")
     return [(f"preset {preset}", PRESETS[preset]),
             (f"scenario {scenario}".strip(), scenario_defaults or {}),
+            (f"algorithm {algorithm}", ALGORITHMS[algorithm]),
             ("--set", overrides or {})]
 
 

@@ -14,6 +14,7 @@ from hodt.config import Config
 from hodt.envs.beam import SHARED_FEATURES, BeamEnv, own_feature_names
 from hodt.envs.power import OWN_FEATURES, PowerEnv
 from hodt.errors import UserError
+from hodt.figures import beam_deployment
 
 
 @dataclass(frozen=True)
@@ -27,6 +28,9 @@ class Scenario:
     own_features: Callable  # (section config) -> names of O_k's entries
     shared_features: Callable  # (section config) -> names of what a neighbor shares
     defaults: dict[str, Any] = field(default_factory=dict)  # dotted config overrides of this scenario
+    # figures of the scenario's own beside the delay plot of `hodt baselines`: file name ->
+    # (config, evaluation seed, path) -> None
+    figures: dict[str, Callable] = field(default_factory=dict)
 
     @property
     def slots_field(self) -> str:
@@ -72,6 +76,7 @@ SCENARIOS = {
         # a near-deterministic max-gain policy needs a stronger RL term; 8 validation episodes make
         # the selection more than noise (docs/finetuning.md)
         defaults={"finetune.lambda_rl": 5.0, "finetune.validation_episodes": 8},
+        figures={"deployment.png": lambda config, seed, path: beam_deployment(config.beam, seed, path)},
     ),
 }
 
@@ -84,13 +89,14 @@ def get(name: str) -> Scenario:
 
 
 def config_layers(preset: str = "paper", overrides: dict[str, Any] | None = None,
-                  scenario: str | None = None) -> list[tuple[str, dict[str, Any]]]:
-    """The named config layers (preset, the scenario's defaults, the overrides) for ``scenario``."""
+                  scenario: str | None = None, algorithm: str = "hodt") -> list[tuple[str, dict[str, Any]]]:
+    """The named config layers (preset, the scenario's defaults, the algorithm, the overrides)."""
     defaults = get(scenario).defaults if scenario is not None else None
-    return configuration.layers(preset, overrides, defaults, scenario or "")
+    return configuration.layers(preset, overrides, defaults, scenario or "", algorithm)
 
 
 def load_config(preset: str = "paper", overrides: dict[str, Any] | None = None,
-                scenario: str | None = None) -> Config:
-    """The resolved, validated config: the preset, then ``scenario``'s defaults, then the overrides."""
-    return configuration.resolve(config_layers(preset, overrides, scenario))[0]
+                scenario: str | None = None, algorithm: str = "hodt") -> Config:
+    """The resolved, validated config: the preset, then ``scenario``'s defaults, then the
+    algorithm's switches (``hodt.config.ALGORITHMS``), then the overrides."""
+    return configuration.resolve(config_layers(preset, overrides, scenario, algorithm))[0]

@@ -11,7 +11,7 @@ from rich.table import Table
 from hodt.config import Config
 from hodt.evaluate.delays import delay_stats, save_delays
 from hodt.evaluate.scoring import play_policy
-from hodt.figures import beam_deployment, delay_distribution
+from hodt.figures import delay_distribution
 from hodt.files import write_json
 from hodt.progress import stage_progress
 from hodt.scenarios import Scenario
@@ -50,8 +50,8 @@ def run_baselines(config: Config, scenario: Scenario, methods: list[str], device
     title = f"{scenario.name}: packet delay {kind.upper()} (seed {seed}, {episodes} episode(s))"
     delay_distribution(delays_ms, out / f"delay_{kind}.png",
                        complementary=scenario.complementary_delay_plot, title=title)
-    if scenario.name == "beam":
-        beam_deployment(config.beam, seed, out / "deployment.png")
+    for name, draw in scenario.figures.items():
+        draw(config, seed, out / name)
     return summary
 
 

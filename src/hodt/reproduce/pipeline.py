@@ -282,6 +282,7 @@ def reproduce(
     show_progress: bool = True,
     only: str | None = None,
     tensorboard: bool = False,
+    algorithm: str = "hodt",
 ) -> dict:
     """Run (or resume) every stage and write OUT/report.md and OUT/results.json.
 
@@ -312,6 +313,7 @@ def reproduce(
         methods, delays = runner.evaluate()
         progress.advance(overall)
     results = _results(scenario_name, preset, seed, config, stages, methods, runner, held_out)
+    results = {"algorithm": algorithm, **results}
     write_report(results, config, stages, delays, out)
     return results
 

@@ -79,14 +79,16 @@ def _finite(node):
     return node
 
 
-def _task(scenario: str, preset: str, overrides: dict, seed: int, out: str, device: str) -> dict:
+def _task(scenario: str, preset: str, overrides: dict, seed: int, out: str, device: str,
+          algorithm: str = "hodt") -> dict:
     import torch
 
     from hodt.reproduce.pipeline import reproduce
 
     torch.set_num_threads(1)  # one core per task; Ray schedules one task per CPU
-    config = load_config(preset, overrides, scenario)
-    return reproduce(scenario, config, seed, Path(out), device, preset=preset, show_progress=False)
+    config = load_config(preset, overrides, scenario, algorithm)
+    return reproduce(scenario, config, seed, Path(out), device, preset=preset, show_progress=False,
+                     algorithm=algorithm)
 
 
 def task_options(device: str) -> dict:
@@ -127,12 +129,13 @@ def sweep(
     device: str = "cpu",
     address: str | None = None,
     on_result=None,
+    algorithm: str = "hodt",
 ) -> dict:
     import ray
 
     if seeds < 1:
         raise UserError(f"--seeds must be >= 1, got {seeds}")
-    load_config(preset, overrides, scenario)  # fail here, not inside a worker
+    load_config(preset, overrides, scenario, algorithm)  # fail here, not inside a worker
     out = Path(out).resolve()
     out.mkdir(parents=True, exist_ok=True)
     started_here = not ray.is_initialized()
@@ -142,7 +145,8 @@ def sweep(
         task = ray.remote(**task_options(device))(_task)
         seed_list = list(range(seeds))
         pending = {
-            task.remote(scenario, preset, overrides, s, str(out / f"seed_{s}"), device): s for s in seed_list
+            task.remote(scenario, preset, overrides, s, str(out / f"seed_{s}"), device, algorithm): s
+            for s in seed_list
         }
         results = {}
         while pending:

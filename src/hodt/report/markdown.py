@@ -102,6 +102,24 @@ def _held_out(held_out: dict | None) -> list[str]:
     return lines + [""]
 
 
+def _preset_note(results: dict) -> list[str]:
+    """What a reduced-scale report is, said at its top, so that its failing claims are read as such."""
+    if results["preset"] != "quick":
+        return [f"Fine-tuning algorithm: `{results.get('algorithm', 'hodt')}`.", ""]
+    scenario = results["scenario"]
+    return [
+        "> **This is the `quick` preset: a check that the whole pipeline runs, not a reproduction.** "
+        "It shortens episodes to 200 slots, shrinks the transformer (width 64, 2 blocks), pretrains "
+        "4 × 40 steps on 8 (power) or 4 (beam) episodes and fine-tunes 20 iterations. At that scale "
+        "the pretrained DTs stay well above their teachers and the improvement claims need not hold; "
+        "the claims about fine-tuning not degrading a policy and about the pretrained DTs beating "
+        "full power are the ones to expect. The paper-preset report is "
+        f"`docs/results/reproduce-{scenario}-paper/report.md` in the repository "
+        f"(`hodt reproduce {scenario} --preset paper`).",
+        "",
+    ]
+
+
 def write_report(results: dict, config, stages: dict, delays: dict[str, np.ndarray], out: Path) -> None:
     scenario = SCENARIOS[results["scenario"]]
     figures = out / "figures"
@@ -131,6 +149,7 @@ def write_report(results: dict, config, stages: dict, delays: dict[str, np.ndarr
         "held-out evaluation episode; the paper's numbers (its Table "
         f"{'II' if scenario.name == 'power' else 'III'}) come from its own preset and episode.",
         "",
+        *_preset_note(results),
         "## Packet delay",
         "",
         *_table(results),

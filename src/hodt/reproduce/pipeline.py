@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from rich.console import Console
+from rich.progress import Progress
 
 from hodt import config as configuration
 from hodt.config import Config
@@ -180,30 +181,6 @@ def evaluate_run(run_dir: Path, config: Config, device) -> tuple[dict, list]:
     return delay_stats(delays), (delays.delay_s.double() * 1e3).cpu().numpy()
 
 
-class _NoProgress:
-    """The progress interface, showing nothing (``show_progress=False``)."""
-
-    task_ids: list = []
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        return False
-
-    def add_task(self, *args, **kwargs):
-        return None
-
-    def update(self, *args, **kwargs):
-        pass
-
-    def advance(self, *args, **kwargs):
-        pass
-
-    def remove_task(self, *args, **kwargs):
-        pass
-
-
 def _check_request(scenario_name: str, config: Config, only: str | None) -> None:
     if scenario_name not in SCENARIOS:
         raise UserError(f"unknown scenario {scenario_name!r}; expected one of {', '.join(SCENARIOS)}")
@@ -297,7 +274,7 @@ def reproduce(
     out = Path(out)
     stages = plan(config, scenario_name, seed, out)
     order = _stage_order(only, held_out)
-    progress = new_progress(console) if show_progress else _NoProgress()
+    progress = new_progress(console) if show_progress else Progress(disable=True)  # silent: a sweep task
     runner = _Runner(stages, config, SCENARIOS[scenario_name], seed, device, console, progress, tensorboard)
     with progress:
         total = len(order) + (0 if only else 1)  # the evaluation is a step of its own

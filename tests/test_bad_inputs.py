@@ -176,7 +176,7 @@ def test_ctrl_c_names_the_command_that_continues(world, tmp_path, capsys, monkey
 
     run = tmp_path / "run"
 
-    def interrupted(config, dataset, out, device, resume=False):
+    def interrupted(config, dataset, out, device, resume=False, **options):
         out.mkdir()
         (out / "checkpoint.pt").write_bytes(b"")
         raise KeyboardInterrupt

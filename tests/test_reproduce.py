@@ -20,6 +20,7 @@ REPRODUCE = {
     "baselines.wmmse_max_iters": 10,
     "baselines.descent_max_sweeps": 3,
     "reproduce.held_out_episodes": 3,
+    "reproduce.test_episodes": 4,
 }
 STAGES = [
     "baselines",
@@ -30,6 +31,7 @@ STAGES = [
     "finetune-expert",
     "finetune-medium",
     "held-out",
+    "test",
 ]
 
 
@@ -58,6 +60,18 @@ def test_every_artifact_and_the_results_shape(power_run):
     ):
         assert (out / name).is_file(), name
     saved = json.loads((out / "results.json").read_text())
+    assert saved["algorithm"] == "hodt"
+    assert saved["protocol"]["test"] == {"purpose": "test", "seed": 0, "episodes": 4}
+    assert saved["protocol"]["development"]["episodes"] == 3
+    assert set(saved["online_episodes"]) == {"expert", "medium"} and saved["online_episodes"]["medium"] > 0
+    # the test set: its own episodes (not the held-out ones), every claim judged on them
+    test, held_out = saved["test"]["methods"], saved["held_out"]["methods"]
+    assert len(test["full_power"]["episodes"]) == 4
+    assert test["full_power"]["episodes"][:3] != held_out["full_power"]["episodes"]
+    for claim in saved["claims"]:
+        assert claim["common"] == {"value": claim["ours"], "holds": claim["holds"]}
+        assert set(claim["test"]) == {"value", "ci95", "holds", "robust", "episodes"}
+    assert "Claims on the sealed test set" in (out / "report.md").read_text()
     assert saved == json.loads(json.dumps(results))
     assert list(saved["methods"]) == [
         "full_power",
@@ -152,7 +166,7 @@ def test_a_second_run_skips_every_stage_and_a_change_reruns_only_downstream(powe
     fewer = reproduce(
         "power", tiny(**{"reproduce.held_out_episodes": 2}), 0, out, "cpu", preset="tiny", show_progress=False
     )
-    assert fewer["cached_stages"] == STAGES[:-1] and fewer["methods"] == first["methods"]
+    assert fewer["cached_stages"] == [*STAGES[:-2], "test"] and fewer["methods"] == first["methods"]
     assert changed["methods"]["dt_pretrained_medium"] == first["methods"]["dt_pretrained_medium"]
 
 
@@ -206,7 +220,7 @@ def test_chains_run_apart_then_a_last_call_writes_the_same_report(power_run, tmp
         assert list(chain["wall_seconds"]) == stages
     assert not (tmp_path / "report.md").exists()
     final = reproduce("power", tiny(), 0, tmp_path, "cpu", preset="tiny", show_progress=False)
-    assert final["cached_stages"] == STAGES[1:-1]  # the chains leave the baselines and held-out
+    assert final["cached_stages"] == STAGES[1:-2]  # the chains leave the baselines and the scoring
     assert final["methods"] == whole["methods"]
 
 

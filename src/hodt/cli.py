@@ -430,6 +430,12 @@ def _print_claims(claims: list[dict]) -> None:
         if "held_out" in claim:
             there = "holds" if claim["held_out_holds"] else "fails"
             held_out = f"; held-out episodes {percent(claim['held_out'])}, {there}"
+        if "test" in claim:
+            test = claim["test"]
+            verdict = ("holds, robust" if test["robust"] else "holds") if test["holds"] else "fails"
+            low, high = test["ci95"] or (None, None)
+            interval = "" if low is None else f" [{percent(low)}, {percent(high)}]"
+            held_out += f"; test set {percent(test['value'])}{interval}, {verdict}"
         Console().print(
             f"[{mark}] {claim['text']}: {percent(claim['ours'])} (paper {percent(claim['paper'])}){held_out}",
             markup=False,

@@ -216,6 +216,10 @@ class ReproduceConfig:
     # scoring; why one common episode is not enough: docs/model.md.
     held_out_seed: int = param(100, "evaluation seed of the report's further held-out episodes", low=0)
     held_out_episodes: int = param(8, "further held-out episodes every method plays (0: none)", low=0)
+    # The sealed test set: its own seed purpose ("test"), disjoint from every other episode by
+    # construction, scored once at the end of a reproduction; no default was chosen on it.
+    test_seed: int = param(0, "seed of the sealed test episodes (seed purpose test)", low=0)
+    test_episodes: int = param(16, "sealed test episodes every method plays at the end (0: none)", low=0)
 
 
 @dataclass(frozen=True)

@@ -17,7 +17,7 @@ import torch
 from hodt.errors import UserError
 
 # appended, never reordered: a purpose's index is part of every derived seed
-PURPOSES = ("evaluation", "dataset", "exploration", "policy", "validation")
+PURPOSES = ("evaluation", "dataset", "exploration", "policy", "validation", "test")
 STREAMS = ("layout", "fading", "arrivals", "mobility", "actions")
 
 

@@ -64,27 +64,27 @@ def episode_scores(delays: PacketDelays, episodes: int) -> dict:
 
 
 def score_baseline(config: Config, scenario: Scenario, name: str, seed: int, episodes: int, device,
-                   on_slot: OnSlot = None) -> dict:
-    """Baseline ``name`` on evaluation episodes 0..episodes-1 of ``seed``, episode by episode."""
-    env = scenario.make_env(config, "evaluation", seed, range(episodes), device)
+                   on_slot: OnSlot = None, purpose: str = "evaluation") -> dict:
+    """Baseline ``name`` on episodes 0..episodes-1 of (``purpose``, ``seed``), episode by episode."""
+    env = scenario.make_env(config, purpose, seed, range(episodes), device)
     delays = play_policy(env, scenario.make_policy(name, env, config, seed), device, on_slot).delays
     return episode_scores(delays, episodes)
 
 
 def play_run(model_path: Path, config: Config, seed: int, episodes: int, device,
-             on_slot: OnSlot = None) -> PacketDelays:
-    """A trained DT (``model_path`` = its model.pt), greedy from its own target return, on evaluation
-    episodes 0..episodes-1 of ``seed`` in the scenario it was trained for."""
+             on_slot: OnSlot = None, purpose: str = "evaluation") -> PacketDelays:
+    """A trained DT (``model_path`` = its model.pt), greedy from its own target return, on episodes
+    0..episodes-1 of (``purpose``, ``seed``) in the scenario it was trained for."""
     model, state = load_policy(model_path)
     scenario = SCENARIOS[state["scenario"]]
-    return play_model(model.to(device), state["target_return"], scenario, config, "evaluation", seed,
+    return play_model(model.to(device), state["target_return"], scenario, config, purpose, seed,
                       range(episodes), device, on_slot).delays
 
 
 def score_run(model_path: Path, config: Config, seed: int, episodes: int, device,
-              on_slot: OnSlot = None) -> dict:
+              on_slot: OnSlot = None, purpose: str = "evaluation") -> dict:
     """``play_run``, episode by episode."""
-    return episode_scores(play_run(model_path, config, seed, episodes, device, on_slot), episodes)
+    return episode_scores(play_run(model_path, config, seed, episodes, device, on_slot, purpose), episodes)
 
 
 def validation_returns(model: DecisionTransformer, config: Config, scenario_name: str, target_return: float,

@@ -8,6 +8,8 @@ from __future__ import annotations
 import operator
 from dataclasses import dataclass
 
+import numpy as np
+
 # Table II (power allocation) and Table III (beamforming): mean, 90th and 99th percentile (ms).
 # Table III's "ideal WMMSE (Expert)" row is the coordinate-descent expert.
 PAPER_TABLES: dict[str, dict[str, tuple[float, float, float]]] = {
@@ -175,3 +177,37 @@ def check_claims(scenario: str, methods: dict[str, dict]) -> list[dict]:
 
 def percent(value: float | None) -> str:
     return "n/a" if value is None else f"{100 * value:+.1f}%"
+
+
+def _per_episode(names: tuple[str, ...], episodes: dict[str, list], pick) -> np.ndarray:
+    """Each episode's mean delay of the worst (``pick=max``) or best (``min``) of ``names``; NaN
+    where one of them delivered nothing."""
+    rows = np.array([[np.nan if v is None else v for v in episodes[name]] for name in names], dtype=float)
+    return pick(rows, axis=0)
+
+
+def paired_change(claim: Claim, episodes: dict[str, list], resamples: int = 10_000, seed: int = 0) -> dict:
+    """The claim judged episode by episode: the mean over episodes of the relative change of the
+    method's mean delay against its reference's on the same episode, and a 95% bootstrap interval
+    over episodes. ``holds`` on the point estimate, ``robust`` when the whole interval agrees."""
+    methods = DT_METHODS if claim.method == "worst_dt" else (claim.method,)
+    references = claim.reference if isinstance(claim.reference, tuple) else (claim.reference,)
+    change = _per_episode(methods, episodes, np.max) / _per_episode(references, episodes, np.min) - 1
+    change = change[np.isfinite(change)]
+    if change.size == 0:
+        return {"value": None, "ci95": None, "holds": False, "robust": False, "episodes": 0}
+    draws = np.random.default_rng(seed).integers(change.size, size=(resamples, change.size))
+    low, high = np.quantile(change[draws].mean(axis=1), [0.025, 0.975])
+    value = float(change.mean())
+    compare = _COMPARE[claim.holds_if]
+    # robust: the end of the interval nearest the bound is on the claim's side too
+    robust = compare(high, claim.bound) if claim.holds_if in ("<", "<=") else compare(low, claim.bound)
+    return {"value": value, "ci95": [float(low), float(high)], "holds": bool(compare(value, claim.bound)),
+            "robust": bool(robust), "episodes": int(change.size)}
+
+
+def check_claims_paired(scenario: str, methods: dict[str, dict]) -> list[dict]:
+    """Every claim of ``scenario`` on a set of episodes scored episode by episode (``methods``:
+    name -> a row with ``episodes``, each episode's mean delay)."""
+    episodes = {name: row["episodes"] for name, row in methods.items()}
+    return [paired_change(claim, episodes) for claim in CLAIMS[scenario]]

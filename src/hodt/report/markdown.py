@@ -71,6 +71,36 @@ def _claims(claims: list[dict]) -> list[str]:
     return lines
 
 
+def _ci95(ci) -> str:
+    return "—" if ci is None else f"{percent(ci[0])} to {percent(ci[1])}"
+
+
+def _test_claims(results: dict) -> list[str]:
+    """The claims on the sealed test set, judged episode by episode with a bootstrap interval."""
+    test = results.get("test")
+    if not test:
+        return []
+    lines = [
+        "## Claims on the sealed test set",
+        "",
+        f"{test['episodes']} episodes of their own seed purpose (`test`, seed {test['seed']}, "
+        f"{test['slots']} slots each), played by every method once every policy was final; no default "
+        "and no model was chosen on them. Each claim is judged episode by episode: the mean over "
+        "episodes of the relative change of mean delay against the reference on the same episode, with "
+        "a 95% bootstrap interval over episodes. It holds on the point estimate and is robust when the "
+        "whole interval agrees. Episodes played online by each fine-tuning run (exploration and "
+        "validation): " + ", ".join(f"{q} {n}" for q, n in results.get("online_episodes", {}).items()) + ".",
+        "",
+        "| claim | mean change per episode | 95% interval | holds | robust | common episode |",
+        "|---|---:|---:|:---:|:---:|---:|",
+    ]
+    for claim in results["claims"]:
+        t = claim["test"]
+        lines.append(f"| {claim['text']} | {percent(t['value'])} | {_ci95(t['ci95'])} | "
+                     f"{_yes(t['holds'])} | {_yes(t['robust'])} | {percent(claim['ours'])} |")
+    return lines + [""]
+
+
 def _held_out(held_out: dict | None) -> list[str]:
     if not held_out:
         return []
@@ -165,6 +195,7 @@ def write_report(results: dict, config, stages: dict, delays: dict[str, np.ndarr
         "",
         *_claims(results["claims"]),
         "",
+        *_test_claims(results),
         *_held_out(results.get("held_out")),
         "## Learning curves",
         "",
@@ -227,8 +258,24 @@ def write_sweep_report(summary: dict, out: Path) -> None:
             f"| {claim['text']} | {text} | {percent(claim['paper'])} | "
             f"{'yes' if claim['holds'] else 'no'} | {'yes' if claim['robust'] else 'no'} |"
         )
+    lines += _sweep_test_claims(summary)
     write_text("\n".join(lines) + "\n", out / "sweep.md")
     write_json(summary, out / "sweep.json")
+
+
+def _sweep_test_claims(summary: dict) -> list[str]:
+    """Each claim on the sealed test set: every seed's paired mean change, mean ± Student t."""
+    claims = [c for c in summary["claims"] if "test" in c]
+    if not claims:
+        return []
+    lines = ["", "## Claims on the sealed test set (each seed judged episode by episode)", "",
+             "| claim | mean change per episode | holds | robust |", "|---|---:|:---:|:---:|"]
+    for claim in claims:
+        t = claim["test"]
+        width = "" if t["half_width"] is None else f" ± {100 * t['half_width']:.1f}%"
+        lines.append(f"| {claim['text']} | {100 * t['mean']:+.1f}%{width} | {_yes(t['holds'])} | "
+                     f"{_yes(t['robust'])} |")
+    return lines
 
 
 def _interval(stat: dict) -> str:

@@ -34,7 +34,7 @@ from hodt.evaluate.delays import delay_stats, load_delays, save_delays
 from hodt.evaluate.scoring import compare, play_run, score_baseline, score_run
 from hodt.files import write_json
 from hodt.progress import new_progress, stage_progress
-from hodt.report.claims import DT_METHODS, check_claims
+from hodt.report.claims import DT_METHODS, check_claims, check_claims_paired
 from hodt.report.markdown import write_report
 from hodt.scenarios import SCENARIOS
 from hodt.train.finetune import finetune
@@ -171,6 +171,19 @@ def plan(config: Config, scenario_name: str, seed: int, root: Path) -> dict[str,
             "runs": {name: stages[name].key for name in DT_STAGES.values()},
         },
     ).place(root)
+    # the sealed test episodes: their own seed purpose, scored once every policy is final
+    stages["test"] = Stage(
+        "test",
+        {
+            "scenario": scenario_name,
+            "section": section,
+            "baselines": baselines_cfg,
+            "purpose": "test",
+            "seed": r.test_seed,
+            "episodes": r.test_episodes,
+            "runs": {name: stages[name].key for name in DT_STAGES.values()},
+        },
+    ).place(root)
     return stages
 
 
@@ -194,10 +207,11 @@ def _check_request(scenario_name: str, config: Config, only: str | None) -> None
         )
 
 
-def _stage_order(only: str | None, held_out: bool) -> list[str]:
+def _stage_order(only: str | None, held_out: bool, test: bool) -> list[str]:
     qualities = QUALITIES if only is None else (only,)
     chains = [f"{step}-{q}" for step in ("collect", "pretrain", "finetune") for q in qualities]
-    return ([] if only else ["baselines"]) + chains + (["held-out"] if held_out else [])
+    scored = (["held-out"] if held_out else []) + (["test"] if test else [])
+    return ([] if only else ["baselines"]) + chains + scored
 
 
 @dataclass
@@ -269,11 +283,12 @@ def reproduce(
     """
     _check_request(scenario_name, config, only)
     held_out = config.reproduce.held_out_episodes > 0 and only is None
+    test = config.reproduce.test_episodes > 0 and only is None
     console = console or Console(stderr=True)
     config = seeded(config, seed)
     out = Path(out)
     stages = plan(config, scenario_name, seed, out)
-    order = _stage_order(only, held_out)
+    order = _stage_order(only, held_out, test)
     progress = new_progress(console) if show_progress else Progress(disable=True)  # silent: a sweep task
     runner = _Runner(stages, config, SCENARIOS[scenario_name], seed, device, console, progress, tensorboard)
     with progress:
@@ -290,6 +305,8 @@ def reproduce(
         methods, delays = runner.evaluate()
         progress.advance(overall)
     results = _results(scenario_name, preset, seed, config, stages, methods, runner, held_out)
+    if test:
+        _add_test(results, stages["test"].folder, config, scenario_name)
     results = {"algorithm": algorithm, **results}
     write_report(results, config, stages, delays, out)
     return results
@@ -309,13 +326,25 @@ def _results(scenario_name: str, preset: str, seed: int, config: Config, stages:
         "wall_seconds": runner.wall,
         "cached_stages": runner.cached,
         "resumed_stages": runner.resumed,
+        "protocol": _protocol(config),
+        "online_episodes": {q: _online_episodes(stages[f"finetune-{q}"].folder) for q in QUALITIES},
     }
+    for claim in results["claims"]:
+        claim["common"] = {"value": claim["ours"], "holds": claim["holds"]}
     if held_out:
         results["held_out"] = held_out_results(stages["held-out"].folder, config, scenario_name)
         again = check_claims(scenario_name, results["held_out"]["methods"])
         for claim, on_held_out in zip(results["claims"], again, strict=True):
             claim["held_out"], claim["held_out_holds"] = on_held_out["ours"], on_held_out["holds"]
     return results
+
+
+def _add_test(results: dict, folder: Path, config: Config, scenario_name: str) -> None:
+    """The sealed test set's scores and every claim judged on it episode by episode."""
+    results["test"] = held_out_results(folder, config, scenario_name, "test.json")
+    paired = check_claims_paired(scenario_name, results["test"]["methods"])
+    for claim, on_test in zip(results["claims"], paired, strict=True):
+        claim["test"] = on_test
 
 
 def reference_method(name: str, config: Config, scenario_name: str) -> str | None:
@@ -329,15 +358,30 @@ def reference_method(name: str, config: Config, scenario_name: str) -> str | Non
     return None
 
 
-def held_out_results(folder: Path, config: Config, scenario_name: str) -> dict:
-    """The held-out stage's scores, each method with its episode-by-episode comparison."""
-    saved = json.loads((folder / "held_out.json").read_text())
+def held_out_results(folder: Path, config: Config, scenario_name: str, name: str = "held_out.json") -> dict:
+    """A scoring stage's scores, each method with its episode-by-episode comparison."""
+    saved = json.loads((folder / name).read_text())
     for name, row in saved["methods"].items():
         reference = reference_method(name, config, scenario_name)
         row["reference"] = reference
         if reference is not None:
             row.update(compare(row, saved["methods"][reference]))
     return saved
+
+
+def _protocol(config: Config) -> dict:
+    """The episodes of each seed role besides training: development (the common episode and the
+    held-out episodes: where defaults are chosen and curves looked at) and the sealed test set."""
+    r, e = config.reproduce, config.evaluation
+    return {"development": {"common": {"seed": e.seed, "episodes": e.episodes},
+                            "seed": r.held_out_seed, "episodes": r.held_out_episodes},
+            "test": {"purpose": "test", "seed": r.test_seed, "episodes": r.test_episodes}}
+
+
+def _online_episodes(run_dir: Path) -> int | None:
+    """Every episode a fine-tuning run played in the network (exploration and validation)."""
+    summary = json.loads((Path(run_dir) / "summary.json").read_text())
+    return summary.get("online_episodes", {}).get("total")
 
 
 def kept_policy(run_dir: Path) -> dict:
@@ -363,7 +407,7 @@ _STAGE_KINDS = {}  # filled below: the function that runs each kind of stage
 
 
 def _run_stage(stage: Stage, c: _Runner) -> None:
-    kind = "held-out" if stage.name == "held-out" else stage.name.partition("-")[0]
+    kind = stage.name if stage.name in ("held-out", "test") else stage.name.partition("-")[0]
     _STAGE_KINDS[kind](stage, c)
 
 
@@ -408,26 +452,29 @@ def _finetune(stage: Stage, c: _Runner) -> None:
 
 
 def _score_held_out(stage: Stage, c: _Runner) -> None:
+    """Every method on a set of further episodes: the held-out (development) or the test set."""
     stages, config, scenario, device = c.stages, c.config, c.scenario, c.device
     seed, episodes = stage.inputs["seed"], stage.inputs["episodes"]
+    purpose = stage.inputs.get("purpose", "evaluation")
     slots = getattr(config, scenario.section).traffic.slots
     scored: dict[str, dict] = {}
     with stage_progress(c.console, c.progress) as progress:
         for name in [*scenario.methods, *DT_STAGES]:
-            task = progress.add_task(f"held-out {name}", total=slots, status=f"{episodes} episodes")
+            task = progress.add_task(f"{stage.name} {name}", total=slots, status=f"{episodes} episodes")
 
             def on_slot(slot, task=task):
                 progress.update(task, completed=slot)
 
             if name in DT_STAGES:
                 model_path = stages[DT_STAGES[name]].folder / "model.pt"
-                scored[name] = score_run(model_path, config, seed, episodes, device, on_slot)
+                scored[name] = score_run(model_path, config, seed, episodes, device, on_slot, purpose)
             else:
-                scored[name] = score_baseline(config, scenario, name, seed, episodes, device, on_slot)
+                scored[name] = score_baseline(config, scenario, name, seed, episodes, device, on_slot,
+                                              purpose)
             progress.remove_task(task)
-    summary = {"seed": seed, "episodes": episodes, "slots": slots, "methods": scored}
-    write_json(summary, stage.folder / "held_out.json")
+    summary = {"purpose": purpose, "seed": seed, "episodes": episodes, "slots": slots, "methods": scored}
+    write_json(summary, stage.folder / ("test.json" if stage.name == "test" else "held_out.json"))
 
 
 _STAGE_KINDS.update(baselines=_baselines, collect=_collect, pretrain=_pretrain, finetune=_finetune)
-_STAGE_KINDS["held-out"] = _score_held_out
+_STAGE_KINDS["held-out"] = _STAGE_KINDS["test"] = _score_held_out

@@ -34,6 +34,17 @@ def interval(values: list[float | None]) -> dict:
     return {"mean": float(present.mean()), "half_width": float(half), "n": int(present.size)}
 
 
+def _on_test(claim, per_seed: list[dict | None]) -> dict:
+    """A claim on the sealed test set over training seeds: each seed's paired mean change, then
+    their mean with a Student-t 95% interval; robust when the interval agrees with the claim."""
+    if any(t is None or t["value"] is None for t in per_seed):
+        return {}
+    test = interval([t["value"] for t in per_seed])
+    robust = math.isfinite(test["half_width"]) and all(
+        claim.holds(test["mean"] + sign * test["half_width"]) for sign in (-1, 1))
+    return {"test": {**test, "holds": claim.holds(test["mean"]), "robust": robust}}
+
+
 def aggregate(scenario: str, preset: str, seeds: list[int], results: list[dict]) -> dict:
     methods = {}
     for name in results[0]["methods"]:
@@ -57,6 +68,7 @@ def aggregate(scenario: str, preset: str, seeds: list[int], results: list[dict])
                 "paper": on_means[index]["paper"],
                 "holds": claim.holds(ours["mean"]),
                 "robust": robust,
+                **_on_test(claim, [r["claims"][index].get("test") for r in results]),
             }
         )
     json_safe = _finite(methods), [_finite(c) for c in claims]

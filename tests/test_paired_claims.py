@@ -1,0 +1,39 @@
+"""Claims on the test set are judged episode by episode: mean relative change, bootstrap interval."""
+
+import numpy as np
+import pytest
+
+from hodt.report.claims import CLAIMS, Claim, paired_change
+
+BELOW = Claim("a below b", "a", "b", "<", 0.0)
+TEN_PERCENT_BELOW = Claim("a at least 10% below b", "a", "b", "<=", -0.10)
+
+
+def test_the_value_is_the_mean_of_the_per_episode_changes():
+    episodes = {"a": [8.0, 9.0, 12.0, None], "b": [10.0, 10.0, 10.0, 10.0]}  # the last is left out
+    result = paired_change(BELOW, episodes)
+    assert result["episodes"] == 3
+    assert result["value"] == pytest.approx(np.mean([-0.2, -0.1, 0.2]))
+    low, high = result["ci95"]
+    assert low <= result["value"] <= high
+    assert result["holds"] and not result["robust"]  # the interval reaches above 0
+
+
+def test_robust_needs_the_whole_interval_on_the_claims_side():
+    episodes = {"a": [7.0, 7.5, 8.0, 7.2] * 4, "b": [10.0] * 16}
+    result = paired_change(TEN_PERCENT_BELOW, episodes)
+    assert result["holds"] and result["robust"] and result["ci95"][1] <= -0.10
+
+
+def test_a_policy_equal_to_its_reference_is_not_below_it():
+    result = paired_change(BELOW, {"a": [10.0, 12.0], "b": [10.0, 12.0]})
+    assert result["value"] == 0.0 and not result["holds"] and not result["robust"]
+
+
+def test_worst_dt_and_the_best_reference_are_taken_per_episode():
+    claim = next(c for c in CLAIMS["power"] if c.method == "worst_dt")
+    dts = {"dt_pretrained_expert": [5.0, 1.0], "dt_finetuned_expert": [1.0, 1.0],
+           "dt_pretrained_medium": [1.0, 6.0], "dt_finetuned_medium": [1.0, 1.0]}
+    references = {"full_power": [10.0, 20.0], "itlinq": [20.0, 12.0], "random_power": [30.0, 30.0]}
+    result = paired_change(claim, {**dts, **references})
+    assert result["value"] == pytest.approx(np.mean([5 / 10 - 1, 6 / 12 - 1]))

@@ -225,6 +225,16 @@ def test_chains_run_apart_then_a_last_call_writes_the_same_report(power_run, tmp
 
 
 @pytest.mark.slow
+def test_parallel_chains_give_the_same_report(power_run, tmp_path, tiny):
+    _, whole = power_run  # one process; the chains run in two, one thread each (as the tests do)
+    parallel = reproduce("power", tiny(), 0, tmp_path, "cpu", preset="tiny", show_progress=False,
+                         parallel=True)
+    assert parallel["methods"] == whole["methods"] and parallel["claims"] == whole["claims"]
+    assert parallel["cached_stages"] == [] and set(parallel["wall_seconds"]) == set(whole["wall_seconds"])
+    assert (tmp_path / "chains" / "expert.log").is_file() and (tmp_path / "chains" / "medium.log").is_file()
+
+
+@pytest.mark.slow
 def test_beam_reproduction_and_cli(tmp_path, capsys, tiny):
     sets = tiny.sets()
     assert main(["reproduce", "beam", "--out", str(tmp_path), *sets]) == 0

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import functools
 import json
+import os
 import shlex
 import sys
 from pathlib import Path
@@ -458,6 +459,10 @@ def reproduce(
     ] = None,
     tensorboard: TensorBoard = False,
     algorithm: Algorithm = "hodt",
+    parallel: Annotated[
+        bool, typer.Option(help="run the expert and medium chains in two processes, one thread each "
+                                "(on a machine with 2 or more cores)")
+    ] = True,
     set_: Sets = None,
 ) -> None:
     """The whole pipeline: baselines, datasets, pretraining, fine-tuning, evaluation, report."""
@@ -472,7 +477,8 @@ def reproduce(
     out = out or Path("results") / f"reproduce-{scenario}-{preset}{suffix}-seed{train_seed}"
     files.check_output_folder(out)
     results = run_reproduce(scenario, config, train_seed, out, torch_device, preset=preset, only=only,
-                            tensorboard=tensorboard, algorithm=algorithm)
+                            tensorboard=tensorboard, algorithm=algorithm,
+                            parallel=parallel and (os.cpu_count() or 1) > 1)
     if only is not None:
         Console(stderr=True).print(f"{only} chain done in {out}: {results['wall_seconds']}", markup=False)
         return

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import json
 import shutil
 from pathlib import Path
 
 import numpy as np
 
+from hodt import config as configuration
 from hodt.figures import delay_distribution
 from hodt.files import write_json, write_text
 from hodt.report.claims import LABELS, PAPER_TABLES, percent
@@ -132,6 +134,37 @@ def _held_out(held_out: dict | None) -> list[str]:
     return lines + [""]
 
 
+def _command(results: dict, config, stages: dict) -> list[str]:
+    """The command that regenerates the report, and the thread count its training ran with."""
+    from hodt.scenarios import load_config
+
+    scenario, algorithm = results["scenario"], results.get("algorithm", "hodt")
+    plain = load_config(results["preset"], {}, scenario, algorithm)
+    sets = [f"--set {path}={value}" for path, value in _changed(configuration.to_dict(plain),
+                                                                configuration.to_dict(config))]
+    command = " ".join([f"hodt reproduce {scenario}", f"--preset {results['preset']}",
+                        f"--train-seed {results['seed']}",
+                        *([f"--algorithm {algorithm}"] if algorithm != "hodt" else []), *sets])
+    threads = {q: _threads(stages[f"finetune-{q}"].folder) for q in ("expert", "medium")}
+    return [f"Produced by `{command}`; training ran with "
+            + ", ".join(f"{n} torch thread(s) in the {q} chain" for q, n in threads.items()) + ".", ""]
+
+
+def _changed(plain: dict, actual: dict, prefix: str = "") -> list[tuple[str, object]]:
+    out = []
+    for key, value in actual.items():
+        if isinstance(value, dict):
+            out += _changed(plain.get(key, {}), value, f"{prefix}{key}.")
+        elif plain.get(key) != value and f"{prefix}{key}" not in ("pretrain.seed", "finetune.seed"):
+            out.append((f"{prefix}{key}", value))  # the training seeds are --train-seed's
+    return out
+
+
+def _threads(run_dir: Path):
+    saved = json.loads((Path(run_dir) / "config.json").read_text())
+    return saved.get("torch_threads", "an unrecorded number of")
+
+
 def _preset_note(results: dict) -> list[str]:
     """What a reduced-scale report is, said at its top, so that its failing claims are read as such."""
     if results["preset"] != "quick":
@@ -141,9 +174,9 @@ def _preset_note(results: dict) -> list[str]:
         "> **This is the `quick` preset: a check that the whole pipeline runs, not a reproduction.** "
         "It shortens episodes to 200 slots, shrinks the transformer (width 64, 2 blocks), pretrains "
         "4 × 40 steps on 8 (power) or 4 (beam) episodes and fine-tunes 20 iterations. At that scale "
-        "the pretrained DTs stay well above their teachers and the improvement claims need not hold; "
-        "the claims about fine-tuning not degrading a policy and about the pretrained DTs beating "
-        "full power are the ones to expect. The paper-preset report is "
+        "the pretrained DTs stay well above their teachers, they need not beat full power, and the "
+        "fine-tuned medium policy need not pass its teacher; the claims to expect are that fine-tuning "
+        "does not degrade the expert policy and improves on the medium one. The paper-preset report is "
         f"`docs/results/reproduce-{scenario}-paper/report.md` in the repository "
         f"(`hodt reproduce {scenario} --preset paper`).",
         "",
@@ -179,6 +212,7 @@ def write_report(results: dict, config, stages: dict, delays: dict[str, np.ndarr
         "held-out evaluation episode; the paper's numbers (its Table "
         f"{'II' if scenario.name == 'power' else 'III'}) come from its own preset and episode.",
         "",
+        *_command(results, config, stages),
         *_preset_note(results),
         "## Packet delay",
         "",

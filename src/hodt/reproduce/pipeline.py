@@ -36,6 +36,7 @@ from hodt.files import write_json
 from hodt.progress import new_progress, stage_progress
 from hodt.report.claims import DT_METHODS, check_claims, check_claims_paired
 from hodt.report.markdown import write_report
+from hodt.reproduce.chains import run_in_parallel
 from hodt.scenarios import SCENARIOS
 from hodt.train.finetune import finetune
 from hodt.train.pretrain import pretrain
@@ -229,11 +230,13 @@ class _Runner:
     wall: dict[str, float] = field(default_factory=dict)
     cached: list[str] = field(default_factory=list)
     resumed: list[str] = field(default_factory=list)
+    ran_elsewhere: set[str] = field(default_factory=set)  # stages the parallel chains ran in this call
 
     def run(self, name: str) -> None:
         stage = self.stages[name]
         if stage.done:
-            self.cached.append(name)
+            if name not in self.ran_elsewhere:
+                self.cached.append(name)
         else:
             resumed = (stage.folder / "checkpoint.pt").is_file()
             started = time.perf_counter()
@@ -274,12 +277,15 @@ def reproduce(
     only: str | None = None,
     tensorboard: bool = False,
     algorithm: str = "hodt",
+    parallel: bool = False,
 ) -> dict:
     """Run (or resume) every stage and write OUT/report.md and OUT/results.json.
 
     ``only="expert"`` (or ``"medium"``) runs just that dataset's collect, pretrain and fine-tune
     stages and writes no report: two such processes fill one OUT in parallel (they touch disjoint
     stage folders), and a final call without ``only`` finds them cached and writes the report.
+    ``parallel`` does exactly that itself: the unfinished chains run in one process each
+    (``hodt.reproduce.chains``), one thread each, before the remaining stages.
     """
     _check_request(scenario_name, config, only)
     held_out = config.reproduce.held_out_episodes > 0 and only is None
@@ -291,6 +297,11 @@ def reproduce(
     order = _stage_order(only, held_out, test)
     progress = new_progress(console) if show_progress else Progress(disable=True)  # silent: a sweep task
     runner = _Runner(stages, config, SCENARIOS[scenario_name], seed, device, console, progress, tensorboard)
+    unfinished = [q for q in QUALITIES if not all(stages[f"{s}-{q}"].done for s in ("collect", "pretrain",
+                                                                                    "finetune"))]
+    if parallel and only is None and len(unfinished) > 1:
+        run_in_parallel(scenario_name, config, seed, out, device, unfinished, console, tensorboard)
+        runner.ran_elsewhere = {f"{s}-{q}" for q in unfinished for s in ("collect", "pretrain", "finetune")}
     with progress:
         total = len(order) + (0 if only else 1)  # the evaluation is a step of its own
         overall = progress.add_task("reproduce", total=total, status=scenario_name, log="unit")

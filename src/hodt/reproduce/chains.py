@@ -1,0 +1,85 @@
+"""The expert and the medium chains of a reproduction in parallel processes, one thread each.
+
+Each chain (collect, pretrain, fine-tune) is independent of the other, so ``hodt reproduce`` runs
+the unfinished ones side by side: one process per chain, one intra-op thread each (a run then
+reproduces exactly whatever else shares the machine), each writing its stage folders as
+``--only`` does and its progress to ``OUT/chains/<chain>.log``. The parent reports their last
+lines while it waits, then finds their stages finished and goes on.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from rich.console import Console
+
+from hodt import config as configuration
+from hodt.config import Config
+from hodt.errors import UserError
+from hodt.files import write_json
+
+
+def _last_line(log: Path) -> str:
+    lines = log.read_text(errors="replace").strip().splitlines() if log.is_file() else []
+    return lines[-1].strip() if lines else "starting"
+
+
+def run_in_parallel(scenario_name: str, config: Config, seed: int, out: Path, device, qualities: list[str],
+                    console: Console, tensorboard: bool = False, poll_seconds: float = 30.0) -> None:
+    """Run the chains ``qualities`` in one process each and wait for all of them."""
+    folder = Path(out) / "chains"
+    write_json(configuration.to_dict(config), folder / "config.json")
+    running = {}
+    for quality in qualities:
+        log = folder / f"{quality}.log"
+        command = [sys.executable, "-m", "hodt.reproduce.chains", str(folder / "config.json"), scenario_name,
+                   str(seed), str(out), quality, str(device), *(["--tensorboard"] if tensorboard else [])]
+        with log.open("w") as handle:
+            running[quality] = (subprocess.Popen(command, stdout=handle, stderr=subprocess.STDOUT,
+                                                 env={**os.environ, "OMP_NUM_THREADS": "1"}), log)
+    console.print(f"chains {', '.join(qualities)} run in parallel, one thread each; logs in {folder}",
+                  markup=False, soft_wrap=True)
+    _wait(running, console, poll_seconds)
+
+
+def _wait(running: dict, console: Console, poll_seconds: float) -> None:
+    last_report = time.monotonic()
+    try:
+        while any(process.poll() is None for process, _ in running.values()):
+            time.sleep(min(1.0, poll_seconds))
+            if time.monotonic() - last_report >= poll_seconds:
+                last_report = time.monotonic()
+                status = "; ".join(f"{q}: {_last_line(log)}" for q, (_, log) in running.items())
+                console.print(f"chains: {status}", markup=False, soft_wrap=True)
+    finally:
+        for process, _ in running.values():  # an interrupted parent takes its chains with it
+            if process.poll() is None:
+                process.terminate()
+                process.wait()
+    for quality, (process, log) in running.items():
+        if process.returncode != 0:
+            raise UserError(f"the {quality} chain failed (exit {process.returncode}): {_last_line(log)}; "
+                            f"its log is {log}")
+
+
+def main(argv: list[str]) -> int:
+    """``python -m hodt.reproduce.chains CONFIG.json SCENARIO SEED OUT QUALITY DEVICE [--tensorboard]``"""
+    import torch
+
+    from hodt.reproduce.pipeline import reproduce
+
+    config_path, scenario_name, seed, out, quality, device = argv[:6]
+    torch.set_num_threads(1)
+    config = configuration.from_dict(Config, json.loads(Path(config_path).read_text()))
+    reproduce(scenario_name, config, int(seed), Path(out), torch.device(device), only=quality,
+              tensorboard="--tensorboard" in argv[6:])
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

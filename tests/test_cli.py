@@ -47,6 +47,7 @@ def test_user_mistakes_exit_2_with_one_line(args, needle, capsys, tmp_path):
     assert not out.exists()  # no partial output
 
 
+@pytest.mark.slow  # a fresh interpreter imports torch
 def test_real_exit_code_and_stderr():
     """Through the console-script entry point in a fresh interpreter."""
     code = "import sys; from hodt.cli import entry; sys.argv = ['hodt', *sys.argv[1:]]; entry()"

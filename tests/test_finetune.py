@@ -262,7 +262,8 @@ def test_run_folder_and_metrics(finished):
     assert [m["lambda_rl"] for m in metrics] == [0.0, 0.5, 1.0, 1.0]
     # one exploratory episode per iteration, and the validation episodes of each of the 4 + 1
     # policies scored (every iteration's and the last one)
-    validation = 5 * json.loads((run / "config.json").read_text())["config"]["finetune"]["validation_episodes"]
+    resolved = json.loads((run / "config.json").read_text())["config"]
+    validation = 5 * resolved["finetune"]["validation_episodes"]
     assert summary["online_episodes"] == {"exploratory": 4, "validation": validation, "total": 4 + validation}
     assert summary["interaction_episodes"] == 4 + validation and validation > 0
     assert sorted(p.name for p in (run / "replay").iterdir()) == [f"episode_{i:04d}.pt" for i in range(1, 5)]

@@ -15,8 +15,7 @@ from hodt.reproduce.sweep import aggregate, interval
 
 # what the reproduction adds to the shared tiny config: a few episodes per dataset, short baselines
 REPRODUCE = {
-    "reproduce.power_episodes": 2,
-    "reproduce.beam_episodes": 2,
+    "reproduce.dataset_episodes": 2,
     "baselines.wmmse_max_iters": 10,
     "baselines.descent_max_sweeps": 3,
     "reproduce.held_out_episodes": 3,
@@ -250,7 +249,7 @@ def test_beam_reproduction_and_cli(tmp_path, capsys, tiny):
     [
         (["reproduce", "power", "--preset", "nope"], "preset"),
         (["reproduce", "power", "--train-seed", "-1"], "--train-seed"),
-        (["reproduce", "power", "--set", "reproduce.power_expert=max_gain"], "reproduce.power_expert"),
+        (["reproduce", "power", "--set", "reproduce.expert_policy=max_gain"], "reproduce.expert_policy"),
         (["sweep", "power", "--seeds", "0"], "--seeds"),
         (["reproduce", "power", "--only", "novice"], "--only"),
         (["reproduce", "power", "--set", "reproduce.held_out_seed=4"], "reproduce.held_out_seed"),

@@ -204,14 +204,14 @@ class FinetuneConfig:
 @dataclass(frozen=True)
 class ReproduceConfig:
     """The offline datasets ``hodt reproduce`` collects (paper Sec. IV-A, IV-B), and the further
-    held-out episodes its report scores every method on."""
+    held-out and test episodes its report scores every method on. Each scenario's registry entry
+    names its datasets (``Scenario.datasets``, ``Scenario.dataset_episodes`` per preset), and the
+    scenario layer of the config sets these fields from it; empty or 0, ``hodt reproduce`` takes the
+    registry's paper-preset values."""
 
-    power_expert: str = param("wmmse", "power: behavior policy of the expert dataset (ideal WMMSE)")
-    power_medium: str = param("delayed_wmmse", "power: behavior policy of the medium dataset")
-    power_episodes: int = param(40, "power: episodes per dataset", low=1)
-    beam_expert: str = param("coordinate_descent", "beam: behavior policy of the expert dataset")
-    beam_medium: str = param("max_gain", "beam: behavior policy of the medium dataset")
-    beam_episodes: int = param(10, "beam: episodes per dataset", low=1)
+    expert_policy: str = param("", "behavior policy of the expert dataset (empty: the scenario's)")
+    medium_policy: str = param("", "behavior policy of the medium dataset (empty: the scenario's)")
+    dataset_episodes: int = param(0, "episodes per dataset (0: the scenario's)", low=0)
     # Here, not in ``evaluation``: they feed no training stage, so changing them reruns only this
     # scoring; why one common episode is not enough: docs/model.md.
     held_out_seed: int = param(100, "evaluation seed of the report's further held-out episodes", low=0)
@@ -273,8 +273,6 @@ PRESETS: dict[str, dict[str, Any]] = {
         "pretrain.epochs": 4,
         "pretrain.steps_per_epoch": 40,
         "pretrain.warmup_steps": 20,
-        "reproduce.power_episodes": 8,
-        "reproduce.beam_episodes": 4,
         "finetune.iterations": 20,
         "finetune.actor_steps": 10,
         "finetune.critic_warmup_iterations": 2,

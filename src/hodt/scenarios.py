@@ -31,6 +31,16 @@ class Scenario:
     # figures of the scenario's own beside the delay plot of `hodt baselines`: file name ->
     # (config, evaluation seed, path) -> None
     figures: dict[str, Callable] = field(default_factory=dict)
+    # the behavior policies of the offline datasets `hodt reproduce` collects, and their episodes
+    # per preset (the paper's counts, Sec. IV-A and IV-B)
+    datasets: dict[str, str] = field(default_factory=dict)  # quality (expert, medium) -> method
+    dataset_episodes: dict[str, int] = field(default_factory=lambda: {"paper": 10})
+
+    def layer(self, preset: str) -> dict[str, Any]:
+        """This scenario's config layer under ``preset``: its defaults and its datasets."""
+        datasets = {f"reproduce.{quality}_policy": method for quality, method in self.datasets.items()}
+        episodes = self.dataset_episodes.get(preset, self.dataset_episodes["paper"])
+        return {**self.defaults, **datasets, "reproduce.dataset_episodes": episodes}
 
     @property
     def slots_field(self) -> str:
@@ -63,6 +73,8 @@ SCENARIOS = {
             "finetune.critic_reward_scope": "team",
             "finetune.kl_reference": "selected",
         },
+        datasets={"expert": "wmmse", "medium": "delayed_wmmse"},
+        dataset_episodes={"paper": 40, "quick": 8},
     ),
     "beam": Scenario(
         name="beam",
@@ -77,6 +89,8 @@ SCENARIOS = {
         # the selection more than noise (docs/finetuning.md)
         defaults={"finetune.lambda_rl": 5.0, "finetune.validation_episodes": 8},
         figures={"deployment.png": lambda config, seed, path: beam_deployment(config.beam, seed, path)},
+        datasets={"expert": "coordinate_descent", "medium": "max_gain"},
+        dataset_episodes={"paper": 10, "quick": 4},
     ),
 }
 
@@ -91,7 +105,7 @@ def get(name: str) -> Scenario:
 def config_layers(preset: str = "paper", overrides: dict[str, Any] | None = None,
                   scenario: str | None = None, algorithm: str = "hodt") -> list[tuple[str, dict[str, Any]]]:
     """The named config layers (preset, the scenario's defaults, the algorithm, the overrides)."""
-    defaults = get(scenario).defaults if scenario is not None else None
+    defaults = get(scenario).layer(preset) if scenario is not None else None
     return configuration.layers(preset, overrides, defaults, scenario or "", algorithm)
 
 

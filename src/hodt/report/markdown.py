@@ -136,18 +136,22 @@ def _held_out(held_out: dict | None) -> list[str]:
 
 def _command(results: dict, config, stages: dict) -> list[str]:
     """The command that regenerates the report, and the thread count its training ran with."""
+    from hodt.config import PRESETS
     from hodt.scenarios import load_config
 
     scenario, algorithm = results["scenario"], results.get("algorithm", "hodt")
+    threads = {q: _threads(stages[f"finetune-{q}"].folder) for q in ("expert", "medium")}
+    ran = ", ".join(f"{n} torch thread(s) in the {q} chain" for q, n in threads.items())
+    if results["preset"] not in PRESETS:  # a config built in Python: no command line rebuilds it
+        return [f"Produced from Python with a config labelled `{results['preset']}` (every stage's "
+                f"resolved config is in its config.json); training ran with {ran}.", ""]
     plain = load_config(results["preset"], {}, scenario, algorithm)
     sets = [f"--set {path}={value}" for path, value in _changed(configuration.to_dict(plain),
                                                                 configuration.to_dict(config))]
     command = " ".join([f"hodt reproduce {scenario}", f"--preset {results['preset']}",
                         f"--train-seed {results['seed']}",
                         *([f"--algorithm {algorithm}"] if algorithm != "hodt" else []), *sets])
-    threads = {q: _threads(stages[f"finetune-{q}"].folder) for q in ("expert", "medium")}
-    return [f"Produced by `{command}`; training ran with "
-            + ", ".join(f"{n} torch thread(s) in the {q} chain" for q, n in threads.items()) + ".", ""]
+    return [f"Produced by `{command}`; training ran with {ran}.", ""]
 
 
 def _changed(plain: dict, actual: dict, prefix: str = "") -> list[tuple[str, object]]:

@@ -100,6 +100,11 @@ class Stage:
         return json.loads((self.folder / "stage.json").read_text())
 
 
+def dataset_policy(config: Config, scenario, quality: str) -> str:
+    """The behavior policy of the ``quality`` dataset: the config's, else the scenario's."""
+    return getattr(config.reproduce, f"{quality}_policy") or scenario.datasets[quality]
+
+
 def plan(config: Config, scenario_name: str, seed: int, root: Path) -> dict[str, Stage]:
     """Every stage with the inputs it depends on."""
     scenario = SCENARIOS[scenario_name]
@@ -119,11 +124,10 @@ def plan(config: Config, scenario_name: str, seed: int, root: Path) -> dict[str,
         )
     }
     for quality in QUALITIES:
-        policy = getattr(r, f"{scenario_name}_{quality}")
+        policy = dataset_policy(config, scenario, quality)
         if policy not in scenario.methods:
             raise UserError(
-                f"config reproduce.{scenario_name}_{quality}={policy!r} must be one of "
-                f"{', '.join(scenario.methods)}"
+                f"config reproduce.{quality}_policy={policy!r} must be one of {', '.join(scenario.methods)}"
             )
         collect_stage = Stage(
             f"collect-{quality}",
@@ -132,7 +136,7 @@ def plan(config: Config, scenario_name: str, seed: int, root: Path) -> dict[str,
                 "section": section,
                 "baselines": baselines_cfg,
                 "policy": policy,
-                "episodes": getattr(r, f"{scenario_name}_episodes"),
+                "episodes": r.dataset_episodes or scenario.dataset_episodes["paper"],
                 "seed": seed,
             },
         ).place(root)
@@ -365,7 +369,7 @@ def reference_method(name: str, config: Config, scenario_name: str) -> str | Non
         if name == f"dt_finetuned_{quality}":
             return f"dt_pretrained_{quality}"
         if name == f"dt_pretrained_{quality}":
-            return getattr(config.reproduce, f"{scenario_name}_{quality}")
+            return dataset_policy(config, SCENARIOS[scenario_name], quality)
     return None
 
 

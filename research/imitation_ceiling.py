@@ -30,10 +30,9 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from hodt.baselines.policy import act
-from hodt.scenarios import load_config
 from hodt.evaluate.delays import delay_stats
 from hodt.models.decision_transformer import FeatureScaler
-from hodt.scenarios import SCENARIOS
+from hodt.scenarios import SCENARIOS, load_config
 
 INPUTS = ("local", "history", "neighbors", "global")
 TRAIN_SEED, TEST_SEED = 7, 8  # dataset-purpose seeds; the evaluation episode is disjoint by purpose

@@ -572,7 +572,8 @@ def test_scenario_defaults_sit_between_the_preset_and_the_user():
     from hodt.scenarios import load_config as scenario_config
 
     assert scenario_config("paper", scenario="beam").finetune.lambda_rl == 5.0
-    power, beam, plain = (scenario_config("paper", scenario=name).finetune for name in ("power", "beam", None))
+    power, beam, plain = (scenario_config("paper", scenario=name).finetune
+                          for name in ("power", "beam", None))
     assert plain.lambda_rl == 1.0 and power.lambda_rl == 6.0
     assert power.lambda_kl == 1.0
     assert (power.critic_reward_scope, power.kl_reference) == ("team", "selected")

@@ -418,14 +418,6 @@ def _row(stats: dict) -> dict:
     return {key: stats.get(key) for key in ("mean_ms", "p90_ms", "p99_ms", "delivered", "undelivered")}
 
 
-_STAGE_KINDS = {}  # filled below: the function that runs each kind of stage
-
-
-def _run_stage(stage: Stage, c: _Runner) -> None:
-    kind = stage.name if stage.name in ("held-out", "test") else stage.name.partition("-")[0]
-    _STAGE_KINDS[kind](stage, c)
-
-
 def _baselines(stage: Stage, c: _Runner) -> None:
     run_baselines(c.config, c.scenario, list(c.scenario.methods), c.device, stage.folder, c.console,
                   progress=c.progress)
@@ -491,5 +483,11 @@ def _score_held_out(stage: Stage, c: _Runner) -> None:
     write_json(summary, stage.folder / ("test.json" if stage.name == "test" else "held_out.json"))
 
 
-_STAGE_KINDS.update(baselines=_baselines, collect=_collect, pretrain=_pretrain, finetune=_finetune)
-_STAGE_KINDS["held-out"] = _STAGE_KINDS["test"] = _score_held_out
+# the function that runs each kind of stage
+_STAGE_KINDS = {"baselines": _baselines, "collect": _collect, "pretrain": _pretrain, "finetune": _finetune,
+                "held-out": _score_held_out, "test": _score_held_out}
+
+
+def _run_stage(stage: Stage, c: _Runner) -> None:
+    kind = stage.name if stage.name in _STAGE_KINDS else stage.name.partition("-")[0]
+    _STAGE_KINDS[kind](stage, c)

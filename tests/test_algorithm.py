@@ -7,7 +7,7 @@ import dataclasses
 import pytest
 
 from hodt.cli import main
-from hodt.config import ALGORITHMS
+from hodt.config import ALGORITHMS, online_episodes
 from hodt.errors import UserError
 from hodt.scenarios import load_config
 from hodt.train.finetune import finetune
@@ -22,7 +22,9 @@ def test_paper_switches_off_every_addition_and_keeps_the_rest(scenario):
     assert not f.select_on_validation and f.validation_episodes == 0 and f.imitate_exploration
     assert f.lambda_rl == hodt.finetune.lambda_rl  # the paper's own term, at the scenario's weight
     changed = {k for k, v in dataclasses.asdict(f).items() if v != getattr(hodt.finetune, k)}
-    assert changed <= {path.removeprefix("finetune.") for path in ALGORITHMS["paper"]}
+    # and the iterations, so that the same budget is all exploratory
+    assert changed <= {path.removeprefix("finetune.") for path in ALGORITHMS["paper"]} | {"iterations"}
+    assert f.iterations == online_episodes(hodt.finetune)["total"] == 200
     assert dataclasses.replace(paper, finetune=hodt.finetune) == hodt  # only fine-tuning differs
 
 

@@ -31,6 +31,7 @@ FINETUNE = {
     "finetune.exploration_epsilon": 0.2,
     # the kept policy is the last one, so that each switch shows in model.pt; selection has its tests
     "finetune.validation_episodes": 1,
+    "finetune.validate_every": 1,
     "finetune.select_on_validation": False,
 }
 
@@ -403,6 +404,28 @@ def test_resume_with_another_config_is_refused(pretrained, finished, tiny_config
         )
 
 
+def test_validation_every_n_iterations_scores_only_those_policies_and_counts_them(tmp_path, tiny_config,
+                                                                                pretrained):
+    config = tiny_config(**{"finetune.iterations": 5, "finetune.validate_every": 2,
+                            "finetune.validation_episodes": 2, "finetune.select_on_validation": True})
+    summary = finetune(config, tmp_path / "run", "cpu", pretrained=pretrained["power"])
+    scored = [m["iteration"] for m in rows(tmp_path / "run") if m["validation_score"] is not None]
+    assert scored == [1, 3, 5]  # the policies after 0, 2 and 4 updates, then the last one
+    assert summary["last"]["validation_score"] is not None
+    assert summary["selected"]["policy_iteration"] in (0, 2, 4, 5)
+    assert summary["online_episodes"] == {"exploratory": 5, "validation": 8, "total": 13}
+
+
+def test_the_default_budget_is_the_papers_200_episodes():
+    from hodt.config import online_episodes
+    from hodt.scenarios import load_config
+
+    for scenario in ("power", "beam"):
+        for algorithm in ("hodt", "paper"):
+            config = load_config("paper", scenario=scenario, algorithm=algorithm)
+            assert online_episodes(config.finetune)["total"] == 200, (scenario, algorithm)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("criterion", ["mean", "relative"])
 def test_selection_keeps_the_policy_with_the_best_validation_score(
@@ -580,7 +603,9 @@ def test_scenario_defaults_sit_between_the_preset_and_the_user():
     assert (beam.critic_reward_scope, beam.kl_reference) == ("own", "initial") == (
         plain.critic_reward_scope, plain.kl_reference)
     assert beam.lambda_kl == 0.0 == plain.lambda_kl
-    assert (beam.validation_episodes, power.validation_episodes, plain.validation_episodes) == (8, 4, 4)
+    assert (beam.validation_episodes, power.validation_episodes, plain.validation_episodes) == (8, 2, 2)
+    assert (beam.iterations, power.iterations) == (160, 180)  # the paper preset's budget
+    assert scenario_config("quick", scenario="beam").finetune.iterations == 20  # the quick preset's
     assert scenario_config("paper", {"finetune.lambda_kl": 0.0}, scenario="power").finetune.lambda_kl == 0.0
     # a value the user sets wins, the global default included
     assert scenario_config("paper", {"finetune.lambda_rl": 1.0}, scenario="beam").finetune.lambda_rl == 1.0

@@ -111,7 +111,7 @@ def itlinq(config=None):
 
 def test_itlinq_by_hand():
     # noise 1, full power 1: SNR_k = g_kk, M = 10^2.5, eta = 1/2 -> limit_k = 316.2 sqrt(g_kk)
-    policy = itlinq()
+    policy = itlinq(tiny(**{"baselines.itlinq_m_db": 25.0}))
     full = 3  # the last of the 4 levels given in `state`
     policy.full = full
     g = [[1e4, 1e5, 1.0], [1.0, 1e4, 1.0], [1.0, 1.0, 1e4]]  # tx0 -> rx1 is 1e5 > 31623
@@ -328,3 +328,31 @@ def test_delay_stats_by_hand():
     stats = delay_stats(PacketDelays(empty, empty.long(), empty.long(), empty.long(), torch.tensor([2.0])))
     assert stats["mean_ms"] is None and stats["p99_ms"] is None
     assert stats["delivered"] == 0 and stats["undelivered"] == 2
+
+
+def test_transmit_fraction_counts_queued_slots_by_hand():
+    config = tiny(**{"power.traffic.arrival_rate_pps": 10.0})
+    env = make_env(config, seed=3)
+    observation, queued, sent, done = env.reset(), 0, 0, False
+    policy = make_power_policy("random_power", env, config.baselines, seed=3)
+    actions = []
+    while not done:
+        action = act(policy, env, observation)
+        actions.append(action)
+        has_packets = env.backlog > 0
+        queued += int(has_packets.sum())
+        sent += int((has_packets & (action > 0)).sum())
+        step = env.step(action)
+        observation, done = step.observation, step.done
+    result = rollout(make_env(config, seed=3), make_power_policy("random_power", env, config.baselines, seed=3))
+    assert torch.equal(result.actions, torch.stack(actions))
+    assert 0 < queued < 2 * 7 * 30  # some slots have empty queues at this load
+    assert result.transmit_fraction == pytest.approx(sent / queued, rel=1e-12)
+    assert rollout(make_env(config, seed=3), FullPower(env)).transmit_fraction == 1.0
+
+
+def test_itlinq_at_its_default_constants_silences_links():
+    config = load("paper", {"power.traffic.slots": 100})
+    env = make_env(config, seed=100)
+    fraction = rollout(env, make_power_policy("itlinq", env, config.baselines)).transmit_fraction
+    assert 0.5 < fraction < 0.9  # it schedules: a sizeable share of queued links stays silent

@@ -98,7 +98,9 @@ class BaselineConfig:
 
     wmmse_max_iters: int = param(100, "WMMSE iterations at most", low=1)
     wmmse_tol: float = param(1e-6, "WMMSE stops when the weighted sum-rate changes less (relative)", low=0.0)
-    itlinq_m_db: float = param(25.0, "ITLinQ constant M (dB): INR <= M * SNR^eta", low=0.0)
+    # lowest mean delay on the development episodes; at 15 dB and above it silences nearly no link
+    # and is full power (docs/model.md)
+    itlinq_m_db: float = param(5.0, "ITLinQ constant M (dB): INR <= M * SNR^eta")
     itlinq_eta: float = param(0.5, "ITLinQ exponent eta", low=0.0, high=1.0)
     descent_max_sweeps: int = param(50, "coordinate descent: Gauss-Seidel sweeps at most", low=1)
 
@@ -137,7 +139,9 @@ class FinetuneConfig:
     value that turns it off is named in its doc.
     """
 
-    iterations: int = param(200, "iterations; each collects one exploratory episode", low=1)
+    # 180 exploratory + 10 validations x 2 episodes = the paper's 200 episodes (docs/finetuning.md)
+    iterations: int = param(180, "iterations; each collects one exploratory episode; scenario "
+                            "default: beam 160", low=1)
     seed: int = param(0, "seed of exploration episodes, exploration draws and batch sampling", low=0)
     actor_steps: int = param(20, "actor updates per iteration", low=0)
     critic_steps_per_actor_step: int = param(2, "critic updates before each actor update", low=1)
@@ -186,9 +190,12 @@ class FinetuneConfig:
                               "(initial), or the policy validation selected last (selected; the same as "
                               "initial without validation episodes, no effect at lambda_kl = 0); "
                               "scenario default: power selected", choices=("initial", "selected"))
-    validation_episodes: int = param(4, "greedy validation episodes rolled out with every iteration, "
-                                     "disjoint from the evaluation and exploration episodes (0: none); "
+    validation_episodes: int = param(2, "greedy validation episodes a validated policy plays, disjoint "
+                                     "from the evaluation and exploration episodes (0: none); "
                                      "scenario default: beam 8", low=0)
+    validate_every: int = param(20, "iterations between validated policies: the policies after 0, n, "
+                                "2n, ... updates and the last one play the validation episodes; "
+                                "scenario default: beam 40", low=1)
     select_on_validation: bool = param(True, "model.pt is the policy with the best validation score "
                                        "(validation_criterion) seen, the pretrained one included (False: "
                                        "the last policy)")
@@ -245,11 +252,22 @@ class Config:
     evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
 
 
+def online_episodes(f: FinetuneConfig, from_scratch: bool = False) -> dict[str, int]:
+    """Every episode a fine-tuning run plays in the network that feeds training or selection: one
+    exploratory episode per iteration (and a first random one from scratch), and the validation
+    episodes of every validated policy (the evaluation episodes feed neither)."""
+    exploratory = f.iterations + (1 if from_scratch else 0)
+    validated = -(-f.iterations // f.validate_every) + 1 if f.validation_episodes else 0
+    validation = validated * f.validation_episodes
+    return {"exploratory": exploratory, "validation": validation, "total": exploratory + validation}
+
+
 # The two fine-tuning algorithms, as a layer after the scenario's defaults: ``hodt`` is the
 # defaults (the paper's mechanisms and hodt's additions, docs/finetuning.md); ``paper`` switches
 # every addition off: the critic learns the agent's own r_k on a linear scale, no KL trust region,
 # no validation episodes (the online budget is one episode per iteration) and the last policy is
-# kept, and the cross-entropy imitates every action of the batch. lambda_RL keeps the scenario's
+# kept, and the cross-entropy imitates every action of the batch. It spends the same online budget
+# as hodt, every episode exploratory (``layers`` sets its iterations). lambda_RL keeps the scenario's
 # value: the paper has the term and gives no value (docs/model.md).
 ALGORITHMS: dict[str, dict[str, Any]] = {
     "hodt": {},
@@ -380,10 +398,12 @@ def layers(
         raise UserError(f"unknown preset {preset!r}; expected one of {', '.join(PRESETS)}")
     if algorithm not in ALGORITHMS:
         raise UserError(f"unknown algorithm {algorithm!r}; expected one of {', '.join(ALGORITHMS)}")
-    return [(f"preset {preset}", PRESETS[preset]),
-            (f"scenario {scenario}".strip(), scenario_defaults or {}),
-            (f"algorithm {algorithm}", ALGORITHMS[algorithm]),
-            ("--set", overrides or {})]
+    named = [(f"preset {preset}", PRESETS[preset]), (f"scenario {scenario}".strip(), scenario_defaults or {})]
+    switches = dict(ALGORITHMS[algorithm])
+    if switches.get("finetune.validation_episodes") == 0:
+        # the budget hodt spends under the same preset and scenario, all of it exploratory
+        switches["finetune.iterations"] = online_episodes(resolve(named)[0].finetune)["total"]
+    return [*named, (f"algorithm {algorithm}", switches), ("--set", overrides or {})]
 
 
 def resolve(named_layers: list[tuple[str, dict[str, Any]]]) -> tuple[Config, dict[str, str]]:

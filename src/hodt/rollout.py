@@ -25,6 +25,15 @@ class EpisodeResult:
     neighbors: torch.Tensor | None = None  # (T, R, K, N, F_s)
     neighbor_mask: torch.Tensor | None = None  # (E, K, N)
     neighbor_index: torch.Tensor | None = None  # (E, K, N)
+    queued_slots: torch.Tensor | None = None  # (E,) agent-slots that began with packets queued
+    transmitting_slots: torch.Tensor | None = None  # (E,) of those, the agent-slots not silent (action > 0)
+
+    @property
+    def transmit_fraction(self) -> float:
+        """Share of the agent-slots with packets queued on which the policy transmitted (action 0
+        is silence in every scenario; an empty queue is silent whatever the action)."""
+        queued = float(self.queued_slots.sum())
+        return float(self.transmitting_slots.sum()) / queued if queued else float("nan")
 
 
 def rollout(env, policy, on_slot: Callable[[int], None] | None = None, *, record_rows: int = 0,
@@ -37,12 +46,17 @@ def rollout(env, policy, on_slot: Callable[[int], None] | None = None, *, record
     observation = env.reset()
     returns = torch.zeros(env.num_episodes, env.num_agents, dtype=torch.float64, device=env.device)
     actions, rewards, own, neighbors = [], [], [], []
+    queued = torch.zeros(env.num_episodes, dtype=torch.long, device=env.device)
+    transmitting = torch.zeros_like(queued)
     done = False
     while not done:
         action = act(policy, env, observation)
         if record_rows:
             own.append(observation.own[:record_rows].float().cpu())
             neighbors.append(observation.neighbors[:record_rows].float().cpu())
+        has_packets = env.backlog > 0
+        queued += has_packets.sum(dim=1)
+        transmitting += (has_packets & (action > 0)).sum(dim=1)
         step = env.step(action)
         returns += step.reward
         if hasattr(policy, "record"):  # return-conditioned policies track their target
@@ -53,7 +67,8 @@ def rollout(env, policy, on_slot: Callable[[int], None] | None = None, *, record
         observation, done = step.observation, step.done
         if on_slot is not None:
             on_slot(env.slot)
-    result = EpisodeResult(env.delays(), returns, torch.stack(actions))
+    result = EpisodeResult(env.delays(), returns, torch.stack(actions), queued_slots=queued.cpu(),
+                           transmitting_slots=transmitting.cpu())
     if keep_rewards:
         result.rewards = torch.stack(rewards)
     if record_rows:

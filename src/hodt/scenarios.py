@@ -28,6 +28,8 @@ class Scenario:
     own_features: Callable  # (section config) -> names of O_k's entries
     shared_features: Callable  # (section config) -> names of what a neighbor shares
     defaults: dict[str, Any] = field(default_factory=dict)  # dotted config overrides of this scenario
+    # overrides of this scenario under one preset only (preset -> dotted overrides)
+    preset_defaults: dict[str, dict[str, Any]] = field(default_factory=dict)
     # figures of the scenario's own beside the delay plot of `hodt baselines`: file name ->
     # (config, evaluation seed, path) -> None
     figures: dict[str, Callable] = field(default_factory=dict)
@@ -40,7 +42,8 @@ class Scenario:
         """This scenario's config layer under ``preset``: its defaults and its datasets."""
         datasets = {f"reproduce.{quality}_policy": method for quality, method in self.datasets.items()}
         episodes = self.dataset_episodes.get(preset, self.dataset_episodes["paper"])
-        return {**self.defaults, **datasets, "reproduce.dataset_episodes": episodes}
+        return {**self.defaults, **self.preset_defaults.get(preset, {}), **datasets,
+                "reproduce.dataset_episodes": episodes}
 
     @property
     def slots_field(self) -> str:
@@ -86,8 +89,14 @@ SCENARIOS = {
         own_features=own_feature_names,
         shared_features=lambda section: SHARED_FEATURES,
         # a near-deterministic max-gain policy needs a stronger RL term; 8 validation episodes make
-        # the selection more than noise (docs/finetuning.md)
-        defaults={"finetune.lambda_rl": 5.0, "finetune.validation_episodes": 8},
+        # the selection more than noise, so fewer policies are validated (docs/finetuning.md)
+        defaults={
+            "finetune.lambda_rl": 5.0,
+            "finetune.validation_episodes": 8,
+            "finetune.validate_every": 40,
+        },
+        # 160 exploratory + 5 validations x 8 episodes = the paper's 200 episodes
+        preset_defaults={"paper": {"finetune.iterations": 160}},
         figures={"deployment.png": lambda config, seed, path: beam_deployment(config.beam, seed, path)},
         datasets={"expert": "coordinate_descent", "medium": "max_gain"},
         dataset_episodes={"paper": 10, "quick": 4},

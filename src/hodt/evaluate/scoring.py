@@ -55,30 +55,33 @@ def evaluate_model(model: DecisionTransformer, config: Config, scenario_name: st
     return {"return": float(result.returns.mean()), **delay_stats(result.delays)}
 
 
-def episode_scores(delays: PacketDelays, episodes: int) -> dict:
-    """Pooled mean/p90/p99 (ms) and deliveries, plus ``episodes``: each episode's mean delay (ms;
-    None where it delivered nothing)."""
+def episode_scores(played: EpisodeResult, episodes: int) -> dict:
+    """Pooled mean/p90/p99 (ms) and deliveries, ``episodes``: each episode's mean delay (ms; None
+    where it delivered nothing), and ``transmit_fraction``: the share of queued agent-slots the
+    policy transmitted on."""
+    delays = played.delays
     ms = delays.delay_s.double() * 1e3
     per_episode = [ms[delays.episode == e] for e in range(episodes)]
-    return {**delay_stats(delays), "episodes": [float(m.mean()) if m.numel() else None for m in per_episode]}
+    return {**delay_stats(delays), "episodes": [float(m.mean()) if m.numel() else None for m in per_episode],
+            "transmit_fraction": played.transmit_fraction}
 
 
 def score_baseline(config: Config, scenario: Scenario, name: str, seed: int, episodes: int, device,
                    on_slot: OnSlot = None, purpose: str = "evaluation") -> dict:
     """Baseline ``name`` on episodes 0..episodes-1 of (``purpose``, ``seed``), episode by episode."""
     env = scenario.make_env(config, purpose, seed, range(episodes), device)
-    delays = play_policy(env, scenario.make_policy(name, env, config, seed), device, on_slot).delays
-    return episode_scores(delays, episodes)
+    played = play_policy(env, scenario.make_policy(name, env, config, seed), device, on_slot)
+    return episode_scores(played, episodes)
 
 
 def play_run(model_path: Path, config: Config, seed: int, episodes: int, device,
-             on_slot: OnSlot = None, purpose: str = "evaluation") -> PacketDelays:
+             on_slot: OnSlot = None, purpose: str = "evaluation") -> EpisodeResult:
     """A trained DT (``model_path`` = its model.pt), greedy from its own target return, on episodes
     0..episodes-1 of (``purpose``, ``seed``) in the scenario it was trained for."""
     model, state = load_policy(model_path)
     scenario = SCENARIOS[state["scenario"]]
     return play_model(model.to(device), state["target_return"], scenario, config, purpose, seed,
-                      range(episodes), device, on_slot).delays
+                      range(episodes), device, on_slot)
 
 
 def score_run(model_path: Path, config: Config, seed: int, episodes: int, device,

@@ -114,11 +114,12 @@ def _held_out(held_out: dict | None) -> list[str]:
         f"{held_out['slots']} slots each; none of them the common episode). Mean, p90 and p99 pool "
         "every delivered packet of the episodes. The last two columns compare each episode's mean "
         "delay with the reference's on the same episode: a fine-tuned DT with its pretrained start, "
-        "a pretrained DT with the baseline that generated its dataset.",
+        "a pretrained DT with the baseline that generated its dataset. \"Transmits\" is the share "
+        "of the agent-slots with packets queued on which the method did not stay silent.",
         "",
-        "| method | mean (ms) | p90 (ms) | p99 (ms) | delivered | reference | median change per episode "
-        "| episodes lower |",
-        "|---|---:|---:|---:|---:|---|---:|---:|",
+        "| method | mean (ms) | p90 (ms) | p99 (ms) | delivered | transmits | reference "
+        "| median change per episode | episodes lower |",
+        "|---|---:|---:|---:|---:|---:|---|---:|---:|",
     ]
     for name, row in held_out["methods"].items():
         reference = row.get("reference")
@@ -127,9 +128,11 @@ def _held_out(held_out: dict | None) -> list[str]:
         else:
             versus = [LABELS.get(reference, reference), percent(row["median_change"]),
                       f"{row['episodes_better']}/{row['episodes_compared']}"]
+        transmits = row.get("transmit_fraction")
         lines.append(
             f"| {LABELS.get(name, name)} | {_ms(row['mean_ms'])} | {_ms(row['p90_ms'])} | "
-            f"{_ms(row['p99_ms'])} | {row['delivered']} | " + " | ".join(versus) + " |"
+            f"{_ms(row['p99_ms'])} | {row['delivered']} | "
+            f"{'—' if transmits is None else f'{100 * transmits:.0f}%'} | " + " | ".join(versus) + " |"
         )
     return lines + [""]
 

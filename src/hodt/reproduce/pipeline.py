@@ -195,7 +195,7 @@ def plan(config: Config, scenario_name: str, seed: int, root: Path) -> dict[str,
 def evaluate_run(run_dir: Path, config: Config, device) -> tuple[dict, list]:
     """A trained DT on the common evaluation episode: delay statistics, per-packet delays (ms)."""
     evaluation = config.evaluation
-    delays = play_run(run_dir / "model.pt", config, evaluation.seed, evaluation.episodes, device)
+    delays = play_run(run_dir / "model.pt", config, evaluation.seed, evaluation.episodes, device).delays
     return delay_stats(delays), (delays.delay_s.double() * 1e3).cpu().numpy()
 
 

@@ -4,11 +4,11 @@ training from scratch.
 One iteration of ``finetune`` (``OnlineRun.iteration``):
   1. **collect**: one batched rollout, with the KV-cache path and the current return target, of
      the exploratory episode (fresh channel and traffic, exploration on), the common evaluation
-     episode(s) and the validation episodes (both greedy); the exploratory episode, relabelled with
-     its realized returns-to-go, enters the replay buffer;
-  2. **validate and select**: the validation score of the policy that just played; the best
-     policy so far is kept, before this iteration's updates change it (with ``kl_reference =
-     selected`` the KL trust region is recentred on it before those updates);
+     episode(s) and, every ``validate_every`` iterations, the validation episodes (both greedy);
+     the exploratory episode, relabelled with its realized returns-to-go, enters the replay buffer;
+  2. **validate and select**: on a validated iteration, the validation score of the policy that
+     just played; the best policy so far is kept, before this iteration's updates change it (with
+     ``kl_reference = selected`` the KL trust region is recentred on it before those updates);
   3. **critic and actor updates**: ``actor_steps`` times, ``critic_steps_per_actor_step`` critic
      updates (TD onto the target critics and the target actor), then one actor update with the
      hybrid loss; each update is followed by a Polyak step of its target network. During the
@@ -23,7 +23,8 @@ buffer, the return target, any update or the model selection.
 
 Model selection: validation episodes have their own seed purpose (disjoint from evaluation and
 exploration by construction). With ``select_on_validation``, model.pt is the policy with the best
-validation score over every policy the run played (the pretrained one first) and the last one.
+validation score over the validated policies (the pretrained one first, then every
+``validate_every`` iterations) and the last one.
 ``validation_criterion`` scores the mean return, or the per-episode return relative to the run's
 first policy, averaged. summary.json holds the scores of the kept policy ("final"), of the last
 policy ("last"), which was kept ("selected"), and every episode played in the network
@@ -529,9 +530,15 @@ class OnlineRun:
         ]
         self.validation_keys = [("validation", f.seed, j) for j in range(f.validation_episodes)]
         self.eval_rows = list(range(1, 1 + len(self.evaluation_keys)))
-        self.validation_rows = list(
-            range(1 + len(self.eval_rows), 1 + len(self.eval_rows) + f.validation_episodes)
-        )
+
+    def validates(self, iteration: int) -> bool:
+        """Whether the policy playing ``iteration`` (after ``iteration - 1`` updates) is validated."""
+        return bool(self.validation_keys) and (iteration - 1) % self.f.validate_every == 0
+
+    def validation_rows(self, iteration: int) -> list[int]:
+        """The rows of the iteration's rollout that are validation episodes (none, off its turn)."""
+        first = 1 + len(self.eval_rows)
+        return list(range(first, first + len(self.validation_keys))) if self.validates(iteration) else []
 
     @property
     def replay_dir(self) -> Path:
@@ -585,7 +592,8 @@ class OnlineRun:
         """The exploratory, evaluation and validation episodes in one batched rollout; the
         exploratory episode enters the replay buffer (and replay/, for a resume)."""
         f = self.f
-        keys = [("exploration", f.seed, iteration)] + self.evaluation_keys + self.validation_keys
+        keys = [("exploration", f.seed, iteration)] + self.evaluation_keys
+        keys += self.validation_keys if self.validates(iteration) else []
         env = self.scenario.make_env(self.config, "exploration", f.seed, keys, self.device)
         explore_rng = torch.Generator().manual_seed(stream_seed("exploration", f.seed, iteration, "actions"))
 
@@ -625,12 +633,13 @@ class OnlineRun:
                            "lower finetune.replay_episodes (or finetune.anchor_episodes)")
 
     def validate_and_select(self, iteration: int, played: Collected) -> None:
-        """Score the policy that played on the validation rows; keep it if it is the best so far.
-        It runs before the updates, so the weights kept are those that played."""
+        """Score the policy that played on the validation rows, if it had them; keep it if it is the
+        best so far. It runs before the updates, so the weights kept are those that played."""
         state, f = self.state, self.f
-        returns = played.returns[self.validation_rows].double().mean(dim=-1).tolist()
+        rows = self.validation_rows(iteration)
+        returns = played.returns[rows].double().mean(dim=-1).tolist()
         score = None
-        if self.validation_rows:
+        if rows:
             state.validation_reference = state.validation_reference or returns
             score = validation_score(returns, state.validation_reference, f.validation_criterion)
         played.validation = {
@@ -755,13 +764,6 @@ class OnlineRun:
             state.selected_weights = None
         return final
 
-    def online_episodes(self) -> dict:
-        """Every episode the policy played in the network that fed training or selection."""
-        f = self.f
-        exploratory = f.iterations + (1 if self.source.first_episode is not None else 0)
-        validation = (f.iterations + 1) * f.validation_episodes
-        return {"exploratory": exploratory, "validation": validation, "total": exploratory + validation}
-
     def finish(self, metrics: list[dict], started: float) -> dict:
         """model.pt (the kept policy), last/model.pt, the learning curve and summary.json."""
         f, state = self.f, self.state
@@ -775,7 +777,7 @@ class OnlineRun:
             final, saved_target = state.selected["eval"], state.selected["target_return"]
         self.save(self.run_dir / "model.pt", saved_target)
         self._learning_curve(metrics, last)
-        episodes = self.online_episodes()
+        episodes = configuration.online_episodes(f, from_scratch=self.source.first_episode is not None)
         summary = {
             "scenario": self.source.scenario_name,
             "stage": self.source.stage,

@@ -344,7 +344,8 @@ def test_transmit_fraction_counts_queued_slots_by_hand():
         sent += int((has_packets & (action > 0)).sum())
         step = env.step(action)
         observation, done = step.observation, step.done
-    result = rollout(make_env(config, seed=3), make_power_policy("random_power", env, config.baselines, seed=3))
+    again = make_env(config, seed=3)
+    result = rollout(again, make_power_policy("random_power", again, config.baselines, seed=3))
     assert torch.equal(result.actions, torch.stack(actions))
     assert 0 < queued < 2 * 7 * 30  # some slots have empty queues at this load
     assert result.transmit_fraction == pytest.approx(sent / queued, rel=1e-12)

@@ -14,7 +14,6 @@ from pathlib import Path
 import numpy as np
 
 from hodt.config import Config
-from hodt.envs.traffic import PacketDelays
 from hodt.evaluate.delays import delay_stats
 from hodt.models.decision_transformer import DecisionTransformer
 from hodt.models.dt_policy import DecisionTransformerPolicy, rollout_threads

@@ -35,7 +35,7 @@ def test_without_a_scenario_nothing_comes_from_one(capsys):
 def test_the_registry_holds_the_scenario_defaults():
     assert SCENARIOS["beam"].defaults["finetune.lambda_rl"] == 5.0
     assert load_config("quick", scenario="beam").finetune.validation_episodes == 8
-    assert configuration.load("quick").finetune.validation_episodes == 4  # scenario-free use
+    assert configuration.load("quick").finetune.validation_episodes == 2  # scenario-free use
     assert configuration.load("quick", scenario_defaults=SCENARIOS["beam"].layer("quick")) == \
         load_config("quick", scenario="beam")
     # the scenario layer also names its datasets, per preset

@@ -90,7 +90,11 @@ SCENARIOS = {
         shared_features=lambda section: SHARED_FEATURES,
         # a near-deterministic max-gain policy needs a stronger RL term; 8 validation episodes make
         # the selection more than noise, so fewer policies are validated (docs/finetuning.md)
+        # a lighter transformer, as in the paper: 64 x 2 imitates the expert as well as 128 x 3 on
+        # the development episodes (docs/model.md)
         defaults={
+            "model.d_model": 64,
+            "model.n_layer": 2,
             "finetune.lambda_rl": 5.0,
             "finetune.validation_episodes": 8,
             "finetune.validate_every": 40,

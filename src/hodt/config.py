@@ -42,7 +42,8 @@ class TrafficConfig:
 class PowerConfig:
     """Joint scheduling and power allocation on a hexagonal cellular layout (paper Sec. III-A)."""
 
-    rings: int = param(2, "hexagonal rings around the centre cell (2 -> 19 cells)", low=0, high=8)
+    rings: int = param(2, "hexagonal rings around the centre cell (2 -> 19 cells, 18 -> 1,027)", low=0,
+                       high=18)
     cell_radius_m: float = param(500.0, "hexagon circumradius R (m)", low=0.0, low_open=True)
     min_distance_m: float = param(35.0, "minimum AP-user distance (m)", low=1.0)
     pathloss_intercept_db: float = param(128.1, "path loss at 1 km (dB)")

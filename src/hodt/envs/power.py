@@ -17,9 +17,13 @@ import torch
 from hodt.config import PowerConfig
 from hodt.envs.base import BatchedEnv, Observation, neighbor_table
 from hodt.envs.seeding import ChunkedDraws, generators
+from hodt.files import check_memory
 
-# Slots of fading innovations drawn per generator call (fixed: realizations never depend on E).
+# Slots of fading innovations drawn per generator call: FADING_CHUNK, fewer where a chunk of one
+# episode's float32 normals would pass FADING_CHUNK_BYTES (above 409 links). It depends on K only,
+# so realizations never depend on E; the split into chunks is part of the random stream.
 FADING_CHUNK = 50
+FADING_CHUNK_BYTES = 2**26
 OWN_FEATURES = (
     "direct_gain",
     "previous_power_w",
@@ -93,6 +97,26 @@ def power_levels_w(config: PowerConfig) -> torch.Tensor:
     return torch.cat([torch.zeros(1, dtype=torch.float64), dbm_to_watt(nonzero)])
 
 
+def fading_chunk(num_links: int) -> int:
+    """Slots per fading chunk for K links: 50 up to 409 links, then as many as fit 64 MiB."""
+    return max(1, min(FADING_CHUNK, FADING_CHUNK_BYTES // (8 * num_links * num_links)))
+
+
+def simulator_bytes(config: PowerConfig, episodes: int) -> int:
+    """Peak memory of a ``PowerEnv`` of ``episodes`` episodes, from its largest tensors: per episode
+    the fading chunk served and the one drawn in the background (float32 normals, their stacked
+    copy, float64 gains: 32 bytes a link pair a slot of each chunk), about 24 K x K float64
+    matrices of channel state and its neighbor construction at reset, and the queues' per-slot
+    records and the per-packet delay accounting. At 1,027 cells one episode of 1000 slots needs
+    about 0.5 GiB (0.58 GiB resident measured for 60 slots)."""
+    K, traffic = config.num_links, config.traffic
+    fading = 32 * fading_chunk(K) * K * K
+    channel = 24 * 8 * K * K
+    packets = traffic.slots * K * max(1.0, traffic.arrival_rate_pps * traffic.slot_s)
+    records = 3 * 8 * traffic.slots * K + 10 * 8 * int(packets)
+    return episodes * (fading + channel + records)
+
+
 def complex_normal(normals: torch.Tensor) -> torch.Tensor:
     """float32 N(0, 1) pairs -> CN(0, 1) in float64: sqrt(1/2) of them."""
     return normals.double() * math.sqrt(0.5)
@@ -113,7 +137,8 @@ def fading_innovations(config: PowerConfig, purpose: str, seed: int, episodes: l
         return torch.randn(chunk, K, K, 2, generator=generator)
 
     gens = generators(purpose, seed, episodes, "fading")
-    return ChunkedDraws(gens, draw, FADING_CHUNK, device, transform=transform, limit=config.traffic.slots + 1)
+    return ChunkedDraws(gens, draw, fading_chunk(K), device, transform=transform,
+                        limit=config.traffic.slots + 1)
 
 
 class FadingGains:
@@ -170,7 +195,11 @@ class PowerEnv(BatchedEnv):
         episodes: list[int] | range = (0,),
         device: torch.device | str = "cpu",
     ):
-        super().__init__(config.traffic, config.num_links, purpose, seed, list(episodes), device)
+        episodes = list(episodes)
+        check_memory(simulator_bytes(config, len(episodes)),
+                     f"the power simulator of {config.num_links} cells x {len(episodes)} episode(s)",
+                     "use fewer episodes or fewer power.rings")
+        super().__init__(config.traffic, config.num_links, purpose, seed, episodes, device)
         self.config = config
         self.num_actions = config.power_levels
         self.noise_w = float(dbm_to_watt(torch.tensor(config.noise_dbm, dtype=torch.float64)))

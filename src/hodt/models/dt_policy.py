@@ -9,7 +9,8 @@ import torch
 
 from hodt.baselines.policy import LocalPolicy
 from hodt.envs.base import Observation
-from hodt.models.decision_transformer import DecisionTransformer, context_start
+from hodt.files import check_memory
+from hodt.models.decision_transformer import DecisionTransformer, DTConfig, context_start
 
 
 @contextmanager
@@ -35,6 +36,16 @@ def rollout_threads(device) -> Iterator[None]:
         yield
     finally:
         torch.set_num_threads(threads)
+
+
+def rollout_bytes(config: DTConfig, rows: int, use_cache: bool) -> int:
+    """Memory of one rollout's decisions for ``rows`` (E K) agents, float32: the key/value cache
+    (2 n_layer rows 3 L d) and, counted eight times, the widest activation (rows x new tokens x
+    4 d; with ``use_cache`` False every token of the context is new)."""
+    tokens = 3 * config.context
+    cache = 2 * config.n_layer * rows * tokens * config.d_model * 4
+    work = 8 * rows * (3 if use_cache else tokens) * 4 * config.d_model * 4
+    return cache + work
 
 
 class DecisionTransformerPolicy(LocalPolicy):
@@ -72,6 +83,8 @@ class DecisionTransformerPolicy(LocalPolicy):
         device = observation.own.device
         if observation.slot == 0:
             self._reset()
+            check_memory(rollout_bytes(self.model.config, E * K, self.use_cache),
+                         f"the decision transformer's rollout of {E} x {K} agents", "use fewer episodes")
             self.remaining = torch.full((E, K), self.target_return, dtype=torch.float64, device=device)
         model = self.model
         x = model.scaler(observation.own, observation.neighbors, observation.neighbor_mask).reshape(E * K, -1)

@@ -1,0 +1,135 @@
+"""Networks up to 18 rings (1,027 cells): the bound, the fading chunk, the size checks, the FLOP count
+of benchmarks/scaling.py, and every power method run on a large network."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+from hodt import files
+from hodt.baselines.policy import act
+from hodt.baselines.power import POWER_METHODS, make_power_policy
+from hodt.cli import main
+from hodt.config import load
+from hodt.envs.power import FADING_CHUNK, PowerEnv, fading_chunk, simulator_bytes
+from hodt.errors import UserError
+from hodt.models.decision_transformer import DecisionTransformer, DTConfig
+from hodt.models.dt_policy import DecisionTransformerPolicy, rollout_bytes
+from hodt.rollout import rollout
+
+BENCHMARK = Path(__file__).resolve().parents[1] / "benchmarks" / "scaling.py"
+
+
+def power(rings: int, slots: int = 3):
+    return load(overrides={"power.rings": rings, "power.traffic.slots": slots})
+
+
+def test_rings_go_up_to_18_and_no_further():
+    assert power(18).power.num_links == 1027
+    with pytest.raises(UserError, match="power.rings"):
+        power(19)
+
+
+def test_fading_chunk_is_50_slots_up_to_409_links_and_bounded_above():
+    assert [fading_chunk(k) for k in (1, 19, 217, 409)] == [FADING_CHUNK] * 4
+    for links in (410, 547, 1027):
+        chunk = fading_chunk(links)
+        assert 1 <= chunk < FADING_CHUNK
+        assert chunk * links * links * 8 <= 2**26 < (chunk + 1) * links * links * 8
+
+
+def test_simulator_estimate_grows_with_the_network_and_the_episodes():
+    small, large = simulator_bytes(power(2).power, 1), simulator_bytes(power(18).power, 1)
+    assert 2**28 < large < 2**30  # 1,027 cells: between 0.25 and 1 GiB per episode
+    assert large > 100 * small
+    assert simulator_bytes(power(18).power, 8) == 8 * large
+
+
+def short_of_memory(monkeypatch, available: int = 2**20) -> None:
+    monkeypatch.setattr(files, "available_memory", lambda: available)
+
+
+def test_a_simulator_that_does_not_fit_is_refused_before_it_allocates(monkeypatch):
+    short_of_memory(monkeypatch)
+    with pytest.raises(UserError, match=r"power simulator of 1027 cells x 2 episode\(s\).*power.rings"):
+        PowerEnv(power(18).power, "evaluation", 0, range(2))
+
+
+@pytest.mark.parametrize("command", [["baselines", "power"], ["collect", "power", "--policy", "full_power",
+                                                              "--episodes", "1"]])
+def test_the_cli_refuses_it_in_one_line_with_exit_2_and_writes_nothing(command, monkeypatch, capsys,
+                                                                      tmp_path):
+    short_of_memory(monkeypatch)
+    out = tmp_path / ("out.h5" if command[0] == "collect" else "out")
+    code = main([*command, "--set", "power.rings=18", "--out", str(out)])
+    err = capsys.readouterr().err.splitlines()
+    assert code == 2
+    assert len(err) == 1 and err[0].startswith("hodt: error: ") and "1027 cells" in err[0]
+    assert not out.exists() and list(tmp_path.iterdir()) == []
+
+
+def tiny_dt(env: PowerEnv, d_model: int = 16, n_layer: int = 2, context: int = 4) -> DecisionTransformer:
+    torch.manual_seed(0)
+    return DecisionTransformer(DTConfig(
+        num_actions=env.num_actions, own_features=5, shared_features=5, max_neighbors=6, context=context,
+        max_slots=64, d_model=d_model, n_layer=n_layer, n_head=2, dropout=0.0)).eval()
+
+
+def test_a_rollout_that_does_not_fit_is_refused_at_its_first_slot(monkeypatch):
+    env = PowerEnv(power(1).power, "evaluation", 0, range(2))
+    model = tiny_dt(env)
+    observation = env.reset()
+    needed = rollout_bytes(model.config, 2 * 7, use_cache=True)
+    assert rollout_bytes(model.config, 2 * 7, use_cache=False) > needed
+    short_of_memory(monkeypatch, needed - 1)
+    with pytest.raises(UserError, match="rollout of 2 x 7 agents"):
+        DecisionTransformerPolicy(model, -1e6).act(observation)
+    short_of_memory(monkeypatch, needed)
+    assert DecisionTransformerPolicy(model, -1e6).act(observation).shape == (2, 7)
+
+
+def load_benchmark():
+    spec = importlib.util.spec_from_file_location("scaling_benchmark", BENCHMARK)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.parametrize("n_layer, context", [(1, 3), (3, 5)])
+def test_the_benchmark_counts_the_flops_the_cached_step_runs(n_layer, context):
+    """``slot_flops`` = the matmul FLOPs torch's counter sees over a context of cached steps."""
+    benchmark = load_benchmark()
+    env = PowerEnv(power(1).power, "evaluation", 0, [0])
+    model = tiny_dt(env, d_model=32, n_layer=n_layer, context=context)
+    rows = 11
+    generator = torch.Generator().manual_seed(0)
+    cache, counted = model.new_cache(), 0
+    with torch.inference_mode():
+        for slot in range(context):
+            returns = torch.randn(rows, generator=generator)
+            x = torch.randn(rows, model.config.x_dim, generator=generator)
+            previous = None if slot == 0 else torch.zeros(rows, dtype=torch.long)
+            with FlopCounterMode(display=False) as counter:
+                model.step(cache, returns, x, slot, previous)
+            counted += counter.get_total_flops()
+    assert benchmark.slot_flops(model.config, rows) == pytest.approx(counted / context, rel=1e-12)
+    assert [benchmark.rings_of(k) for k in benchmark.CELLS] == list(range(1, 8)) + [18]
+
+
+@pytest.mark.parametrize("rings", [4, pytest.param(18, marks=pytest.mark.slow)])
+def test_every_power_method_and_the_dt_play_a_large_network(rings):
+    config = power(rings)
+    env = PowerEnv(config.power, "evaluation", 0, [0])
+    K = config.power.num_links
+    for name in POWER_METHODS:
+        played = rollout(env, make_power_policy(name, env, config.baselines))
+        assert played.actions.shape == (3, 1, K)
+        assert torch.isfinite(played.delays.delay_s).all() and torch.isfinite(played.returns).all()
+    observation = env.reset()
+    assert act(make_power_policy("wmmse", env, config.baselines), env, observation).shape == (1, K)
+    played = rollout(env, DecisionTransformerPolicy(tiny_dt(env, context=2), -1e6))
+    assert played.actions.shape == (3, 1, K) and torch.isfinite(played.returns).all()

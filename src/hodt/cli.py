@@ -382,9 +382,11 @@ def evaluate(
     out: Annotated[Path | None, typer.Option(help="output folder (default: the run folder)")] = None,
     eval_seed: Annotated[int | None, typer.Option(help="evaluation seed (default: the run's)")] = None,
     episodes: Annotated[int | None, typer.Option(help="evaluation episodes")] = None,
+    set_: Sets = None,
     device: Device = "cpu",
 ) -> None:
-    """Score a trained policy on the common evaluation episode, like `hodt baselines`."""
+    """Score a trained policy on the common evaluation episode, like `hodt baselines`; `--set`
+    changes the run's config (e.g. model.decoding=hierarchical)."""
     from hodt.evaluate.baselines import print_table
     from hodt.evaluate.scoring import evaluate_model
 
@@ -399,6 +401,8 @@ def evaluate(
         config = configuration.override(config, "evaluation.seed", eval_seed)
     if episodes is not None:
         config = configuration.override(config, "evaluation.episodes", episodes)
+    for path, value in configuration.parse_assignments(set_ or []).items():
+        config = configuration.override(config, path, value)
     configuration.validate(config)
     torch_device = resolve_device(device)
     out = out or run

@@ -116,6 +116,15 @@ class ModelConfig:
     n_head: int = param(4, "attention heads (must divide d_model)", low=1)
     # 0: dropout doubles the CPU step time and the data leave little to overfit (docs/model.md)
     dropout: float = param(0.0, "dropout probability in training", low=0.0, high=0.9)
+    # factorized: P(transmit) x P(action | transmit), still one categorical (docs/model.md)
+    action_head: str = param("flat", "action head: one logit per action, the paper's (flat), or "
+                             "P(transmit) x P(nonzero action | transmit) (factorized)",
+                             choices=("flat", "factorized"))
+    decoding: str = param("greedy", "greedy action choice: the most likely action (greedy), or silent iff "
+                          "P(silent) >= silence_threshold, else the most likely nonzero action "
+                          "(hierarchical)", choices=("greedy", "hierarchical"))
+    silence_threshold: float = param(0.5, "tau of hierarchical decoding: transmit iff P(silent) < tau",
+                                     low=0.0, high=1.0)
 
 
 @dataclass(frozen=True)
@@ -130,6 +139,11 @@ class PretrainConfig:
     warmup_steps: int = param(300, "linear warmup steps, then cosine decay to 10%", low=0)
     grad_clip: float = param(1.0, "gradient-norm clip", low=0.0, low_open=True)
     seed: int = param(0, "seed of initialization, window sampling and dropout", low=0)
+    mask_forced_silent: bool = param(False, "slots with an empty queue (silent whatever the action) carry "
+                                     "no cross-entropy; they stay in the context")
+    metric_episodes: int = param(1, "dataset episodes (the first ones, also trained on) on which each "
+                                 "epoch measures imitation: accuracy on queued slots, transmit/silent "
+                                 "and level errors (0: none)", low=0)
 
 
 @dataclass(frozen=True)

@@ -36,11 +36,14 @@ def play_policy(env, policy, device, on_slot: OnSlot = None) -> EpisodeResult:
 def play_model(model: DecisionTransformer, target_return: float, scenario: Scenario, config: Config,
                purpose: str, seed: int, episodes: Sequence, device, on_slot: OnSlot = None,
                use_cache: bool = True) -> EpisodeResult:
-    """The DT greedy from ``target_return`` on the episodes; the model's train/eval mode is kept."""
+    """The DT greedy from ``target_return`` on the episodes, decoded as ``config.model`` says; the
+    model's train/eval mode is kept."""
     env = scenario.make_env(config, purpose, seed, episodes, device)
     was_training = model.training
-    result = play_policy(env, DecisionTransformerPolicy(model, target_return, use_cache=use_cache), device,
-                         on_slot)
+    m = config.model
+    policy = DecisionTransformerPolicy(model, target_return, use_cache=use_cache, decoding=m.decoding,
+                                       silence_threshold=m.silence_threshold)
+    result = play_policy(env, policy, device, on_slot)
     model.train(was_training)
     return result
 

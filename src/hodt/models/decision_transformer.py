@@ -8,6 +8,12 @@ each from its own embedding, plus a learned embedding of the within-episode slot
 the slot's three tokens. A causal GPT reads the interleaved sequence and the action head reads the
 output at X_t, so a_t is predicted from R_{<=t}, X_{<=t} and a_{<t}.
 
+Action head. ``flat`` (the paper's): one logit per action. ``factorized``: action 0 is silence,
+and the head's first output is the logit of transmitting, the others the logits of the nonzero
+actions given a transmission, so P(a) = P(silent) for a = 0 and P(transmit) P(a | transmit)
+otherwise. It returns those log-probabilities: a normalized categorical over the same actions,
+which every loss and decoder reads as logits.
+
 Context. The policy conditions on at most L slots. Its context restarts every L slots (slot t sees
 slots L floor(t / L) .. t): training windows contain every such prefix, and a restart makes the
 incremental path exact. A sliding window would force a full recompute at every slot in every layer
@@ -37,10 +43,18 @@ class DTConfig:
     n_layer: int  # transformer blocks
     n_head: int  # attention heads
     dropout: float  # dropout probability in training
+    action_head: str = "flat"  # flat or factorized (module docstring)
 
     @property
     def x_dim(self) -> int:
         return self.own_features + self.max_neighbors * (self.shared_features + 1)
+
+
+def factorized_log_probs(scores: torch.Tensor) -> torch.Tensor:
+    """scores (..., A): the logit of transmitting, then the logits of actions 1..A-1 given a
+    transmission -> log P (..., A) of the factorized head (module docstring)."""
+    transmit, nonzero = scores[..., :1], scores[..., 1:]
+    return torch.cat([F.logsigmoid(-transmit), F.logsigmoid(transmit) + F.log_softmax(nonzero, dim=-1)], -1)
 
 
 def context_start(slot: int, context: int) -> int:
@@ -266,7 +280,11 @@ class DecisionTransformer(nn.Module):
         h = self.drop(self._tokens(returns, x, actions, slots))
         for block in self.blocks:
             h = block(h)
-        return self.head(self.ln_f(h[:, 1::3]))  # outputs at the X_t tokens
+        return self._actions(self.head(self.ln_f(h[:, 1::3])))  # outputs at the X_t tokens
+
+    def _actions(self, scores: torch.Tensor) -> torch.Tensor:
+        """The head's outputs as the logits of the action distribution (the flat head's are)."""
+        return factorized_log_probs(scores) if self.config.action_head == "factorized" else scores
 
     def new_cache(self) -> list[LayerCache]:
         """An empty key/value cache for one context (every layer, up to 3 L tokens)."""
@@ -293,7 +311,7 @@ class DecisionTransformer(nn.Module):
         last = len(self.blocks) - 1
         for depth, (block, layer_cache) in enumerate(zip(self.blocks, cache, strict=True)):
             h = block.incremental(h, layer_cache, bias, last_only=depth == last)
-        return incremental_linear(self.head, _layer_norm(self.ln_f, h[:, -1]))
+        return self._actions(incremental_linear(self.head, _layer_norm(self.ln_f, h[:, -1])))
 
     def _causal_bias(self, new: int, past: int, device) -> torch.Tensor:
         """(new, past + new) additive mask: 0 where a new token may attend, -inf elsewhere; built

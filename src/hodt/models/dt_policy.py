@@ -48,19 +48,32 @@ def rollout_bytes(config: DTConfig, rows: int, use_cache: bool) -> int:
     return cache + work
 
 
+def decide(logits: torch.Tensor, decoding: str = "greedy", silence_threshold: float = 0.5) -> torch.Tensor:
+    """Greedy actions from logits (..., A): the most likely action (``greedy``), or, with
+    ``hierarchical``, silence (action 0) where P(silent) >= ``silence_threshold`` and the most likely
+    nonzero action elsewhere."""
+    if decoding == "greedy":
+        return logits.argmax(dim=-1)
+    silent = torch.softmax(logits, dim=-1)[..., 0] >= silence_threshold
+    return torch.where(silent, 0, logits[..., 1:].argmax(dim=-1) + 1)
+
+
 class DecisionTransformerPolicy(LocalPolicy):
     """Return-conditioned rollout of a shared DT over E episodes x K agents.
 
     The target return starts at ``target_return`` (raw reward units, one value for every agent)
     and is decremented by each agent's realized reward (paper Sec. II-B). ``use_cache`` selects the
     incremental key/value path; False recomputes the whole context every slot (the reference).
+    ``greedy`` picks actions by ``decide`` with ``decoding`` and ``silence_threshold``; False samples.
     """
 
     def __init__(self, model: DecisionTransformer, target_return: float, greedy: bool = True,
-                 use_cache: bool = True, generator: torch.Generator | None = None):
+                 use_cache: bool = True, generator: torch.Generator | None = None,
+                 decoding: str = "greedy", silence_threshold: float = 0.5):
         self.model = model.eval()
         self.target_return = float(target_return)
         self.greedy = greedy
+        self.decoding, self.silence_threshold = decoding, silence_threshold
         self.use_cache = use_cache
         self.generator = generator
         self._reset()
@@ -107,7 +120,7 @@ class DecisionTransformerPolicy(LocalPolicy):
             logits = model(torch.stack(self.history["returns"], 1), torch.stack(self.history["x"], 1),
                            torch.stack(self.history["actions"], 1), slots)[:, -1]
         if self.greedy:
-            action = logits.argmax(dim=-1)
+            action = decide(logits, self.decoding, self.silence_threshold)
         else:
             probabilities = torch.softmax(logits.double(), dim=-1)
             action = torch.multinomial(probabilities, 1, generator=self.generator).squeeze(-1)

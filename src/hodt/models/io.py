@@ -25,7 +25,7 @@ def dt_config(model: ModelConfig, num_actions: int, own_features: int, shared_fe
     return DTConfig(
         num_actions=num_actions, own_features=own_features, shared_features=shared_features,
         max_neighbors=max_neighbors, context=model.context, max_slots=max_slots, d_model=model.d_model,
-        n_layer=model.n_layer, n_head=model.n_head, dropout=model.dropout,
+        n_layer=model.n_layer, n_head=model.n_head, dropout=model.dropout, action_head=model.action_head,
     )
 
 

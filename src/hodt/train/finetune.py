@@ -608,9 +608,10 @@ class OnlineRun:
                 explore_rng,
             )
 
-        policy = ExploringPolicy(
-            DecisionTransformerPolicy(self.model, self.state.target_return), 1, exploration
-        )
+        m = self.config.model
+        actor = DecisionTransformerPolicy(self.model, self.state.target_return, decoding=m.decoding,
+                                          silence_threshold=m.silence_threshold)
+        policy = ExploringPolicy(actor, 1, exploration)
         with rollout_threads(self.device):
             played = rollout(env, policy, record_rows=1, keep_rewards=True)
         arrays = episode_arrays(played, policy.exploring, 0)

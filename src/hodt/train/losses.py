@@ -9,6 +9,18 @@ import torch
 import torch.nn.functional as F
 
 
+def imitation_loss(logits: torch.Tensor, actions: torch.Tensor,
+                   keep: torch.Tensor | None = None) -> torch.Tensor:
+    """Eq. (offline loss): the mean cross-entropy of the data's ``actions`` (...) under ``logits``
+    (..., A); with ``keep`` (...) bool, the mean over the kept slots only (0 when none is kept)."""
+    flat, target = logits.reshape(-1, logits.shape[-1]), actions.reshape(-1)
+    if keep is None:
+        return F.cross_entropy(flat, target)
+    nll = F.cross_entropy(flat, target, reduction="none")
+    kept = keep.reshape(-1).to(nll.dtype)
+    return (nll * kept).sum() / kept.sum().clamp(min=1.0)
+
+
 def hybrid_actor_loss(
     logits: torch.Tensor,
     actions: torch.Tensor,

@@ -1,9 +1,14 @@
 """Offline pretraining of the decision transformer (paper Sec. II-B, Eq. offline loss).
 
 Cross-entropy of the dataset's actions on random windows of L slots drawn from every agent's
-trajectory; AdamW with linear warmup and cosine decay, gradient clipping. Each epoch ends with a
-greedy evaluation on the common evaluation episode, the target return set to the mean of the
-dataset's top-quartile episode returns and decremented by the realized reward.
+trajectory (with ``pretrain.mask_forced_silent``, over the slots with packets queued only); AdamW
+with linear warmup and cosine decay, gradient clipping. Each epoch ends with a greedy evaluation on
+the common evaluation episode, the target return set to the mean of the dataset's top-quartile
+episode returns and decremented by the realized reward, and with the imitation measures of
+``hodt.evaluate.imitation`` on the dataset's first ``pretrain.metric_episodes`` episodes:
+teacher-forced (the dataset's history in the context, in the context blocks a rollout sees), greedy
+as ``model.decoding`` decodes. Those episodes are also trained on: the measures say how well the
+model fits its teacher's decisions; the evaluation says how well it plays.
 
 Run folder: config.json (resolved config + dataset identity), metrics.jsonl (one line per
 epoch), checkpoint.pt (model, optimizer, scheduler, RNG states; the latest epoch), model.pt (the
@@ -20,7 +25,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from rich.console import Console
 from rich.progress import Progress
 
@@ -29,14 +33,17 @@ from hodt import config as configuration
 from hodt.config import Config
 from hodt.data.dataset import Dataset
 from hodt.data.dataset import load as load_dataset
+from hodt.evaluate.imitation import imitation_metrics
 from hodt.evaluate.scoring import evaluate_model
 from hodt.figures import learning_curve
 from hodt.files import write_json, write_text
 from hodt.metrics import MetricsLog
 from hodt.models.decision_transformer import DecisionTransformer
+from hodt.models.dt_policy import decide
 from hodt.models.io import new_model, save_policy
 from hodt.progress import stage_progress
 from hodt.scenarios import SCENARIOS
+from hodt.train.losses import imitation_loss
 
 
 class WindowSampler:
@@ -55,8 +62,10 @@ class WindowSampler:
         self.returns = scaler.returns(rtg).to(device)
         self.actions = torch.from_numpy(dataset.actions.astype(np.int64)).permute(0, 2, 1).reshape(N * K, T)
         self.actions = self.actions.contiguous().to(device)
+        queued = torch.from_numpy(dataset.queued()).permute(0, 2, 1).reshape(N * K, T)
+        self.queued = queued.contiguous().to(device)
         self.context = min(model.config.context, T)
-        self.sequences, self.slots = N * K, T
+        self.sequences, self.slots, self.agents = N * K, T, K
         self.device = device
 
     def sample(self, batch: int, generator: torch.Generator):
@@ -64,7 +73,34 @@ class WindowSampler:
         start = torch.randint(self.slots - self.context + 1, (batch,), generator=generator)
         slots = (start[:, None] + torch.arange(self.context)).to(self.device)  # (B, L)
         rows = sequence[:, None].to(self.device)
-        return self.returns[rows, slots], self.x[rows, slots], self.actions[rows, slots], slots
+        return (self.returns[rows, slots], self.x[rows, slots], self.actions[rows, slots], slots,
+                self.queued[rows, slots])
+
+    def blocks(self, episodes: int):
+        """Every slot of every agent of the first ``episodes`` episodes, one context block at a
+        time as a rollout sees it (the context restarts every L slots): (returns, x, actions, slots,
+        queued), each (episodes K, L) (the last block shorter when L does not divide T)."""
+        rows = min(episodes, self.sequences // self.agents) * self.agents
+        for start in range(0, self.slots, self.context):
+            end = min(start + self.context, self.slots)
+            slots = torch.arange(start, end, device=self.device).expand(rows, -1)
+            yield (self.returns[:rows, start:end], self.x[:rows, start:end], self.actions[:rows, start:end],
+                   slots, self.queued[:rows, start:end])
+
+
+@torch.no_grad()
+def dataset_imitation(model: DecisionTransformer, sampler: WindowSampler, config: Config) -> dict:
+    """``imitation_metrics`` of the model's greedy actions (``model.decoding``) against the dataset's
+    on the first ``pretrain.metric_episodes`` episodes, teacher-forced; the model's mode is kept."""
+    m, was_training = config.model, model.training
+    model.eval()
+    predicted, teacher, queued = [], [], []
+    for returns, x, actions, slots, block_queued in sampler.blocks(config.pretrain.metric_episodes):
+        predicted.append(decide(model(returns, x, actions, slots), m.decoding, m.silence_threshold))
+        teacher.append(actions)
+        queued.append(block_queued)
+    model.train(was_training)
+    return imitation_metrics(torch.cat(predicted, 1), torch.cat(teacher, 1), torch.cat(queued, 1))
 
 
 def build_model(config: Config, dataset: Dataset) -> DecisionTransformer:
@@ -130,9 +166,9 @@ class Pretrainer:
 
     def step(self, sampler: WindowSampler) -> float:
         """One cross-entropy step (Eq. offline loss) on a batch of windows."""
-        returns, x, actions, slots = sampler.sample(self.p.batch_size, self.generator)
+        returns, x, actions, slots, queued = sampler.sample(self.p.batch_size, self.generator)
         logits = self.model(returns, x, actions, slots)
-        loss = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), actions.reshape(-1))
+        loss = imitation_loss(logits, actions, queued if self.p.mask_forced_silent else None)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.p.grad_clip)
@@ -176,12 +212,25 @@ def _earlier_rows(run_dir: Path, before_epoch: int) -> list[dict]:
 
 
 def _epoch_row(epoch: int, p, losses: list[float], learning_rate: float, evaluation: dict,
-               wall: float) -> dict:
+               imitation: dict, wall: float) -> dict:
     return {"epoch": epoch, "step": epoch * p.steps_per_epoch, "loss": float(np.mean(losses)),
             "learning_rate": learning_rate, "eval_return": evaluation["return"],
             "eval_mean_delay_ms": evaluation["mean_ms"], "eval_p90_ms": evaluation["p90_ms"],
             "eval_p99_ms": evaluation["p99_ms"], "eval_delivered": evaluation["delivered"],
-            "wall_seconds": wall}
+            **{f"imitation_{key}": value for key, value in imitation.items()}, "wall_seconds": wall}
+
+
+def _epoch_status(evaluation: dict, imitation: dict) -> str:
+    """The epoch bar's status: the evaluation's delay, and on queued dataset slots the accuracy,
+    the two transmit/silent errors (DT silent / DT transmits) and the level errors' distance."""
+    status = f"delay {evaluation['mean_ms'] or float('nan'):.1f} ms"
+    if imitation.get("queued_accuracy") is None:
+        return status
+    distance = imitation["level_error_distance"]
+    distance = float("nan") if distance is None else distance
+    silent, transmit = imitation["silent_when_teacher_transmits"], imitation["transmit_when_teacher_silent"]
+    return (f"{status}, queued acc {imitation['queued_accuracy']:.1%}, silent/transmit errors "
+            f"{silent:.1%}/{transmit:.1%}, level distance {distance:.2f}")
 
 
 def pretrain(config: Config, dataset_path: Path, run_dir: Path, device, resume: bool = False,
@@ -214,11 +263,12 @@ def pretrain(config: Config, dataset_path: Path, run_dir: Path, device, resume: 
                 losses.append(trainer.step(sampler))
                 progress.update(steps, advance=1, status=f"loss {losses[-1]:.4f}")
             evaluation = evaluate_model(model, config, dataset.scenario, target_return, device)
+            imitation = dataset_imitation(model, sampler, config) if p.metric_episodes else {}
             metrics.append(_epoch_row(epoch, p, losses, trainer.scheduler.get_last_lr()[0], evaluation,
-                                      time.perf_counter() - started))
+                                      imitation, time.perf_counter() - started))
             log.append(metrics[-1])
             checkpoint.save(trainer.state_dict(epoch), checkpoint_path)
-            progress.update(epochs, advance=1, status=f"delay {evaluation['mean_ms'] or float('nan'):.1f} ms")
+            progress.update(epochs, advance=1, status=_epoch_status(evaluation, imitation))
     return _finish(model, run_dir, config, dataset, target_return, metrics)
 
 

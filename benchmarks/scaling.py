@@ -1,6 +1,6 @@
 """How one slot's work grows with the network: DT decisions, ideal WMMSE and the simulator, 7 to 1,027 cells.
 
-For each K = 1 + 3 r (r + 1) cells (rings r = 1 .. 18 give 7, 19, 37, 61, 127, 271, 547, 1027; by
+For each K = 1 + 3 r (r + 1) cells (rings 1, 2, 3, 4, 6, 9, 13, 18: 7, 19, 37, 61, 127, 271, 547, 1027; by
 default those K, ``--quick`` only 7 and 19), one episode of a real ``PowerEnv`` (evaluation seed,
 full power) is played for L slots (one context of the DT) and timed three ways:
 

@@ -117,7 +117,7 @@ def test_the_benchmark_counts_the_flops_the_cached_step_runs(n_layer, context):
                 model.step(cache, returns, x, slot, previous)
             counted += counter.get_total_flops()
     assert benchmark.slot_flops(model.config, rows) == pytest.approx(counted / context, rel=1e-12)
-    assert [benchmark.rings_of(k) for k in benchmark.CELLS] == list(range(1, 8)) + [18]
+    assert [benchmark.rings_of(k) for k in benchmark.CELLS] == [1, 2, 3, 4, 6, 9, 13, 18]
 
 
 @pytest.mark.parametrize("rings", [4, pytest.param(18, marks=pytest.mark.slow)])

@@ -571,7 +571,9 @@ def test_validation_episodes_only_watch_training(pretrained, finished, tmp_path,
     a, b = actor_weights(run), actor_weights(watched)
     assert all(torch.equal(a[name], b[name]) for name in a)
     for one, three in zip(rows(run), rows(watched), strict=True):
-        assert three["validation_returns"][:1] == one["validation_returns"]
+        # the same episode, up to the last bit: the simulator's batched matmul (torch.bmm over the
+        # episodes) may round differently in a larger batch
+        assert three["validation_returns"][:1] == pytest.approx(one["validation_returns"], rel=1e-12)
         assert len(three["validation_returns"]) == 3
         for key in ("eval_return", "exploratory_return", "critic_loss", "ce", "rl_loss"):
             assert three[key] == one[key], key

@@ -298,6 +298,11 @@ ALGORITHMS: dict[str, dict[str, Any]] = {
 }
 
 
+# the algorithms that spend the budget hodt spends under the same preset and scenario, all of it
+# as exploratory iterations
+EXPLORES_HODTS_BUDGET = frozenset({"paper"})
+
+
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
     "quick": {
@@ -415,8 +420,7 @@ def layers(
         raise UserError(f"unknown algorithm {algorithm!r}; expected one of {', '.join(ALGORITHMS)}")
     named = [(f"preset {preset}", PRESETS[preset]), (f"scenario {scenario}".strip(), scenario_defaults or {})]
     switches = dict(ALGORITHMS[algorithm])
-    if switches.get("finetune.validation_episodes") == 0:
-        # the budget hodt spends under the same preset and scenario, all of it exploratory
+    if algorithm in EXPLORES_HODTS_BUDGET:
         switches["finetune.iterations"] = online_episodes(resolve(named)[0].finetune)["total"]
     return [*named, (f"algorithm {algorithm}", switches), ("--set", overrides or {})]
 

@@ -541,6 +541,67 @@ def sweep(
     console.print(f"wrote {out / 'sweep.md'} and {out / 'sweep.json'} ({summary['seeds']} seeds)")
 
 
+study_app = typer.Typer(no_args_is_help=True,
+                        help="A reproduction's DTs where the network moved, without retraining.")
+app.add_typer(study_app, name="study")
+
+
+def _study(name: str, scenario: str, reproduction: Path, at: list[float] | None, preset: str, train_seed: int,
+           algorithm: str, out: Path | None, device: str, set_: list[str] | None) -> None:
+    from hodt.reproduce.study import run_study
+
+    get_scenario(scenario)
+    if not reproduction.is_dir():
+        raise UserError(f"--reproduction {reproduction}: no such folder; give a `hodt reproduce --out` one")
+    config = load_config(preset, configuration.parse_assignments(set_ or []), scenario, algorithm)
+    torch_device = resolve_device(device)
+    out = out or reproduction / f"study-{name}"
+    files.check_output_folder(out)
+    command = shlex.join(["hodt", *sys.argv[1:]]) if sys.argv[1:2] == ["study"] else f"hodt study {name}"
+    summary = run_study(name, scenario, config, train_seed, reproduction, list(at or []), out, torch_device,
+                        command, Console(stderr=True))
+    Console().print((out / "study.md").read_text(), markup=False)
+    Console(stderr=True).print(f"wrote {out / 'study.md'} ({len(summary['conditions'])} conditions)")
+
+
+Reproduction = Annotated[Path, typer.Option(help="the `hodt reproduce --out` folder whose DTs are studied")]
+TrainSeed = Annotated[int, typer.Option(help="the reproduction's training seed")]
+Rates = Annotated[list[float] | None, typer.Option(help="packets/s (default 0.6, 0.8 and 1.2 x the trained)")]
+StudyOut = Annotated[Path | None, typer.Option(help="output folder (default REPRODUCTION/study-NAME)")]
+
+
+@_command(study_app, name="scale")
+def study_scale(
+    scenario: ScenarioArg,
+    reproduction: Reproduction,
+    at: Annotated[list[int] | None, typer.Option(help="rings of the networks scored (default 3 4 6)")] = None,
+    preset: Preset = "quick",
+    train_seed: TrainSeed = 0,
+    algorithm: Algorithm = "hodt",
+    out: StudyOut = None,
+    device: Device = "cpu",
+    set_: Sets = None,
+) -> None:
+    """The DTs on larger networks (power.rings), beside the baselines, on test episodes."""
+    _study("scale", scenario, reproduction, at, preset, train_seed, algorithm, out, device, set_)
+
+
+@_command(study_app, name="load")
+def study_load(
+    scenario: ScenarioArg,
+    reproduction: Reproduction,
+    at: Rates = None,
+    preset: Preset = "quick",
+    train_seed: TrainSeed = 0,
+    algorithm: Algorithm = "hodt",
+    out: StudyOut = None,
+    device: Device = "cpu",
+    set_: Sets = None,
+) -> None:
+    """The DTs at other packet arrival rates, beside the baselines, on test episodes."""
+    _study("load", scenario, reproduction, at, preset, train_seed, algorithm, out, device, set_)
+
+
 def _shown(value) -> str:
     """A value as ``--set`` takes it."""
     return str(value).lower() if isinstance(value, bool) else str(value)
@@ -613,7 +674,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"hodt: error: {files.describe_os_error(error, _rerun_hint(argv))}", file=sys.stderr)
         return 2
     except _Interrupted:
-        verb = "resume" if _command_name(argv) in (*_RESUMABLE, "reproduce", "sweep") else "run again"
+        resumes = _command_name(argv) in (*_RESUMABLE, "reproduce", "sweep", "study")
+        verb = "resume" if resumes else "run again"
         print(f"hodt: interrupted; {verb} with {continue_command(argv)}", file=sys.stderr)
         return 130
     except typer.Abort:

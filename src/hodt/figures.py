@@ -122,3 +122,26 @@ def learning_curve(metrics: list[dict], dataset_return: float | None, path: Path
     left.set_title(title)
     left.grid(True, alpha=0.3)
     save_figure(fig, path)
+
+
+def condition_curves(x: list[float], series: dict[str, list[float | None]], path: Path, *, x_label: str,
+                     log_x: bool, trained: float, title: str) -> None:
+    """Mean delay of each method (one line each) against a condition; the trained one marked."""
+    fig, ax = plt.subplots(figsize=(6.4, 4.4))
+    for index, (name, values) in enumerate(series.items()):
+        y = [np.nan if v is None else v for v in values]
+        dashed = name.startswith("DT")
+        ax.plot(x, y, marker="o" if dashed else "s", ms=4, ls="--" if dashed else "-",
+                color=f"C{index}", label=name)
+    ax.axvline(trained, color="0.5", lw=1.0, ls=":", label="trained here")
+    if log_x:
+        ax.set_xscale("log")
+        ax.set_xticks(x, [f"{v:g}" for v in x])
+        ax.minorticks_off()
+    ax.set_yscale("log")
+    ax.set_xlabel(x_label)
+    ax.set_ylabel("mean packet delay (ms)")
+    ax.set_title(title)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    save_figure(fig, path)

@@ -186,24 +186,36 @@ def _per_episode(names: tuple[str, ...], episodes: dict[str, list], pick) -> np.
     return pick(rows, axis=0)
 
 
-def paired_change(claim: Claim, episodes: dict[str, list], resamples: int = 10_000, seed: int = 0) -> dict:
-    """The claim judged episode by episode: the mean over episodes of the relative change of the
-    method's mean delay against its reference's on the same episode, and a 95% bootstrap interval
-    over episodes. ``holds`` on the point estimate, ``robust`` when the whole interval agrees."""
-    methods = DT_METHODS if claim.method == "worst_dt" else (claim.method,)
-    references = claim.reference if isinstance(claim.reference, tuple) else (claim.reference,)
-    change = _per_episode(methods, episodes, np.max) / _per_episode(references, episodes, np.min) - 1
+def paired_interval(ours, theirs, resamples: int = 10_000, seed: int = 0) -> dict:
+    """Mean over episodes of the relative change ours / theirs - 1 (each episode's mean delay,
+    None where nothing was delivered) and its 95% bootstrap interval over episodes."""
+    ours = np.array([np.nan if v is None else v for v in ours], dtype=float)
+    theirs = np.array([np.nan if v is None else v for v in theirs], dtype=float)
+    change = ours / theirs - 1
     change = change[np.isfinite(change)]
     if change.size == 0:
-        return {"value": None, "ci95": None, "holds": False, "robust": False, "episodes": 0}
+        return {"value": None, "ci95": None, "episodes": 0}
     draws = np.random.default_rng(seed).integers(change.size, size=(resamples, change.size))
     low, high = np.quantile(change[draws].mean(axis=1), [0.025, 0.975])
-    value = float(change.mean())
+    return {"value": float(change.mean()), "ci95": [float(low), float(high)], "episodes": int(change.size)}
+
+
+def paired_change(claim: Claim, episodes: dict[str, list], resamples: int = 10_000, seed: int = 0) -> dict:
+    """The claim judged episode by episode (``paired_interval``): ``holds`` on the point estimate,
+    ``robust`` when the whole interval agrees."""
+    methods = DT_METHODS if claim.method == "worst_dt" else (claim.method,)
+    references = claim.reference if isinstance(claim.reference, tuple) else (claim.reference,)
+    paired = paired_interval(_per_episode(methods, episodes, np.max),
+                             _per_episode(references, episodes, np.min), resamples, seed)
+    if paired["value"] is None:
+        return {**paired, "holds": False, "robust": False}
+    low, high = paired["ci95"]
     compare = _COMPARE[claim.holds_if]
     # robust: the end of the interval nearest the bound is on the claim's side too
     robust = compare(high, claim.bound) if claim.holds_if in ("<", "<=") else compare(low, claim.bound)
-    return {"value": value, "ci95": [float(low), float(high)], "holds": bool(compare(value, claim.bound)),
-            "robust": bool(robust), "episodes": int(change.size)}
+    holds = bool(compare(paired["value"], claim.bound))
+    return {"value": paired["value"], "ci95": paired["ci95"], "holds": holds, "robust": bool(robust),
+            "episodes": paired["episodes"]}
 
 
 def check_claims_paired(scenario: str, methods: dict[str, dict]) -> list[dict]:

@@ -458,27 +458,35 @@ def _finetune(stage: Stage, c: _Runner) -> None:
              console=c.console, progress=c.progress, tensorboard=c.tensorboard)
 
 
-def _score_held_out(stage: Stage, c: _Runner) -> None:
-    """Every method on a set of further episodes: the held-out (development) or the test set."""
-    stages, config, scenario, device = c.stages, c.config, c.scenario, c.device
-    seed, episodes = stage.inputs["seed"], stage.inputs["episodes"]
-    purpose = stage.inputs.get("purpose", "evaluation")
+def score_methods(config: Config, scenario, baselines: list[str], models: dict[str, Path], seed: int,
+                  episodes: int, purpose: str, device, progress, label: str) -> dict[str, dict]:
+    """Each baseline and each DT (name -> model.pt) on episodes 0..episodes-1 of (``purpose``,
+    ``seed``), episode by episode, one progress bar per method."""
     slots = getattr(config, scenario.section).traffic.slots
     scored: dict[str, dict] = {}
+    for name in [*baselines, *models]:
+        task = progress.add_task(f"{label} {name}", total=slots, status=f"{episodes} episodes")
+
+        def on_slot(slot, task=task):
+            progress.update(task, completed=slot)
+
+        if name in models:
+            scored[name] = score_run(models[name], config, seed, episodes, device, on_slot, purpose)
+        else:
+            scored[name] = score_baseline(config, scenario, name, seed, episodes, device, on_slot, purpose)
+        progress.remove_task(task)
+    return scored
+
+
+def _score_held_out(stage: Stage, c: _Runner) -> None:
+    """Every method on a set of further episodes: the held-out (development) or the test set."""
+    seed, episodes = stage.inputs["seed"], stage.inputs["episodes"]
+    purpose = stage.inputs.get("purpose", "evaluation")
+    models = {name: c.stages[stage_name].folder / "model.pt" for name, stage_name in DT_STAGES.items()}
     with stage_progress(c.console, c.progress) as progress:
-        for name in [*scenario.methods, *DT_STAGES]:
-            task = progress.add_task(f"{stage.name} {name}", total=slots, status=f"{episodes} episodes")
-
-            def on_slot(slot, task=task):
-                progress.update(task, completed=slot)
-
-            if name in DT_STAGES:
-                model_path = stages[DT_STAGES[name]].folder / "model.pt"
-                scored[name] = score_run(model_path, config, seed, episodes, device, on_slot, purpose)
-            else:
-                scored[name] = score_baseline(config, scenario, name, seed, episodes, device, on_slot,
-                                              purpose)
-            progress.remove_task(task)
+        scored = score_methods(c.config, c.scenario, list(c.scenario.methods), models, seed, episodes,
+                               purpose, c.device, progress, stage.name)
+    slots = getattr(c.config, c.scenario.section).traffic.slots
     summary = {"purpose": purpose, "seed": seed, "episodes": episodes, "slots": slots, "methods": scored}
     write_json(summary, stage.folder / ("test.json" if stage.name == "test" else "held_out.json"))
 

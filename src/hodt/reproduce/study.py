@@ -1,0 +1,150 @@
+"""``hodt study scale|load``: a reproduction's four DTs, scored without retraining where the network
+moved (more cells, another packet load), beside the baselines, on the sealed test episodes.
+
+A condition is one value of one field of the scenario's config section (``power.rings`` for
+``scale``, ``power.traffic.arrival_rate_pps`` for ``load``); everything else is the reproduction's
+config. Every method plays the same test episodes of each condition (the ``test`` seed purpose,
+``reproduce.test_seed``, ``reproduce.test_episodes``). The trained condition is the reproduction's
+own test set, read from its test stage when that is done. Each condition is scored once into
+``OUT/conditions/<field>=<value>.json``, so an interrupted study resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from rich.console import Console
+
+from hodt import config as configuration
+from hodt.config import Config
+from hodt.errors import UserError
+from hodt.files import write_json
+from hodt.progress import stage_progress
+from hodt.report.claims import paired_interval
+from hodt.report.study import write_study_report
+from hodt.reproduce.pipeline import DT_STAGES, dataset_policy, plan, score_methods
+from hodt.scenarios import SCENARIOS
+
+
+@dataclass(frozen=True)
+class Study:
+    name: str
+    field: str  # dotted path inside the scenario's section
+    label: str  # what the report's axis shows
+    defaults: tuple  # the conditions studied unless the user names others
+    scenarios: tuple[str, ...]
+    cast: type = float
+    relative: bool = False  # defaults are multiples of the trained value
+
+    def default_values(self, trained) -> list:
+        return [self.cast(round(d * trained, 6)) if self.relative else d for d in self.defaults]
+
+    def axis_value(self, value, section) -> float:
+        """The value the report's axis shows: the number of cells for ``rings``."""
+        return section.num_links if self.field == "rings" else value
+
+
+STUDIES = {
+    "scale": Study("scale", "rings", "cells", (3, 4, 6), ("power",), int),
+    # power, trained at 25 packets/s: 15, 20 and 30
+    "load": Study("load", "traffic.arrival_rate_pps", "arrival rate (packets/s)", (0.6, 0.8, 1.2),
+                  ("power", "beam"), relative=True),
+}
+
+# the baselines a study scores beside the DTs (the exhaustive and random ones add nothing here)
+STUDY_BASELINES = {"power": ("full_power", "itlinq", "wmmse", "delayed_wmmse"),
+                   "beam": ("max_gain", "coordinate_descent")}
+
+
+def _current(config: Config, scenario: str, path: str):
+    node = getattr(config, SCENARIOS[scenario].section)
+    for part in path.split("."):
+        node = getattr(node, part)
+    return node
+
+
+def condition_config(config: Config, scenario: str, study: Study, value) -> Config:
+    moved = configuration.override(config, f"{SCENARIOS[scenario].section}.{study.field}", str(value))
+    configuration.validate(moved)
+    return moved
+
+
+def trained_models(config: Config, scenario: str, train_seed: int, reproduction: Path) -> dict[str, Path]:
+    """The four DTs of the reproduction in ``reproduction`` made with exactly this config."""
+    stages = plan(config, scenario, train_seed, reproduction)
+    missing = [name for name in DT_STAGES.values() if not stages[name].done]
+    if missing:
+        raise UserError(
+            f"--reproduction {reproduction}: no finished {', '.join(missing)} stage for this config; "
+            f"run `hodt reproduce {scenario}` with the same --preset, --train-seed, --algorithm and --set "
+            "first")
+    return {name: stages[stage].folder / "model.pt" for name, stage in DT_STAGES.items()}
+
+
+def _trained_condition_scores(config: Config, scenario: str, seed: int, reproduction: Path) -> dict | None:
+    """The reproduction's own test-set scores, restricted to what a study reports."""
+    path = plan(config, scenario, seed, reproduction)["test"].folder / "test.json"
+    if not path.is_file():
+        return None
+    saved = json.loads(path.read_text())
+    return {name: saved["methods"][name] for name in [*STUDY_BASELINES[scenario], *DT_STAGES]}
+
+
+def _comparisons(config: Config, scenario: str, methods: dict[str, dict]) -> dict[str, dict]:
+    """Each DT against the baseline that generated its dataset, episode by episode."""
+    out = {}
+    for name in DT_STAGES:
+        teacher = dataset_policy(config, SCENARIOS[scenario], name.rpartition("_")[2])
+        out[name] = {"reference": teacher,
+                     **paired_interval(methods[name]["episodes"], methods[teacher]["episodes"])}
+    return out
+
+
+def _score_condition(condition: Config, scenario: str, models: dict[str, Path], label: str, device,
+                     console: Console | None) -> dict[str, dict]:
+    r = condition.reproduce
+    with stage_progress(console) as progress:
+        return score_methods(condition, SCENARIOS[scenario], list(STUDY_BASELINES[scenario]), models,
+                             r.test_seed, r.test_episodes, "test", device, progress, label)
+
+
+def run_study(study_name: str, scenario: str, config: Config, train_seed: int, reproduction: Path,
+              values: list, out: Path, device, command: str, console: Console | None = None) -> dict:
+    """Score every condition (cached per condition), then write OUT/study.md and OUT/study.json."""
+    study = STUDIES[study_name]
+    if scenario not in study.scenarios:
+        raise UserError(f"hodt study {study_name} supports {', '.join(study.scenarios)}, not {scenario}")
+    models = trained_models(config, scenario, train_seed, reproduction)
+    trained = study.cast(_current(config, scenario, study.field))
+    values = sorted({trained, *(study.cast(v) for v in values or study.default_values(trained))})
+    conditions = [condition_config(config, scenario, study, v) for v in values]  # validated before any work
+    section_name = SCENARIOS[scenario].section
+    rows = []
+    for value, condition in zip(values, conditions, strict=True):
+        path = out / "conditions" / f"{study.field}={value}.json"
+        if not path.is_file():
+            started = time.perf_counter()
+            scored = None
+            if value == trained:
+                scored = _trained_condition_scores(config, scenario, train_seed, reproduction)
+            label = f"{study.field}={value}"
+            scored = scored or _score_condition(condition, scenario, models, label, device, console)
+            wall = time.perf_counter() - started
+            write_json({"value": value, "methods": scored, "wall_seconds": wall}, path)
+        saved = json.loads(path.read_text())
+        rows.append({"value": value, "axis": study.axis_value(value, getattr(condition, section_name)),
+                     "trained": value == trained, "wall_seconds": saved["wall_seconds"],
+                     "methods": saved["methods"],
+                     "versus_teacher": _comparisons(config, scenario, saved["methods"])})
+    r = config.reproduce
+    summary = {"command": command, "study": study_name, "scenario": scenario,
+               "field": f"{section_name}.{study.field}", "axis": study.label, "trained_value": trained,
+               "train_seed": train_seed, "reproduction": str(reproduction),
+               "test": {"purpose": "test", "seed": r.test_seed, "episodes": r.test_episodes},
+               "conditions": rows}
+    write_json(summary, out / "study.json")
+    write_study_report(summary, out)
+    return summary

@@ -1,0 +1,131 @@
+"""``hodt study scale|load``: a reproduction's DTs scored where the network moved."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+import hodt.reproduce.study as study
+from hodt.cli import main
+from hodt.evaluate.scoring import score_baseline, score_run
+from hodt.reproduce.pipeline import reproduce
+from hodt.scenarios import SCENARIOS, load_config
+
+REPRODUCE = {
+    "reproduce.dataset_episodes": 2,
+    "baselines.wmmse_max_iters": 10,
+    "reproduce.held_out_episodes": 2,
+    "reproduce.test_episodes": 3,
+}
+
+
+@pytest.fixture(scope="module")
+def tiny(tiny_config):
+    return tiny_config.but(**REPRODUCE)
+
+
+def power_config(tiny, **extra):
+    """The tiny config as the command line resolves it for power (the scenario's layer included)."""
+    return load_config("quick", {**tiny.overrides, **extra}, "power")
+
+
+@pytest.fixture(scope="module")
+def reproduction(tmp_path_factory, tiny):
+    out = tmp_path_factory.mktemp("study") / "power"
+    reproduce("power", power_config(tiny), 0, out, "cpu", preset="tiny", show_progress=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def scale(reproduction, tiny, tmp_path_factory):
+    out = tmp_path_factory.mktemp("scale")
+    summary = study.run_study("scale", "power", power_config(tiny), 0, reproduction, [2], out, "cpu",
+                              "hodt study scale")
+    return out, summary
+
+
+@pytest.mark.slow
+def test_the_trained_condition_is_the_reproductions_test_set(scale, reproduction):
+    out, summary = scale
+    assert [row["value"] for row in summary["conditions"]] == [1, 2]
+    assert [row["axis"] for row in summary["conditions"]] == [7, 19]
+    trained = summary["conditions"][0]
+    assert trained["trained"] and not summary["conditions"][1]["trained"]
+    (test_json,) = reproduction.glob("stages/test-*/test.json")
+    saved = json.loads(test_json.read_text())["methods"]
+    for name, row in trained["methods"].items():
+        assert row == saved[name], name
+    assert set(trained["methods"]) == {*study.STUDY_BASELINES["power"], *study.DT_STAGES}
+
+
+@pytest.mark.slow
+def test_a_moved_condition_equals_scoring_there_independently(scale, reproduction, tiny):
+    _, summary = scale
+    moved = summary["conditions"][1]
+    config = power_config(tiny, **{"power.rings": 2})
+    r = config.reproduce
+    (model,) = reproduction.glob("stages/finetune-medium-*/model.pt")
+    alone = score_run(model, config, r.test_seed, r.test_episodes, "cpu", purpose="test")
+    assert moved["methods"]["dt_finetuned_medium"] == alone
+    wmmse = score_baseline(config, SCENARIOS["power"], "delayed_wmmse", r.test_seed, r.test_episodes, "cpu",
+                           purpose="test")
+    assert moved["methods"]["delayed_wmmse"] == wmmse
+    versus = moved["versus_teacher"]["dt_finetuned_medium"]
+    assert versus["reference"] == "delayed_wmmse"
+    by_hand = np.mean(np.array(alone["episodes"]) / np.array(wmmse["episodes"]) - 1)
+    assert versus["value"] == pytest.approx(by_hand, rel=1e-12)
+    low, high = versus["ci95"]
+    assert low <= versus["value"] <= high
+
+
+@pytest.mark.slow
+def test_report_figure_and_a_rerun_that_scores_nothing(scale, reproduction, tiny, monkeypatch):
+    out, summary = scale
+    report = (out / "study.md").read_text()
+    assert (out / "figures" / "study.png").is_file()
+    assert "| cells | 7 (trained) | 19 |" in report and "DT fine-tuned (Medium) vs delayed WMMSE" in report
+
+    def no_scoring(*args, **kwargs):
+        raise AssertionError("a cached condition was scored again")
+
+    monkeypatch.setattr(study, "score_methods", no_scoring)
+    again = study.run_study("scale", "power", power_config(tiny), 0, reproduction, [2], out, "cpu",
+                            "hodt study scale")
+    assert again["conditions"] == summary["conditions"]
+
+
+@pytest.mark.slow
+def test_load_study_from_the_command_line(reproduction, tiny, tmp_path, capsys):
+    args = ["study", "load", "power", "--reproduction", str(reproduction), "--at", "40"]
+    assert main([*args, "--out", str(tmp_path), *tiny.sets()]) == 0
+    summary = json.loads((tmp_path / "study.json").read_text())
+    assert [row["value"] for row in summary["conditions"]] == [25.0, 40.0]
+    assert summary["field"] == "power.traffic.arrival_rate_pps"
+    assert "hodt study load" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["scale", "power", "--reproduction", "{missing}"], "--reproduction"),
+        (["scale", "power", "--reproduction", "{run}", "--set", "pretrain.seed=1"], "no finished"),
+        (["scale", "beam", "--reproduction", "{run}"], "supports power"),
+        (["scale", "power", "--reproduction", "{run}", "--at", "19"], "power.rings=19"),
+    ],
+)
+@pytest.mark.slow
+def test_bad_inputs_exit_2_and_write_nothing(args, needle, reproduction, tiny, tmp_path, capsys):
+    filled = [a.format(missing=tmp_path / "nowhere", run=reproduction) for a in args]
+    out = tmp_path / "out"
+    assert main(["study", *filled, "--out", str(out), *tiny.sets()]) == 2
+    err = capsys.readouterr().err.strip()
+    assert needle in err and len(err.splitlines()) == 1, err
+    assert not out.exists()
+
+
+def test_default_conditions():
+    assert study.STUDIES["scale"].default_values(2) == [3, 4, 6]  # 37, 61 and 127 cells
+    assert study.STUDIES["load"].default_values(25.0) == [15.0, 20.0, 30.0]  # power's trained load
+    assert study.STUDIES["load"].default_values(10.0) == [6.0, 8.0, 12.0]  # beam's

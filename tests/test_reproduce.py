@@ -100,6 +100,22 @@ def test_every_artifact_and_the_results_shape(power_run):
 
 
 @pytest.mark.slow
+def test_the_report_shows_each_pretrained_dts_imitation_at_its_last_epoch(power_run):
+    out, results = power_run
+    for quality in ("expert", "medium"):
+        metrics = next((out / "stages").glob(f"pretrain-{quality}-*/metrics.jsonl")).read_text().splitlines()
+        last = json.loads(metrics[-1])
+        shown = results["imitation"][quality]
+        logged = {k.removeprefix("imitation_"): v for k, v in last.items() if k.startswith("imitation_")}
+        assert shown == {"teacher": "wmmse" if quality == "expert" else "delayed_wmmse", **logged}
+        assert shown["queued_slots"] > 0
+    report = (out / "report.md").read_text()
+    assert "## Offline imitation" in report
+    row = f"| medium | delayed WMMSE (Medium) | {results['imitation']['medium']['queued_slots']} |"
+    assert row in report
+
+
+@pytest.mark.slow
 def test_held_out_rows_equal_independent_scoring_and_their_comparisons_recount(power_run, tiny):
     out, results = power_run
     held_out = results["held_out"]

@@ -137,6 +137,34 @@ def _held_out(held_out: dict | None) -> list[str]:
     return lines + [""]
 
 
+def _imitation(imitation: dict | None) -> list[str]:
+    if not imitation or not any(imitation.values()):
+        return []
+    lines = [
+        "## Offline imitation",
+        "",
+        "Each pretrained DT's greedy actions against its teacher's on the teacher's own states (the "
+        "dataset's first `pretrain.metric_episodes` episodes), after the last epoch. Agent-slots with "
+        "an empty queue are silent whatever the policy chooses, so every share below counts the "
+        "queued ones only; the three error shares add up to 100% minus the accuracy.",
+        "",
+        "| pretrained DT | teacher | queued slots | accuracy | silent, teacher transmits "
+        "| transmits, teacher silent | other action | its mean distance (actions) |",
+        "|---|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for quality, m in imitation.items():
+        if not m:
+            continue
+        shares = [m[key] for key in ("queued_accuracy", "silent_when_teacher_transmits",
+                                     "transmit_when_teacher_silent", "level_errors")]
+        distance = m["level_error_distance"]
+        cells = ["—" if v is None else f"{100 * v:.1f}%" for v in shares]
+        cells.append("—" if distance is None else f"{distance:.2f}")
+        teacher = LABELS.get(m["teacher"], m["teacher"])
+        lines.append(f"| {quality} | {teacher} | {m['queued_slots']} | " + " | ".join(cells) + " |")
+    return lines + [""]
+
+
 def _command(results: dict, config, stages: dict) -> list[str]:
     """The command that regenerates the report, and the thread count its training ran with."""
     from hodt.config import PRESETS
@@ -238,6 +266,7 @@ def write_report(results: dict, config, stages: dict, delays: dict[str, np.ndarr
         "",
         *_test_claims(results),
         *_held_out(results.get("held_out")),
+        *_imitation(results.get("imitation")),
         "## Learning curves",
         "",
         "Offline pretraining (per epoch) and online fine-tuning (per iteration); return on the left axis, "

@@ -343,6 +343,8 @@ def _results(scenario_name: str, preset: str, seed: int, config: Config, stages:
         "resumed_stages": runner.resumed,
         "protocol": _protocol(config),
         "online_episodes": {q: _online_episodes(stages[f"finetune-{q}"].folder) for q in QUALITIES},
+        "imitation": {q: _imitation(stages[f"pretrain-{q}"].folder, dataset_policy(config, scenario, q))
+                      for q in QUALITIES},
     }
     for claim in results["claims"]:
         claim["common"] = {"value": claim["ours"], "holds": claim["holds"]}
@@ -397,6 +399,16 @@ def _online_episodes(run_dir: Path) -> int | None:
     """Every episode a fine-tuning run played in the network (exploration and validation)."""
     summary = json.loads((Path(run_dir) / "summary.json").read_text())
     return summary.get("online_episodes", {}).get("total")
+
+
+def _imitation(run_dir: Path, teacher: str) -> dict | None:
+    """The pretrained DT's imitation measures of ``teacher`` at its last epoch
+    (``hodt.evaluate.imitation``), or None for a run that logged none."""
+    lines = (Path(run_dir) / "metrics.jsonl").read_text().splitlines()
+    last = json.loads(lines[-1]) if lines else {}
+    measures = {key.removeprefix("imitation_"): value for key, value in last.items()
+                if key.startswith("imitation_")}
+    return {"teacher": teacher, **measures} if measures else None
 
 
 def kept_policy(run_dir: Path) -> dict:

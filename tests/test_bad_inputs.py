@@ -205,16 +205,21 @@ def test_ctrl_c_before_the_first_checkpoint_reruns_the_same_command(world, tmp_p
 def test_finetune_from_names_the_settings_it_replaces(world, tmp_path, capsys, tiny_config, monkeypatch):
     import hodt.train.finetune as finetune_module
 
+    called = {}
+
     def stop(*args, **kwargs):
+        called.update(kwargs)
         raise KeyboardInterrupt  # the note comes before any work
 
     monkeypatch.setattr(finetune_module, "finetune", stop)
     code = main(["finetune", "--from", str(world / "run"), "--out", str(tmp_path / "ft"),
-                 "--set", "model.d_model=32", "--set", "power.rings=2", "--set", "finetune.iterations=2"])
+                 "--set", "model.d_model=32", "--set", "power.max_neighbors=4", "--set", "power.rings=2",
+                 "--set", "finetune.iterations=2"])
     assert code == 130
     note = capsys.readouterr().err.splitlines()[0]
-    assert note.startswith("hodt: note: --from ") and "model.d_model, power.rings" in note
-    assert "finetune.iterations" not in note
+    assert note.startswith("hodt: note: --from ") and "--set model.d_model, power.max_neighbors" in note
+    assert "finetune.iterations" not in note and "power.rings" not in note.partition("--set")[2]
+    assert called["moved"] == {"power.rings": "2"}  # the network size moves; the model stays
 
 
 # --- a full disk, in a process of its own -------------------------------------------------------------

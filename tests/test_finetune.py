@@ -15,6 +15,7 @@ from hodt.cli import main
 from hodt.data.dataset import collect, save
 from hodt.data.replay import Episode, ReplayBuffer
 from hodt.envs.seeding import generators
+from hodt.errors import UserError
 from hodt.evaluate.scoring import evaluate_model
 from hodt.models.critic import Critic, TwinCritics, polyak_update
 from hodt.models.decision_transformer import DecisionTransformer, DTConfig
@@ -947,3 +948,19 @@ def test_joint_deviation_study_matches_a_rollout_of_its_own(pretrained, capsys, 
         observation = step.observation
     assert own == pytest.approx(probe["own"][1], rel=1e-9)
     assert network == pytest.approx(probe["network"][1], rel=1e-9)
+
+
+def test_fine_tuning_at_moved_conditions_plays_the_moved_network(pretrained, tmp_path, tiny_config):
+    run = tmp_path / "moved"
+    moved = {"power.rings": "2", "power.traffic.arrival_rate_pps": "30"}
+    config = tiny_config(**{"finetune.iterations": 1})
+    finetune(config, run, "cpu", pretrained=pretrained["power"], moved=moved)
+    saved = json.loads((run / "config.json").read_text())
+    power = saved["config"]["power"]
+    assert power["rings"] == 2 and power["traffic"]["arrival_rate_pps"] == 30
+    assert saved["source"]["moved"] == moved
+    (episode,) = (run / "replay").glob("episode_*.pt")
+    assert torch.load(episode, weights_only=True)["actions"].shape[-1] == 19  # 19 agents, not 7
+    with pytest.raises(UserError, match="power.max_neighbors"):
+        finetune(tiny_config(), tmp_path / "x", "cpu", pretrained=pretrained["power"],
+                 moved={"power.max_neighbors": "3"})

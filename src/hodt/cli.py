@@ -289,11 +289,20 @@ def _pretrained_scenario(from_: Path) -> str:
     return checkpoint.load(from_ / "model.pt")["scenario"]
 
 
-def replaced_by_pretrained(overrides: dict, section: str) -> list[str]:
+def condition_overrides(overrides: dict, scenario_name: str) -> dict:
+    """The user's ``--set`` fields that move the network a pretrained policy is fine-tuned at
+    (``Scenario.condition_fields``: its size, its load)."""
+    scenario = SCENARIOS[scenario_name]
+    paths = {f"{scenario.section}.{name}" for name in scenario.condition_fields}
+    return {key: value for key, value in overrides.items() if key in paths}
+
+
+def replaced_by_pretrained(overrides: dict, scenario_name: str) -> list[str]:
     """The user's ``--set`` fields that fine-tuning from a pretrained run replaces by that run's
-    values: its model, its pretraining and its scenario section."""
-    owned = ("model.", "pretrain.", f"{section}.")
-    return [key for key in overrides if key.startswith(owned)]
+    values: its model, its pretraining and its scenario section but for the condition fields."""
+    owned = ("model.", "pretrain.", f"{SCENARIOS[scenario_name].section}.")
+    moved = condition_overrides(overrides, scenario_name)
+    return [key for key in overrides if key.startswith(owned) and key not in moved]
 
 
 @_command()
@@ -326,10 +335,11 @@ def finetune(
     torch_device = resolve_device(device)
     _check_dataset(dataset)
     files.check_output_folder(out)
-    replaced = replaced_by_pretrained(overrides, SCENARIOS[scenario_name].section) if from_ else []
+    replaced = replaced_by_pretrained(overrides, scenario_name) if from_ else []
     if replaced:
-        print(f"hodt: note: --from {from_} sets the model, pretraining and {scenario_name} settings; "
-              f"it replaces --set {', '.join(replaced)}", file=sys.stderr)
+        movable = ", ".join(SCENARIOS[scenario_name].condition_fields)
+        print(f"hodt: note: --from {from_} sets the model, pretraining and {scenario_name} settings "
+              f"(all but {movable}); it replaces --set {', '.join(replaced)}", file=sys.stderr)
     summary = run_finetune(
         config,
         out,
@@ -339,6 +349,7 @@ def finetune(
         dataset_path=dataset,
         resume=resume,
         tensorboard=tensorboard,
+        moved=condition_overrides(overrides, scenario_name) if from_ else None,
     )
     final = summary["final"]
     delay = final["mean_ms"]

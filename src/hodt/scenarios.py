@@ -37,6 +37,9 @@ class Scenario:
     # per preset (the paper's counts, Sec. IV-A and IV-B)
     datasets: dict[str, str] = field(default_factory=dict)  # quality (expert, medium) -> method
     dataset_episodes: dict[str, int] = field(default_factory=lambda: {"paper": 10})
+    # fields of the section a trained policy can move to without changing its shape (the network's
+    # size, the load): `hodt finetune --from` and `hodt study` may set them
+    condition_fields: tuple[str, ...] = ()
 
     def layer(self, preset: str) -> dict[str, Any]:
         """This scenario's config layer under ``preset``: its defaults and its datasets."""
@@ -78,6 +81,7 @@ SCENARIOS = {
         },
         datasets={"expert": "wmmse", "medium": "delayed_wmmse"},
         dataset_episodes={"paper": 40, "quick": 8},
+        condition_fields=("rings", "traffic.arrival_rate_pps"),
     ),
     "beam": Scenario(
         name="beam",
@@ -104,6 +108,7 @@ SCENARIOS = {
         figures={"deployment.png": lambda config, seed, path: beam_deployment(config.beam, seed, path)},
         datasets={"expert": "coordinate_descent", "medium": "max_gain"},
         dataset_episodes={"paper": 10, "quick": 4},
+        condition_fields=("traffic.arrival_rate_pps",),
     ),
 }
 

@@ -353,19 +353,36 @@ class Source:
         return "scratch" if self.first_episode is not None else "finetuned"
 
 
-def _from_pretrained(config: Config, pretrained: Path, dataset_path: Path | None) -> Source:
+def _moved(config: Config, scenario_name: str, moved: dict) -> Config:
+    """``config`` with the network conditions ``moved`` (dotted paths of the scenario's
+    ``condition_fields``, e.g. ``power.rings``) set."""
+    scenario = SCENARIOS[scenario_name]
+    allowed = {f"{scenario.section}.{name}" for name in scenario.condition_fields}
+    for path, value in moved.items():
+        if path not in allowed:
+            raise UserError(f"fine-tuning from a pretrained run can move {', '.join(sorted(allowed))}, "
+                            f"not {path}: the others are the pretrained model's")
+        config = configuration.override(config, path, value)
+    configuration.validate(config)
+    return config
+
+
+def _from_pretrained(config: Config, pretrained: Path, dataset_path: Path | None, moved: dict) -> Source:
     model, state = load_policy(pretrained / "model.pt")
     saved = configuration.from_dict(type(config), json.loads(state["config"]))
     scenario_name = state["scenario"]
     section = SCENARIOS[scenario_name].section
-    # the network and the scenario are the pretrained run's; everything else comes from here
+    # the network and the scenario are the pretrained run's, but for the conditions moved;
+    # everything else comes from here
     config = dataclasses.replace(
         config, model=saved.model, pretrain=saved.pretrain, **{section: getattr(saved, section)}
     )
+    config = _moved(config, scenario_name, moved)
     identity = {
         "pretrained": str(pretrained),
         "pretrained_model_sha256": _file_digest(pretrained / "model.pt"),
         "dataset_policy": state["dataset_policy"],
+        **({"moved": dict(moved)} if moved else {}),
     }
     dataset = None
     if config.finetune.anchor_episodes > 0:
@@ -842,15 +859,17 @@ def finetune(
     console: Console | None = None,
     progress: Progress | None = None,
     tensorboard: bool = False,
+    moved: dict | None = None,
 ) -> dict:
     """Fine-tune the policy of ``pretrained`` (a ``hodt pretrain`` run folder), or train from
-    scratch on ``scratch_scenario`` when ``pretrained`` is None."""
+    scratch on ``scratch_scenario`` when ``pretrained`` is None. ``moved``: network conditions
+    (``Scenario.condition_fields``, dotted) the pretrained policy is fine-tuned at instead of its own."""
     console = console or Console(stderr=True)
     run_dir = Path(run_dir)
     if (pretrained is None) == (scratch_scenario is None):
         raise UserError("give either a pretrained run or a scenario to train from scratch")
     source = (
-        _from_pretrained(config, Path(pretrained), dataset_path)
+        _from_pretrained(config, Path(pretrained), dataset_path, moved or {})
         if pretrained is not None
         else _from_scratch(config, scratch_scenario)
     )

@@ -94,6 +94,14 @@ def test_report_figure_and_a_rerun_that_scores_nothing(scale, reproduction, tiny
     again = study.run_study("scale", "power", power_config(tiny), 0, reproduction, [2], out, "cpu",
                             "hodt study scale")
     assert again["conditions"] == summary["conditions"]
+    # a condition scored under another config is scored again
+    moved = out / "conditions" / "rings=2.json"
+    saved = json.loads(moved.read_text())
+    moved.write_text(json.dumps({**saved, "config": {}}))
+    calls = []
+    monkeypatch.setattr(study, "score_methods", lambda *args, **kw: calls.append(args) or saved["methods"])
+    study.run_study("scale", "power", power_config(tiny), 0, reproduction, [2], out, "cpu", "hodt study")
+    assert len(calls) == 1 and json.loads(moved.read_text())["config"] == saved["config"]
 
 
 @pytest.mark.slow

@@ -6,7 +6,8 @@ A condition is one value of one field of the scenario's config section (``power.
 config. Every method plays the same test episodes of each condition (the ``test`` seed purpose,
 ``reproduce.test_seed``, ``reproduce.test_episodes``). The trained condition is the reproduction's
 own test set, read from its test stage when that is done. Each condition is scored once into
-``OUT/conditions/<field>=<value>.json``, so an interrupted study resumes where it stopped.
+``OUT/conditions/<field>=<value>.json`` with the config it was scored under, so an interrupted
+study resumes where it stopped and a changed config scores again.
 """
 
 from __future__ import annotations
@@ -35,7 +36,6 @@ class Study:
     field: str  # dotted path inside the scenario's section
     label: str  # what the report's axis shows
     defaults: tuple  # the conditions studied unless the user names others
-    scenarios: tuple[str, ...]
     cast: type = float
     relative: bool = False  # defaults are multiples of the trained value
 
@@ -48,10 +48,10 @@ class Study:
 
 
 STUDIES = {
-    "scale": Study("scale", "rings", "cells", (3, 4, 6), ("power",), int),
+    "scale": Study("scale", "rings", "cells", (3, 4, 6), int),
     # power, trained at 25 packets/s: 15, 20 and 30
     "load": Study("load", "traffic.arrival_rate_pps", "arrival rate (packets/s)", (0.6, 0.8, 1.2),
-                  ("power", "beam"), relative=True),
+                  relative=True),
 }
 
 # the baselines a study scores beside the DTs (the exhaustive and random ones add nothing here)
@@ -115,8 +115,9 @@ def run_study(study_name: str, scenario: str, config: Config, train_seed: int, r
               values: list, out: Path, device, command: str, console: Console | None = None) -> dict:
     """Score every condition (cached per condition), then write OUT/study.md and OUT/study.json."""
     study = STUDIES[study_name]
-    if scenario not in study.scenarios:
-        raise UserError(f"hodt study {study_name} supports {', '.join(study.scenarios)}, not {scenario}")
+    if study.field not in SCENARIOS[scenario].condition_fields:
+        supported = [name for name, s in SCENARIOS.items() if study.field in s.condition_fields]
+        raise UserError(f"hodt study {study_name} supports {', '.join(supported)}, not {scenario}")
     models = trained_models(config, scenario, train_seed, reproduction)
     trained = study.cast(_current(config, scenario, study.field))
     values = sorted({trained, *(study.cast(v) for v in values or study.default_values(trained))})
@@ -125,7 +126,8 @@ def run_study(study_name: str, scenario: str, config: Config, train_seed: int, r
     rows = []
     for value, condition in zip(values, conditions, strict=True):
         path = out / "conditions" / f"{study.field}={value}.json"
-        if not path.is_file():
+        resolved = configuration.to_dict(condition)
+        if not path.is_file() or json.loads(path.read_text()).get("config") != resolved:
             started = time.perf_counter()
             scored = None
             if value == trained:
@@ -133,7 +135,7 @@ def run_study(study_name: str, scenario: str, config: Config, train_seed: int, r
             label = f"{study.field}={value}"
             scored = scored or _score_condition(condition, scenario, models, label, device, console)
             wall = time.perf_counter() - started
-            write_json({"value": value, "methods": scored, "wall_seconds": wall}, path)
+            write_json({"value": value, "config": resolved, "methods": scored, "wall_seconds": wall}, path)
         saved = json.loads(path.read_text())
         rows.append({"value": value, "axis": study.axis_value(value, getattr(condition, section_name)),
                      "trained": value == trained, "wall_seconds": saved["wall_seconds"],

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 
 import pytest
 
@@ -156,6 +157,36 @@ def test_no_held_out_episodes_no_section(power_run, tiny):
     assert "held_out" not in results and "held-out" not in results["wall_seconds"]
     assert "held_out" not in results["claims"][0] and results["methods"] == first["methods"]
     assert "Held-out episodes" not in (out / "report.md").read_text()
+
+
+@pytest.mark.slow
+def test_a_medium_only_reproduction_reuses_the_medium_chain_and_judges_only_its_claims(power_run, tmp_path,
+                                                                                      tiny):
+    out, full = power_run
+    for stage in ("baselines", "collect-medium", "pretrain-medium", "finetune-medium"):
+        (folder,) = (out / "stages").glob(f"{stage}-*")
+        shutil.copytree(folder, tmp_path / "stages" / folder.name)
+    medium = reproduce("power", tiny(**{"reproduce.chains": "medium"}), 0, tmp_path, "cpu", preset="tiny",
+                       show_progress=False)
+    assert medium["chains"] == ["medium"]
+    assert medium["cached_stages"] == ["baselines", "collect-medium", "pretrain-medium", "finetune-medium"]
+    baselines = list(full["methods"])[:5]
+    assert list(medium["methods"]) == [*baselines, "dt_pretrained_medium", "dt_finetuned_medium"]
+    for name, row in medium["methods"].items():
+        assert row == full["methods"][name], name
+    texts = [c["text"] for c in medium["claims"]]
+    assert texts == [c.text for c in CLAIMS["power"] if "xpert" not in c.text]
+    worst = medium["claims"][-1]  # every DT variant: the medium ones here
+    means = {name: row["mean_ms"] for name, row in medium["methods"].items()}
+    best_baseline = min(means["full_power"], means["itlinq"], means["random_power"])
+    assert worst["ours"] == pytest.approx(max(means["dt_pretrained_medium"], means["dt_finetuned_medium"])
+                                          / best_baseline - 1)
+    assert set(medium["online_episodes"]) == {"medium"} and len(medium["test"]["methods"]) == 7
+    report = (tmp_path / "report.md").read_text()
+    assert "Expert)" not in report.replace("ideal WMMSE (Expert)", "")
+    assert not (tmp_path / "figures" / "online_expert.png").exists()
+    with pytest.raises(UserError, match="--only must be one of medium"):
+        reproduce("power", tiny(**{"reproduce.chains": "medium"}), 0, tmp_path, "cpu", only="expert")
 
 
 @pytest.mark.slow

@@ -231,6 +231,8 @@ class ReproduceConfig:
     scenario layer of the config sets these fields from it; empty or 0, ``hodt reproduce`` takes the
     registry's paper-preset values."""
 
+    chains: str = param("expert,medium", "the chains (dataset, pretraining, fine-tuning) a reproduction has",
+                        choices=("expert,medium", "expert", "medium"))
     expert_policy: str = param("", "behavior policy of the expert dataset (empty: the scenario's)")
     medium_policy: str = param("", "behavior policy of the medium dataset (empty: the scenario's)")
     dataset_episodes: int = param(0, "episodes per dataset (0: the scenario's)", low=0)

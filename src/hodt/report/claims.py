@@ -62,13 +62,23 @@ class Claim:
     holds_if: str  # "<", "<=", ">" or ">=" against `bound`; "below" and "beats" are strict
     bound: float
 
+    def methods(self, present) -> tuple[str, ...]:
+        """The methods on the claim's left side among ``present``: every DT there for
+        ``worst_dt``."""
+        return tuple(m for m in DT_METHODS if m in present) if self.method == "worst_dt" else (self.method,)
+
+    def applies(self, present) -> bool:
+        """Whether a set of scored methods has everything the claim compares."""
+        references = self.reference if isinstance(self.reference, tuple) else (self.reference,)
+        compared = (*self.methods(present), *references)
+        return bool(self.methods(present)) and all(m in present for m in compared)
+
     def relative(self, means: dict[str, float | None]) -> float | None:
-        method = self.method
-        values = [means.get(m) for m in (DT_METHODS if method == "worst_dt" else (method,))]
+        values = [means.get(m) for m in self.methods(means)]
         references = [
             means.get(r) for r in (self.reference if isinstance(self.reference, tuple) else (self.reference,))
         ]
-        if any(v is None for v in values + references):
+        if not values or any(v is None for v in values + references):
             return None
         return max(values) / min(references) - 1.0
 
@@ -162,12 +172,19 @@ def paper_means(scenario: str) -> dict[str, float]:
     return {name: row[0] for name, row in PAPER_TABLES[scenario].items()}
 
 
+def claims_for(scenario: str, methods) -> list[Claim]:
+    """The claims of ``scenario`` that a set of scored methods can judge (a reproduction of the
+    medium chain alone has no expert DT)."""
+    return [claim for claim in CLAIMS[scenario] if claim.applies(methods)]
+
+
 def check_claims(scenario: str, methods: dict[str, dict]) -> list[dict]:
-    """[{"text", "ours", "paper", "holds"}] with relative changes as fractions (0.05 = +5%)."""
+    """[{"text", "ours", "paper", "holds"}] with relative changes as fractions (0.05 = +5%), for
+    the claims ``methods`` can judge."""
     ours_means = {name: stats.get("mean_ms") for name, stats in methods.items()}
     paper = paper_means(scenario)
     out = []
-    for claim in CLAIMS[scenario]:
+    for claim in claims_for(scenario, methods):
         ours = claim.relative(ours_means)
         out.append(
             {"text": claim.text, "ours": ours, "paper": claim.relative(paper), "holds": claim.holds(ours)}
@@ -203,7 +220,7 @@ def paired_interval(ours, theirs, resamples: int = 10_000, seed: int = 0) -> dic
 def paired_change(claim: Claim, episodes: dict[str, list], resamples: int = 10_000, seed: int = 0) -> dict:
     """The claim judged episode by episode (``paired_interval``): ``holds`` on the point estimate,
     ``robust`` when the whole interval agrees."""
-    methods = DT_METHODS if claim.method == "worst_dt" else (claim.method,)
+    methods = claim.methods(episodes)
     references = claim.reference if isinstance(claim.reference, tuple) else (claim.reference,)
     paired = paired_interval(_per_episode(methods, episodes, np.max),
                              _per_episode(references, episodes, np.min), resamples, seed)
@@ -222,4 +239,4 @@ def check_claims_paired(scenario: str, methods: dict[str, dict]) -> list[dict]:
     """Every claim of ``scenario`` on a set of episodes scored episode by episode (``methods``:
     name -> a row with ``episodes``, each episode's mean delay)."""
     episodes = {name: row["episodes"] for name, row in methods.items()}
-    return [paired_change(claim, episodes) for claim in CLAIMS[scenario]]
+    return [paired_change(claim, episodes) for claim in claims_for(scenario, methods)]

@@ -171,7 +171,7 @@ def _command(results: dict, config, stages: dict) -> list[str]:
     from hodt.scenarios import load_config
 
     scenario, algorithm = results["scenario"], results.get("algorithm", "hodt")
-    threads = {q: _threads(stages[f"finetune-{q}"].folder) for q in ("expert", "medium")}
+    threads = {q: _threads(stages[f"finetune-{q}"].folder) for q in results["chains"]}
     ran = ", ".join(f"{n} torch thread(s) in the {q} chain" for q, n in threads.items())
     if results["preset"] not in PRESETS:  # a config built in Python: no command line rebuilds it
         return [f"Produced from Python with a config labelled `{results['preset']}` (every stage's "
@@ -231,7 +231,7 @@ def write_report(results: dict, config, stages: dict, delays: dict[str, np.ndarr
         title=f"{scenario.name}: packet delay {kind.upper()}, common evaluation episode",
     )
     curves = []
-    for quality in ("expert", "medium"):
+    for quality in results["chains"]:
         for step, phase in (("pretrain", "offline"), ("finetune", "online")):
             source = stages[f"{step}-{quality}"].folder / "learning_curve.png"
             target = figures / f"{phase}_{quality}.png"

@@ -34,7 +34,7 @@ from hodt.evaluate.delays import delay_stats, load_delays, save_delays
 from hodt.evaluate.scoring import compare, play_run, score_baseline, score_run
 from hodt.files import write_json
 from hodt.progress import new_progress, stage_progress
-from hodt.report.claims import DT_METHODS, check_claims, check_claims_paired
+from hodt.report.claims import check_claims, check_claims_paired
 from hodt.report.markdown import write_report
 from hodt.reproduce.chains import run_in_parallel
 from hodt.scenarios import SCENARIOS
@@ -42,12 +42,20 @@ from hodt.train.finetune import finetune
 from hodt.train.pretrain import pretrain
 
 QUALITIES = ("expert", "medium")
-# the report's name of each DT variant -> the stage whose model.pt it is
-DT_STAGES = {
-    f"dt_{label}_{quality}": f"{step}-{quality}"
-    for quality in QUALITIES
-    for step, label in (("pretrain", "pretrained"), ("finetune", "finetuned"))
-}
+
+
+def dt_stages(qualities=QUALITIES) -> dict[str, str]:
+    """The report's name of each DT variant of these chains -> the stage whose model.pt it is."""
+    steps = (("pretrain", "pretrained"), ("finetune", "finetuned"))
+    return {f"dt_{label}_{quality}": f"{step}-{quality}" for quality in qualities for step, label in steps}
+
+
+DT_STAGES = dt_stages()
+
+
+def chains(config: Config) -> tuple[str, ...]:
+    """The chains a reproduction with ``config`` has (``reproduce.chains``)."""
+    return tuple(config.reproduce.chains.split(","))
 
 
 def _key(inputs: dict) -> str:
@@ -123,7 +131,7 @@ def plan(config: Config, scenario_name: str, seed: int, root: Path) -> dict[str,
             },
         )
     }
-    for quality in QUALITIES:
+    for quality in chains(config):
         policy = dataset_policy(config, scenario, quality)
         if policy not in scenario.methods:
             raise UserError(
@@ -173,7 +181,7 @@ def plan(config: Config, scenario_name: str, seed: int, root: Path) -> dict[str,
             "baselines": baselines_cfg,
             "seed": r.held_out_seed,
             "episodes": r.held_out_episodes,
-            "runs": {name: stages[name].key for name in DT_STAGES.values()},
+            "runs": {name: stages[name].key for name in dt_stages(chains(config)).values()},
         },
     ).place(root)
     # the sealed test episodes: their own seed purpose, scored once every policy is final
@@ -186,7 +194,7 @@ def plan(config: Config, scenario_name: str, seed: int, root: Path) -> dict[str,
             "purpose": "test",
             "seed": r.test_seed,
             "episodes": r.test_episodes,
-            "runs": {name: stages[name].key for name in DT_STAGES.values()},
+            "runs": {name: stages[name].key for name in dt_stages(chains(config)).values()},
         },
     ).place(root)
     return stages
@@ -202,8 +210,8 @@ def evaluate_run(run_dir: Path, config: Config, device) -> tuple[dict, list]:
 def _check_request(scenario_name: str, config: Config, only: str | None) -> None:
     if scenario_name not in SCENARIOS:
         raise UserError(f"unknown scenario {scenario_name!r}; expected one of {', '.join(SCENARIOS)}")
-    if only is not None and only not in QUALITIES:
-        raise UserError(f"--only must be one of {', '.join(QUALITIES)}, got {only!r}")
+    if only is not None and only not in chains(config):
+        raise UserError(f"--only must be one of {', '.join(chains(config))} (reproduce.chains), got {only!r}")
     held_out = config.reproduce.held_out_episodes > 0 and only is None
     if held_out and config.reproduce.held_out_seed == config.evaluation.seed:
         raise UserError(
@@ -212,8 +220,8 @@ def _check_request(scenario_name: str, config: Config, only: str | None) -> None
         )
 
 
-def _stage_order(only: str | None, held_out: bool, test: bool) -> list[str]:
-    qualities = QUALITIES if only is None else (only,)
+def _stage_order(qualities: tuple[str, ...], only: str | None, held_out: bool, test: bool) -> list[str]:
+    qualities = qualities if only is None else (only,)
     chains = [f"{step}-{q}" for step in ("collect", "pretrain", "finetune") for q in qualities]
     scored = (["held-out"] if held_out else []) + (["test"] if test else [])
     return ([] if only else ["baselines"]) + chains + scored
@@ -257,7 +265,7 @@ class _Runner:
         baselines = self.stages["baselines"].folder
         methods = json.loads((baselines / "baselines.json").read_text())["methods"]
         delays = load_delays(baselines / "delays.npz")
-        for name, stage_name in DT_STAGES.items():
+        for name, stage_name in dt_stages(chains(self.config)).items():
             folder = self.stages[stage_name].folder
             if not (folder / "evaluation_delays.npz").is_file():
                 stats, ms = evaluate_run(folder, self.config, self.device)
@@ -298,11 +306,11 @@ def reproduce(
     config = seeded(config, seed)
     out = Path(out)
     stages = plan(config, scenario_name, seed, out)
-    order = _stage_order(only, held_out, test)
+    order = _stage_order(chains(config), only, held_out, test)
     progress = new_progress(console) if show_progress else Progress(disable=True)  # silent: a sweep task
     runner = _Runner(stages, config, SCENARIOS[scenario_name], seed, device, console, progress, tensorboard)
-    unfinished = [q for q in QUALITIES if not all(stages[f"{s}-{q}"].done for s in ("collect", "pretrain",
-                                                                                    "finetune"))]
+    unfinished = [q for q in chains(config)
+                  if not all(stages[f"{s}-{q}"].done for s in ("collect", "pretrain", "finetune"))]
     if parallel and only is None and len(unfinished) > 1:
         run_in_parallel(scenario_name, config, seed, out, device, unfinished, console, tensorboard)
         runner.ran_elsewhere = {f"{s}-{q}" for q in unfinished for s in ("collect", "pretrain", "finetune")}
@@ -331,20 +339,22 @@ def _results(scenario_name: str, preset: str, seed: int, config: Config, stages:
              methods: dict, runner: _Runner, held_out: bool) -> dict:
     """results.json: Table II's rows, the claims on the common and the held-out episodes."""
     scenario = SCENARIOS[scenario_name]
+    qualities = chains(config)
     results = {
         "scenario": scenario_name,
         "preset": preset,
         "seed": seed,
-        "methods": {name: _row(methods[name]) for name in list(scenario.methods) + list(DT_METHODS)},
+        "methods": {name: _row(methods[name]) for name in [*scenario.methods, *dt_stages(qualities)]},
         "claims": check_claims(scenario_name, methods),
-        "finetuned_policies": {q: kept_policy(stages[f"finetune-{q}"].folder) for q in QUALITIES},
+        "chains": list(qualities),
+        "finetuned_policies": {q: kept_policy(stages[f"finetune-{q}"].folder) for q in qualities},
         "wall_seconds": runner.wall,
         "cached_stages": runner.cached,
         "resumed_stages": runner.resumed,
         "protocol": _protocol(config),
-        "online_episodes": {q: _online_episodes(stages[f"finetune-{q}"].folder) for q in QUALITIES},
+        "online_episodes": {q: _online_episodes(stages[f"finetune-{q}"].folder) for q in qualities},
         "imitation": {q: _imitation(stages[f"pretrain-{q}"].folder, dataset_policy(config, scenario, q))
-                      for q in QUALITIES},
+                      for q in qualities},
     }
     for claim in results["claims"]:
         claim["common"] = {"value": claim["ours"], "holds": claim["holds"]}
@@ -494,7 +504,8 @@ def _score_held_out(stage: Stage, c: _Runner) -> None:
     """Every method on a set of further episodes: the held-out (development) or the test set."""
     seed, episodes = stage.inputs["seed"], stage.inputs["episodes"]
     purpose = stage.inputs.get("purpose", "evaluation")
-    models = {name: c.stages[stage_name].folder / "model.pt" for name, stage_name in DT_STAGES.items()}
+    models = {name: c.stages[stage_name].folder / "model.pt"
+              for name, stage_name in dt_stages(chains(c.config)).items()}
     with stage_progress(c.console, c.progress) as progress:
         scored = score_methods(c.config, c.scenario, list(c.scenario.methods), models, seed, episodes,
                                purpose, c.device, progress, stage.name)

@@ -26,7 +26,7 @@ from hodt.files import write_json
 from hodt.progress import stage_progress
 from hodt.report.claims import paired_interval
 from hodt.report.study import write_study_report
-from hodt.reproduce.pipeline import DT_STAGES, dataset_policy, plan, score_methods
+from hodt.reproduce.pipeline import chains, dataset_policy, dt_stages, plan, score_methods
 from hodt.scenarios import SCENARIOS
 
 
@@ -73,15 +73,16 @@ def condition_config(config: Config, scenario: str, study: Study, value) -> Conf
 
 
 def trained_models(config: Config, scenario: str, train_seed: int, reproduction: Path) -> dict[str, Path]:
-    """The four DTs of the reproduction in ``reproduction`` made with exactly this config."""
+    """The DTs of the reproduction in ``reproduction`` made with exactly this config."""
     stages = plan(config, scenario, train_seed, reproduction)
-    missing = [name for name in DT_STAGES.values() if not stages[name].done]
+    dts = dt_stages(chains(config))
+    missing = [name for name in dts.values() if not stages[name].done]
     if missing:
         raise UserError(
             f"--reproduction {reproduction}: no finished {', '.join(missing)} stage for this config; "
             f"run `hodt reproduce {scenario}` with the same --preset, --train-seed, --algorithm and --set "
             "first")
-    return {name: stages[stage].folder / "model.pt" for name, stage in DT_STAGES.items()}
+    return {name: stages[stage].folder / "model.pt" for name, stage in dts.items()}
 
 
 def _trained_condition_scores(config: Config, scenario: str, seed: int, reproduction: Path) -> dict | None:
@@ -90,13 +91,13 @@ def _trained_condition_scores(config: Config, scenario: str, seed: int, reproduc
     if not path.is_file():
         return None
     saved = json.loads(path.read_text())
-    return {name: saved["methods"][name] for name in [*STUDY_BASELINES[scenario], *DT_STAGES]}
+    return {name: saved["methods"][name] for name in [*STUDY_BASELINES[scenario], *dt_stages(chains(config))]}
 
 
 def _comparisons(config: Config, scenario: str, methods: dict[str, dict]) -> dict[str, dict]:
     """Each DT against the baseline that generated its dataset, episode by episode."""
     out = {}
-    for name in DT_STAGES:
+    for name in dt_stages(chains(config)):
         teacher = dataset_policy(config, SCENARIOS[scenario], name.rpartition("_")[2])
         out[name] = {"reference": teacher,
                      **paired_interval(methods[name]["episodes"], methods[teacher]["episodes"])}

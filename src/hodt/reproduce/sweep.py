@@ -18,7 +18,7 @@ import numpy as np
 from scipy import stats as scipy_stats
 
 from hodt.errors import UserError
-from hodt.report.claims import CLAIMS, check_claims
+from hodt.report.claims import check_claims, claims_for
 from hodt.report.markdown import write_sweep_report
 from hodt.scenarios import load_config
 
@@ -55,7 +55,7 @@ def aggregate(scenario: str, preset: str, seeds: list[int], results: list[dict])
     means = {name: {"mean_ms": stat["mean_ms"]["mean"]} for name, stat in methods.items()}
     on_means = check_claims(scenario, means)
     claims = []
-    for index, claim in enumerate(CLAIMS[scenario]):
+    for index, claim in enumerate(claims_for(scenario, results[0]["methods"])):
         ours = interval([r["claims"][index]["ours"] for r in results])
         robust = False
         if ours["mean"] is not None and math.isfinite(ours["half_width"]):

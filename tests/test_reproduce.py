@@ -340,4 +340,13 @@ def test_sweep_on_a_local_ray(tmp_path, tiny):
     # the baselines share the evaluation episode: no spread over training seeds
     assert summary["methods"]["wmmse"]["mean_ms"]["half_width"] == pytest.approx(0.0, abs=1e-9)
     assert aggregate("power", "quick", [0, 1], seeds) == summary
-    assert "±" in (tmp_path / "sweep.md").read_text()
+    report = (tmp_path / "sweep.md").read_text()
+    assert "±" in report and "## The sealed test set (4 episodes" in report
+    assert summary["online_episodes"] == [s["online_episodes"] for s in seeds]
+    on_test = summary["test_methods"]["dt_finetuned_medium"]["mean_ms"]
+    assert on_test["mean"] == pytest.approx(
+        sum(s["test"]["methods"]["dt_finetuned_medium"]["mean_ms"] for s in seeds) / 2)
+    judged = [c for c in summary["claims"] if "test" in c]
+    assert judged and all(len(c["test"]["per_seed"]) == 2 for c in judged)
+    first = judged[0]["test"]["per_seed"][0]["value"]
+    assert f"{100 * first:+.1f}%" in report

@@ -302,6 +302,9 @@ def write_sweep_report(summary: dict, out: Path) -> None:
         "",
         f"{summary['seeds']} independent reproductions (training seeds {summary['seed_list']}), preset "
         f"`{summary['preset']}`; mean ± 95% confidence interval (Student t) over seeds.",
+        *_sweep_budget(summary),
+        "",
+        "## The common evaluation episode (the paper's table)",
         "",
         "| method | mean (ms) | p90 (ms) | p99 (ms) | paper mean |",
         "|---|---:|---:|---:|---:|",
@@ -310,9 +313,10 @@ def write_sweep_report(summary: dict, out: Path) -> None:
         cells = [_interval(stats[key]) for key in ("mean_ms", "p90_ms", "p99_ms")]
         theirs = f"{paper[name][0]:.1f}" if name in paper else "—"
         lines.append(f"| {LABELS.get(name, name)} | {' | '.join(cells)} | {theirs} |")
+    lines += _sweep_test_methods(summary)
     lines += [
         "",
-        "## Claims (judged on the mean; 'robust' when the whole interval agrees)",
+        "## Claims on the common episode (judged on the mean; 'robust' when the whole interval agrees)",
         "",
         "| claim | ours | paper | holds | robust |",
         "|---|---:|---:|:---:|:---:|",
@@ -338,13 +342,47 @@ def _sweep_test_claims(summary: dict) -> list[str]:
     claims = [c for c in summary["claims"] if "test" in c]
     if not claims:
         return []
+    seeds = summary["seed_list"]
     lines = ["", "## Claims on the sealed test set (each seed judged episode by episode)", "",
-             "| claim | mean change per episode | holds | robust |", "|---|---:|:---:|:---:|"]
+             "Per seed: the paired mean change over the test episodes and its 95% bootstrap interval. "
+             "Over seeds: their mean ± the Student t half-width; robust when that whole interval "
+             "agrees with the claim.", "",
+             f"| claim | {' | '.join(f'seed {s}' for s in seeds)} | over seeds | holds | robust |",
+             f"|---|{'---:|' * len(seeds)}---:|:---:|:---:|"]
     for claim in claims:
         t = claim["test"]
         width = "" if t["half_width"] is None else f" ± {100 * t['half_width']:.1f}%"
-        lines.append(f"| {claim['text']} | {100 * t['mean']:+.1f}%{width} | {_yes(t['holds'])} | "
-                     f"{_yes(t['robust'])} |")
+        per_seed = [_seed_change(one) for one in t.get("per_seed", [{}] * len(seeds))]
+        lines.append(f"| {claim['text']} | {' | '.join(per_seed)} | {100 * t['mean']:+.1f}%{width} | "
+                     f"{_yes(t['holds'])} | {_yes(t['robust'])} |")
+    return lines
+
+
+def _seed_change(one: dict) -> str:
+    if one.get("value") is None:
+        return "n/a"
+    ci = one.get("ci95")
+    return f"{100 * one['value']:+.1f}%" + (f" ({100 * ci[0]:+.1f}, {100 * ci[1]:+.1f})" if ci else "")
+
+
+def _sweep_budget(summary: dict) -> list[str]:
+    """The online episodes each fine-tuning run played (training and selection together)."""
+    budgets = summary.get("online_episodes") or []
+    counts = sorted({f"{chain} {count}" for seed in budgets for chain, count in seed.items()})
+    if not counts:
+        return []
+    return ["", f"Online episodes per fine-tuning run (every episode that fed training or selection), "
+                f"by chain: {', '.join(counts)}."]
+
+
+def _sweep_test_methods(summary: dict) -> list[str]:
+    methods = summary.get("test_methods") or {}
+    if not methods:
+        return []
+    lines = ["", f"## The sealed test set ({summary.get('test_episodes')} episodes, scored once at the end)",
+             "", "| method | mean (ms) |", "|---|---:|"]
+    lines += [f"| {LABELS.get(name, name)} | {_interval(stats['mean_ms'])} |"
+              for name, stats in methods.items()]
     return lines
 
 

@@ -42,7 +42,16 @@ def _on_test(claim, per_seed: list[dict | None]) -> dict:
     test = interval([t["value"] for t in per_seed])
     robust = math.isfinite(test["half_width"]) and all(
         claim.holds(test["mean"] + sign * test["half_width"]) for sign in (-1, 1))
-    return {"test": {**test, "holds": claim.holds(test["mean"]), "robust": robust}}
+    seeds = [{"value": t["value"], "ci95": t.get("ci95"), "robust": t.get("robust")} for t in per_seed]
+    return {"test": {**test, "holds": claim.holds(test["mean"]), "robust": robust, "per_seed": seeds}}
+
+
+def _test_methods(results: list[dict]) -> dict:
+    """Every method's pooled mean delay on the sealed test set, mean ± Student t over seeds."""
+    if any("test" not in r for r in results):
+        return {}
+    return {name: {"mean_ms": interval([r["test"]["methods"][name]["mean_ms"] for r in results])}
+            for name in results[0]["test"]["methods"]}
 
 
 def aggregate(scenario: str, preset: str, seeds: list[int], results: list[dict]) -> dict:
@@ -79,6 +88,9 @@ def aggregate(scenario: str, preset: str, seeds: list[int], results: list[dict])
         "seed_list": seeds,
         "methods": json_safe[0],
         "claims": json_safe[1],
+        "test_methods": _finite(_test_methods(results)),
+        "test_episodes": results[0].get("test", {}).get("episodes"),
+        "online_episodes": [r.get("online_episodes", {}) for r in results],
     }
 
 

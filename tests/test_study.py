@@ -137,3 +137,49 @@ def test_default_conditions():
     assert study.STUDIES["scale"].default_values(2) == [3, 4, 6]  # 37, 61 and 127 cells
     assert study.STUDIES["load"].default_values(25.0) == [15.0, 20.0, 30.0]  # power's trained load
     assert study.STUDIES["load"].default_values(10.0) == [6.0, 8.0, 12.0]  # beam's
+
+
+@pytest.fixture(scope="module")
+def adapted(reproduction, tiny, tmp_path_factory):
+    """The reproduction's pretrained medium DT fine-tuned for one iteration on the 19-cell network."""
+    from hodt.train.finetune import finetune
+
+    run = tmp_path_factory.mktemp("adapted") / "medium-rings-2"
+    (pretrained,) = reproduction.glob("stages/pretrain-medium-*")
+    finetune(power_config(tiny, **{"finetune.iterations": 1}), run, "cpu", pretrained=pretrained,
+             moved={"power.rings": "2"})
+    return run
+
+
+@pytest.mark.slow
+def test_a_dt_fine_tuned_where_the_network_moved_is_scored_there(scale, reproduction, adapted, tiny,
+                                                                  tmp_path):
+    _, plain = scale
+    summary = study.run_study("scale", "power", power_config(tiny), 0, reproduction, [2], tmp_path, "cpu",
+                              "hodt study scale", adapted=[adapted])
+    trained, moved = summary["conditions"]
+    assert "dt_adapted_medium" not in trained["methods"] and trained["adapted"] == []
+    config = power_config(tiny, **{"power.rings": 2})
+    r = config.reproduce
+    alone = score_run(adapted / "model.pt", config, r.test_seed, r.test_episodes, "cpu", purpose="test")
+    assert moved["methods"]["dt_adapted_medium"] == alone
+    assert {k: v for k, v in moved["methods"].items() if k != "dt_adapted_medium"} == \
+        plain["conditions"][1]["methods"]
+    (row,) = moved["adapted"]
+    assert row["online_episodes"] == json.loads((adapted / "summary.json").read_text())["online_episodes"]
+    by_hand = np.mean(np.array(alone["episodes"])
+                      / np.array(moved["methods"]["dt_finetuned_medium"]["episodes"]) - 1)
+    assert row["versus_finetuned"]["value"] == pytest.approx(by_hand, rel=1e-12)
+    assert row["teacher"] == "delayed_wmmse" and row["versus_pretrained"]["value"] is not None
+    report = (tmp_path / "study.md").read_text()
+    assert "## Fine-tuned where the network moved" in report and "DT fine-tuned here (Medium)" in report
+
+
+@pytest.mark.slow
+def test_an_adapted_run_must_have_moved_the_studied_field(reproduction, adapted, tiny, tmp_path, capsys):
+    args = ["study", "load", "power", "--reproduction", str(reproduction), "--adapted", str(adapted)]
+    out = tmp_path / "out"
+    assert main([*args, "--out", str(out), *tiny.sets()]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "without moving power.traffic.arrival_rate_pps" in err and len(err.splitlines()) == 1, err
+    assert not out.exists()

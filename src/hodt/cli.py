@@ -558,7 +558,8 @@ app.add_typer(study_app, name="study")
 
 
 def _study(name: str, scenario: str, reproduction: Path, at: list[float] | None, preset: str, train_seed: int,
-           algorithm: str, out: Path | None, device: str, set_: list[str] | None) -> None:
+           algorithm: str, out: Path | None, device: str, set_: list[str] | None,
+           adapted: list[Path] | None) -> None:
     from hodt.reproduce.study import run_study
 
     get_scenario(scenario)
@@ -570,7 +571,7 @@ def _study(name: str, scenario: str, reproduction: Path, at: list[float] | None,
     files.check_output_folder(out)
     command = shlex.join(["hodt", *sys.argv[1:]]) if sys.argv[1:2] == ["study"] else f"hodt study {name}"
     summary = run_study(name, scenario, config, train_seed, reproduction, list(at or []), out, torch_device,
-                        command, Console(stderr=True))
+                        command, Console(stderr=True), adapted=list(adapted or []))
     Console().print((out / "study.md").read_text(), markup=False)
     Console(stderr=True).print(f"wrote {out / 'study.md'} ({len(summary['conditions'])} conditions)")
 
@@ -579,6 +580,10 @@ Reproduction = Annotated[Path, typer.Option(help="the `hodt reproduce --out` fol
 TrainSeed = Annotated[int, typer.Option(help="the reproduction's training seed")]
 Rates = Annotated[list[float] | None, typer.Option(help="packets/s (default 0.6, 0.8 and 1.2 x the trained)")]
 StudyOut = Annotated[Path | None, typer.Option(help="output folder (default REPRODUCTION/study-NAME)")]
+AdaptedRuns = Annotated[list[Path] | None, typer.Option(
+    "--adapted", help="a `hodt finetune --from PRETRAINED --set FIELD=VALUE` run of one of the "
+    "reproduction's pretrained DTs, fine-tuned where the network moved: scored at its own condition "
+    "(repeatable, one per chain)")]
 
 
 @_command(study_app, name="scale")
@@ -592,9 +597,10 @@ def study_scale(
     out: StudyOut = None,
     device: Device = "cpu",
     set_: Sets = None,
+    adapted: AdaptedRuns = None,
 ) -> None:
     """The DTs on larger networks (power.rings), beside the baselines, on test episodes."""
-    _study("scale", scenario, reproduction, at, preset, train_seed, algorithm, out, device, set_)
+    _study("scale", scenario, reproduction, at, preset, train_seed, algorithm, out, device, set_, adapted)
 
 
 @_command(study_app, name="load")
@@ -608,9 +614,10 @@ def study_load(
     out: StudyOut = None,
     device: Device = "cpu",
     set_: Sets = None,
+    adapted: AdaptedRuns = None,
 ) -> None:
     """The DTs at other packet arrival rates, beside the baselines, on test episodes."""
-    _study("load", scenario, reproduction, at, preset, train_seed, algorithm, out, device, set_)
+    _study("load", scenario, reproduction, at, preset, train_seed, algorithm, out, device, set_, adapted)
 
 
 def _shown(value) -> str:

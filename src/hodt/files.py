@@ -8,6 +8,7 @@ target keeps its previous contents, so the last good checkpoint stays valid.
 from __future__ import annotations
 
 import errno
+import hashlib
 import json
 import os
 import re
@@ -85,6 +86,11 @@ def atomic_path(path: Path) -> Iterator[Path]:
         if converted is not None:
             raise converted from error
         raise
+
+
+def file_sha256(path: Path) -> str:
+    """The SHA-256 of a file's bytes, in hex."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 def write_text(text: str, path: Path) -> None:

@@ -23,11 +23,51 @@ def _header(summary: dict) -> list[str]:
             "|---|" + "---:|" * len(columns)]
 
 
+def _names(summary: dict) -> list[str]:
+    """Every method scored at some condition, in order (an adapted DT only at its own)."""
+    return list(dict.fromkeys(name for row in summary["conditions"] for name in row["methods"]))
+
+
+def _label(name: str) -> str:
+    if name.startswith("dt_adapted_"):
+        return f"DT fine-tuned here ({name.rpartition('_')[2].capitalize()})"
+    return LABELS.get(name, name)
+
+
 def _delays(summary: dict) -> list[str]:
     lines = _header(summary)
-    for name in summary["conditions"][0]["methods"]:
-        cells = [_ms(row["methods"][name]) for row in summary["conditions"]]
-        lines.append(f"| {LABELS.get(name, name)} | " + " | ".join(cells) + " |")
+    for name in _names(summary):
+        cells = [_ms(row["methods"][name]) if name in row["methods"] else "—"
+                 for row in summary["conditions"]]
+        lines.append(f"| {_label(name)} | " + " | ".join(cells) + " |")
+    return lines + [""]
+
+
+def _interval(paired: dict) -> str:
+    if paired["value"] is None:
+        return "n/a"
+    low, high = paired["ci95"]
+    return f"{percent(paired['value'])} [{percent(low)}, {percent(high)}]"
+
+
+def _adapted(summary: dict) -> list[str]:
+    runs = [(row, run) for row in summary["conditions"] for run in row.get("adapted", [])]
+    if not runs:
+        return []
+    lines = ["## Fine-tuned where the network moved", "",
+             "A pretrained DT of the reproduction fine-tuned online at the moved condition "
+             "(`hodt finetune --from PRETRAINED --set FIELD=VALUE`), against its teacher, against the DT "
+             "fine-tuned at the trained condition and against its pretrained start, on the same test "
+             "episodes of that condition (paired change of the mean delay, 95% bootstrap interval).", "",
+             f"| DT | {summary['axis']} | online episodes | mean delay (ms) | vs its teacher | "
+             "vs fine-tuned at the trained condition | vs its pretrained start |",
+             "|---|---:|---:|---:|---:|---:|---:|"]
+    for row, run in runs:
+        episodes = "—" if run["online_episodes"] is None else str(run["online_episodes"])
+        delay = _ms(row["methods"][run["name"]])
+        lines.append(f"| {_label(run['name'])} | {row['axis']:g} | {episodes} | {delay} | "
+                     f"{_interval(run['versus_teacher'])} vs {LABELS.get(run['teacher'], run['teacher'])} | "
+                     f"{_interval(run['versus_finetuned'])} | {_interval(run['versus_pretrained'])} |")
     return lines + [""]
 
 
@@ -36,10 +76,7 @@ def _versus(summary: dict) -> list[str]:
     for name, first in summary["conditions"][0]["versus_teacher"].items():
         cells = []
         for row in summary["conditions"]:
-            paired = row["versus_teacher"][name]
-            low, high = paired["ci95"] or (None, None)
-            cells.append("n/a" if paired["value"] is None
-                         else f"{percent(paired['value'])} [{percent(low)}, {percent(high)}]")
+            cells.append(_interval(row["versus_teacher"][name]))
         label = f"{LABELS.get(name, name)} vs {LABELS.get(first['reference'], first['reference'])}"
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
     return lines + [""]
@@ -47,12 +84,12 @@ def _versus(summary: dict) -> list[str]:
 
 def _transmits(summary: dict) -> list[str]:
     lines = _header(summary)
-    for name in summary["conditions"][0]["methods"]:
+    for name in _names(summary):
         cells = []
         for row in summary["conditions"]:
-            fraction = row["methods"][name].get("transmit_fraction")
+            fraction = row["methods"].get(name, {}).get("transmit_fraction")
             cells.append("—" if fraction is None else f"{100 * fraction:.0f}%")
-        lines.append(f"| {LABELS.get(name, name)} | " + " | ".join(cells) + " |")
+        lines.append(f"| {_label(name)} | " + " | ".join(cells) + " |")
     return lines + [""]
 
 
@@ -61,8 +98,8 @@ def write_study_report(summary: dict, out: Path) -> None:
     conditions = summary["conditions"]
     x = [row["axis"] for row in conditions]
     trained = next(row["axis"] for row in conditions if row["trained"])
-    series = {LABELS.get(name, name): [row["methods"][name]["mean_ms"] for row in conditions]
-              for name in conditions[0]["methods"]}
+    series = {_label(name): [row["methods"].get(name, {}).get("mean_ms") for row in conditions]
+              for name in _names(summary)}
     condition_curves(x, series, out / "figures" / "study.png", x_label=summary["axis"],
                      log_x=summary["study"] == "scale", trained=trained,
                      title=f"{summary['scenario']}: trained at {trained:g}, no retraining elsewhere")
@@ -73,7 +110,7 @@ def write_study_report(summary: dict, out: Path) -> None:
         "",
         f"`{summary['command']}`",
         "",
-        f"The four decision transformers of the reproduction in `{summary['reproduction']}` (training "
+        f"The decision transformers of the reproduction in `{summary['reproduction']}` (training "
         f"seed {summary['train_seed']}), trained at {summary['field']} = {summary['trained_value']:g}, "
         f"scored without retraining where {summary['field']} moved, beside the baselines. Every method "
         f"plays the same sealed test episodes of each condition ({test['episodes']} episodes of test "
@@ -94,6 +131,7 @@ def write_study_report(summary: dict, out: Path) -> None:
         "(negative: the DT is faster).",
         "",
         *_versus(summary),
+        *_adapted(summary),
         "## Share of queued agent-slots with a transmission",
         "",
         *_transmits(summary),

@@ -22,7 +22,7 @@ from rich.console import Console
 from hodt import config as configuration
 from hodt.config import Config
 from hodt.errors import UserError
-from hodt.files import write_json
+from hodt.files import file_sha256, write_json
 from hodt.progress import stage_progress
 from hodt.report.claims import paired_interval
 from hodt.report.study import write_study_report
@@ -104,24 +104,91 @@ def _comparisons(config: Config, scenario: str, methods: dict[str, dict]) -> dic
     return out
 
 
+@dataclass(frozen=True)
+class Adapted:
+    """A fine-tuning run of one of the reproduction's pretrained DTs where the network moved
+    (``hodt finetune --from PRETRAINED --set FIELD=VALUE``), scored at its own condition."""
+    name: str  # dt_adapted_<chain>
+    quality: str
+    value: object  # the studied field's value it was fine-tuned at
+    model: Path
+    online_episodes: int | None
+
+
+def adapted_runs(config: Config, scenario: str, train_seed: int, reproduction: Path, study: Study,
+                 runs: list[Path]) -> list[Adapted]:
+    """Each run's chain (the reproduction's pretrained DT it started from) and condition."""
+    stages = plan(config, scenario, train_seed, reproduction)
+    starts = {file_sha256(stages[f"pretrain-{q}"].folder / "model.pt"): q for q in chains(config)
+              if stages[f"pretrain-{q}"].done}
+    path = f"{SCENARIOS[scenario].section}.{study.field}"
+    found = []
+    for run in runs:
+        if not all((run / name).is_file() for name in ("model.pt", "config.json", "summary.json")):
+            raise UserError(f"--adapted {run}: no finished `hodt finetune` run (model.pt, summary.json)")
+        source = json.loads((run / "config.json").read_text()).get("source", {})
+        quality = starts.get(source.get("pretrained_model_sha256"))
+        if quality is None:
+            raise UserError(f"--adapted {run}: not fine-tuned from one of this reproduction's pretrained DTs")
+        moved = source.get("moved", {})
+        if path not in moved:
+            raise UserError(f"--adapted {run}: fine-tuned without moving {path} (`--set {path}=VALUE`)")
+        episodes = json.loads((run / "summary.json").read_text()).get("online_episodes")
+        value = study.cast(float(moved[path]))
+        found.append(Adapted(f"dt_adapted_{quality}", quality, value, run / "model.pt", episodes))
+    names = [a.name for a in found]
+    if len(set(names)) < len(names):
+        raise UserError("--adapted: at most one run per chain")
+    return found
+
+
+def _adapted_scores(condition: Config, scenario: str, run: Adapted, out: Path, device,
+                    console: Console | None) -> dict:
+    """The adapted DT on the condition's test episodes, cached by its model and the config."""
+    path = out / "conditions" / f"{run.name}.json"
+    key = {"model_sha256": file_sha256(run.model), "config": configuration.to_dict(condition)}
+    if path.is_file() and {k: v for k, v in json.loads(path.read_text()).items() if k in key} == key:
+        return json.loads(path.read_text())["scores"]
+    scores = _score_condition(condition, scenario, {run.name: run.model}, run.name, device, console,
+                              baselines=())[run.name]
+    write_json({**key, "scores": scores}, path)
+    return scores
+
+
+def _adaptation(config: Config, scenario: str, run: Adapted, methods: dict) -> dict:
+    """The adapted DT against its teacher, the DT fine-tuned at the trained condition and its
+    pretrained start, on the same test episodes of its condition."""
+    ours = methods[run.name]["episodes"]
+    teacher = dataset_policy(config, SCENARIOS[scenario], run.quality)
+    return {"name": run.name, "value": run.value, "online_episodes": run.online_episodes, "teacher": teacher,
+            **{f"versus_{what}": paired_interval(ours, methods[reference]["episodes"])
+               for what, reference in (("teacher", teacher), ("finetuned", f"dt_finetuned_{run.quality}"),
+                                       ("pretrained", f"dt_pretrained_{run.quality}"))}}
+
+
 def _score_condition(condition: Config, scenario: str, models: dict[str, Path], label: str, device,
-                     console: Console | None) -> dict[str, dict]:
+                     console: Console | None, baselines=None) -> dict[str, dict]:
     r = condition.reproduce
+    baselines = STUDY_BASELINES[scenario] if baselines is None else baselines
     with stage_progress(console) as progress:
-        return score_methods(condition, SCENARIOS[scenario], list(STUDY_BASELINES[scenario]), models,
+        return score_methods(condition, SCENARIOS[scenario], list(baselines), models,
                              r.test_seed, r.test_episodes, "test", device, progress, label)
 
 
 def run_study(study_name: str, scenario: str, config: Config, train_seed: int, reproduction: Path,
-              values: list, out: Path, device, command: str, console: Console | None = None) -> dict:
-    """Score every condition (cached per condition), then write OUT/study.md and OUT/study.json."""
+              values: list, out: Path, device, command: str, console: Console | None = None,
+              adapted: list[Path] = ()) -> dict:
+    """Score every condition (cached per condition), then write OUT/study.md and OUT/study.json.
+    ``adapted``: fine-tuning runs where the network moved, each scored at its own condition."""
     study = STUDIES[study_name]
     if study.field not in SCENARIOS[scenario].condition_fields:
         supported = [name for name, s in SCENARIOS.items() if study.field in s.condition_fields]
         raise UserError(f"hodt study {study_name} supports {', '.join(supported)}, not {scenario}")
     models = trained_models(config, scenario, train_seed, reproduction)
+    runs = adapted_runs(config, scenario, train_seed, reproduction, study, list(adapted))
     trained = study.cast(_current(config, scenario, study.field))
-    values = sorted({trained, *(study.cast(v) for v in values or study.default_values(trained))})
+    values = sorted({trained, *(study.cast(v) for v in values or study.default_values(trained)),
+                     *(run.value for run in runs)})
     conditions = [condition_config(config, scenario, study, v) for v in values]  # validated before any work
     section_name = SCENARIOS[scenario].section
     rows = []
@@ -138,10 +205,15 @@ def run_study(study_name: str, scenario: str, config: Config, train_seed: int, r
             wall = time.perf_counter() - started
             write_json({"value": value, "config": resolved, "methods": scored, "wall_seconds": wall}, path)
         saved = json.loads(path.read_text())
+        here = [run for run in runs if run.value == value]
+        methods = dict(saved["methods"])
+        for run in here:
+            methods[run.name] = _adapted_scores(condition, scenario, run, out, device, console)
         rows.append({"value": value, "axis": study.axis_value(value, getattr(condition, section_name)),
                      "trained": value == trained, "wall_seconds": saved["wall_seconds"],
-                     "methods": saved["methods"],
-                     "versus_teacher": _comparisons(config, scenario, saved["methods"])})
+                     "methods": methods,
+                     "versus_teacher": _comparisons(config, scenario, saved["methods"]),
+                     "adapted": [_adaptation(config, scenario, run, methods) for run in here]})
     r = config.reproduce
     summary = {"command": command, "study": study_name, "scenario": scenario,
                "field": f"{section_name}.{study.field}", "axis": study.label, "trained_value": trained,

@@ -47,7 +47,6 @@ from __future__ import annotations
 import copy
 import dataclasses
 import functools
-import hashlib
 import json
 import time
 from collections.abc import Callable
@@ -330,10 +329,6 @@ def lambda_rl_at(f, iteration: int) -> float:
     return f.lambda_rl * min(1.0, (iteration - f.critic_warmup_iterations) / f.lambda_rl_ramp_iterations)
 
 
-def _file_digest(path: Path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
-
-
 @dataclass
 class Source:
     """Where a run starts: the actor, its scenario, the config with the pretrained run's network
@@ -380,7 +375,7 @@ def _from_pretrained(config: Config, pretrained: Path, dataset_path: Path | None
     config = _moved(config, scenario_name, moved)
     identity = {
         "pretrained": str(pretrained),
-        "pretrained_model_sha256": _file_digest(pretrained / "model.pt"),
+        "pretrained_model_sha256": files.file_sha256(pretrained / "model.pt"),
         "dataset_policy": state["dataset_policy"],
         **({"moved": dict(moved)} if moved else {}),
     }

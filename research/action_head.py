@@ -1,0 +1,87 @@
+"""A pretrained DT against a reproduction's DT of the same chain, on the same episodes.
+
+Meant for a pretraining run that differs from the reproduction's in its head or loss (e.g.
+``--set model.action_head=factorized --set pretrain.mask_forced_silent=true``): the run is scored
+greedy and with hierarchical decoding at each tau on the development episodes (the reproduction's
+held-out set), the best decoding on development is kept, and that one is scored once on the sealed
+test set, episode by episode against the reproduction's DT and against the chain's teacher (their
+episodes come from the reproduction's results.json). The run's last-epoch imitation measures are
+printed beside it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+from hodt.evaluate.scoring import score_run
+from hodt.report.claims import paired_interval
+from hodt.reproduce.pipeline import dataset_policy
+from hodt.scenarios import SCENARIOS, load_config
+
+
+def decoded(args, tau: float | None):
+    overrides = {} if tau is None else {"model.decoding": "hierarchical", "model.silence_threshold": tau}
+    return load_config(args.preset, overrides, args.scenario)
+
+
+def last_imitation(run: Path) -> dict:
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines() if line.strip()]
+    epochs = [row for row in rows if "imitation_queued_accuracy" in row]
+    if not epochs:
+        return {}
+    return {k: v for k, v in epochs[-1].items() if k.startswith("imitation_") or k == "epoch"}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--run", type=Path, required=True, help="a `hodt pretrain --out` folder")
+    parser.add_argument("--results", type=Path, required=True, help="the reproduction's results.json")
+    parser.add_argument("--dt", default="dt_pretrained_expert", help="the reproduction's DT to compare with")
+    parser.add_argument("--scenario", default="power")
+    parser.add_argument("--preset", default="paper")
+    parser.add_argument("--thresholds", type=float, nargs="+", default=[0.4, 0.5, 0.6, 0.7])
+    args = parser.parse_args()
+    config = load_config(args.preset, {}, args.scenario)
+    r = config.reproduce
+    reference = json.loads(args.results.read_text())
+    teacher = dataset_policy(config, SCENARIOS[args.scenario], args.dt.rpartition("_")[2])
+    development = reference["held_out"]["methods"]
+    model = args.run / "model.pt"
+    grid = []
+    for tau in [None, *args.thresholds]:
+        started = time.perf_counter()
+        s = score_run(model, decoded(args, tau), r.held_out_seed, r.held_out_episodes, "cpu")
+        name = "greedy" if tau is None else f"tau={tau}"
+        grid.append({"decoding": name, "tau": tau, "mean_ms": s["mean_ms"],
+                     "transmit_fraction": s["transmit_fraction"],
+                     "vs_reference": paired_interval(s["episodes"], development[args.dt]["episodes"]),
+                     "seconds": time.perf_counter() - started})
+        print(json.dumps({"set": "development", **grid[-1]}), flush=True)
+    best = min(grid, key=lambda row: row["mean_ms"])
+    test = reference["test"]["methods"]
+    kept = decoded(args, best["tau"])
+    on_test = score_run(model, kept, r.test_seed, r.test_episodes, "cpu", purpose="test")
+    summary = {
+        "run": str(args.run), "dt": args.dt, "teacher": teacher, "kept": best["decoding"],
+        "imitation": last_imitation(args.run),
+        "development": {"reference_ms": development[args.dt]["mean_ms"],
+                        "teacher_ms": development[teacher]["mean_ms"], "grid": grid},
+        "test": {
+            "ms": on_test["mean_ms"], "reference_ms": test[args.dt]["mean_ms"],
+            "teacher_ms": test[teacher]["mean_ms"],
+            "transmit_fraction": on_test["transmit_fraction"],
+            "reference_transmit_fraction": test[args.dt]["transmit_fraction"],
+            "vs_reference": paired_interval(on_test["episodes"], test[args.dt]["episodes"]),
+            "vs_teacher": paired_interval(on_test["episodes"], test[teacher]["episodes"]),
+            "reference_vs_teacher": paired_interval(test[args.dt]["episodes"], test[teacher]["episodes"]),
+            "episodes": on_test["episodes"],
+        },
+    }
+    print(json.dumps(summary), flush=True)
+
+
+if __name__ == "__main__":
+    main()

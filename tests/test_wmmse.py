@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from hodt.baselines.wmmse import quantize_power, weighted_sum_rate, wmmse
+from hodt.baselines.wmmse import polish_levels, quantize_power, weighted_sum_rate, wmmse
 from hodt.config import load
 from hodt.envs.power import PowerEnv, power_levels_w
 from hodt.errors import UserError
@@ -281,3 +281,72 @@ def test_batched_matvec_numpy_and_torch_paths_agree():
             assert torch.allclose(batched_matvec(matrices, vectors), expected, rtol=1e-14, atol=0)
     finally:
         torch.set_num_threads(threads)
+
+
+def naive_polish(gain, weights, levels, noise, index, max_sweeps):
+    """Coordinate ascent over the levels, one link at a time, the rate recomputed from scratch."""
+    K, index = len(weights), list(index)
+
+    def rate(choice):
+        total = 0.0
+        for k in range(K):
+            interference = noise + sum(gain[j][k] * levels[choice[j]] for j in range(K) if j != k)
+            total += weights[k] * math.log2(1 + gain[k][k] * levels[choice[k]] / interference)
+        return total
+
+    for _ in range(max_sweeps):
+        moved = False
+        for k in range(K):
+            rates = [rate(index[:k] + [c] + index[k + 1:]) for c in range(len(levels))]
+            best = max(range(len(levels)), key=lambda c: (rates[c], -c))
+            if rates[best] - rates[index[k]] > 1e-9 * abs(rates[index[k]]):
+                index[k], moved = best, True
+        if not moved:
+            break
+    return index, rate(index)
+
+
+def _quantized_problems(seed=0):
+    gain, weights, p_max, noise = env_problem(seed)
+    levels = power_levels_w(load().power)
+    start = quantize_power(wmmse(gain, weights, p_max, noise), levels)
+    return gain, weights, levels, noise, start
+
+
+def test_polish_matches_a_naive_coordinate_ascent_and_never_lowers_the_rate():
+    gain, weights, levels, noise, start = _quantized_problems()
+    polished = polish_levels(gain, weights, levels, noise, start, max_sweeps=20)
+    for e in range(gain.shape[0]):
+        expected, rate = naive_polish(gain[e].tolist(), weights[e].tolist(), levels.tolist(), noise,
+                                      start[e].tolist(), 20)
+        assert polished[e].tolist() == expected
+        before = weighted_sum_rate(gain[e], levels[start[e]], weights[e], noise)
+        after = weighted_sum_rate(gain[e], levels[polished[e]], weights[e], noise)
+        assert float(after) == pytest.approx(rate, rel=1e-12) and float(after) >= float(before)
+    assert not torch.equal(polished, start)  # quantized WMMSE is not a discrete local optimum here
+
+
+def test_polish_ends_at_a_discrete_local_optimum_and_is_batch_invariant():
+    gain, weights, levels, noise, start = _quantized_problems(1)
+    polished = polish_levels(gain, weights, levels, noise, start, max_sweeps=50)
+    for e in range(gain.shape[0]):
+        best = float(weighted_sum_rate(gain[e], levels[polished[e]], weights[e], noise))
+        for k in range(weights.shape[-1]):
+            for c in range(len(levels)):
+                trial = polished[e].clone()
+                trial[k] = c
+                trial_rate = float(weighted_sum_rate(gain[e], levels[trial], weights[e], noise))
+                assert trial_rate <= best * (1 + 1e-9)
+        alone = polish_levels(gain[e : e + 1], weights[e : e + 1], levels, noise, start[e : e + 1], 50)
+        assert torch.equal(alone[0], polished[e])
+    assert torch.equal(polish_levels(gain, weights, levels, noise, start, max_sweeps=0), start)
+
+
+def test_wmmse_starts_where_it_is_told():
+    gain, weights, p_max, noise = env_problem()
+    full = wmmse(gain, weights, p_max, noise, max_iters=0)
+    assert torch.allclose(full, torch.full_like(full, p_max))
+    half = wmmse(gain, weights, p_max, noise, max_iters=0, start=torch.full_like(full, p_max / 2))
+    assert torch.allclose(half, full / 2, rtol=1e-12)
+    clipped = wmmse(gain, weights, p_max, noise, max_iters=0, start=torch.full_like(full, 2 * p_max))
+    assert torch.allclose(clipped, full, rtol=1e-12)

@@ -99,6 +99,9 @@ class BaselineConfig:
 
     wmmse_max_iters: int = param(100, "WMMSE iterations at most", low=1)
     wmmse_tol: float = param(1e-6, "WMMSE stops when the weighted sum-rate changes less (relative)", low=0.0)
+    wmmse_polish_sweeps: int = param(0, "sweeps of discrete coordinate ascent over the power levels "
+                                     "after quantizing WMMSE, ideal and delayed alike (0: none, the "
+                                     "paper's)", low=0)
     # lowest mean delay on the development episodes; at 15 dB and above it silences nearly no link
     # and is full power (docs/model.md)
     itlinq_m_db: float = param(5.0, "ITLinQ constant M (dB): INR <= M * SNR^eta")

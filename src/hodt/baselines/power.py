@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 
 from hodt.baselines.policy import GlobalPolicy, LocalPolicy, UniformRandom
-from hodt.baselines.wmmse import quantize_power, wmmse
+from hodt.baselines.wmmse import polish_levels, quantize_power, wmmse
 from hodt.config import BaselineConfig
 from hodt.envs.power import PowerEnv, PowerState
 
@@ -55,12 +55,14 @@ class ITLinQ(GlobalPolicy):
 
 
 class IdealWMMSE(GlobalPolicy):
-    """Queue-weighted WMMSE on the current slot's global CSI, mapped to the discrete levels."""
+    """Queue-weighted WMMSE on the current slot's global CSI, mapped to the discrete levels, then
+    (``baselines.wmmse_polish_sweeps``) polished by discrete coordinate ascent."""
 
     use_previous_gain = False
 
     def __init__(self, env: PowerEnv, config: BaselineConfig):
         self.max_iters, self.tol = config.wmmse_max_iters, config.wmmse_tol
+        self.polish_sweeps = config.wmmse_polish_sweeps
 
     def act(self, state: PowerState):
         gain = state.previous_gain if self.use_previous_gain else state.gain
@@ -68,7 +70,11 @@ class IdealWMMSE(GlobalPolicy):
         power = wmmse(
             gain, weights, state.power_levels_w[-1], state.noise_w, max_iters=self.max_iters, tol=self.tol
         )
-        return quantize_power(power, state.power_levels_w)
+        index = quantize_power(power, state.power_levels_w)
+        if self.polish_sweeps:
+            levels = state.power_levels_w
+            index = polish_levels(gain, weights, levels, state.noise_w, index, self.polish_sweeps)
+        return index
 
 
 class DelayedWMMSE(IdealWMMSE):

@@ -54,11 +54,13 @@ def wmmse(
     max_iters: int = 100,
     tol: float = 1e-6,
     return_history: bool = False,
+    start: torch.Tensor | None = None,
 ):
     """Continuous WMMSE powers [..., k] in watts.
 
     gain: [..., j, k] power gain from transmitter j to receiver k. weights: [..., k] >= 0.
-    p_max: scalar or [..., k]. noise: scalar or [..., k] (W). Starts from full power; a problem
+    p_max: scalar or [..., k]. noise: scalar or [..., k] (W). Starts from ``start`` (powers [..., k],
+    clipped to [0, p_max]; default full power); a problem
     stops when its weighted sum-rate changes by less than ``tol`` (relative), and ``tol=0`` runs
     exactly ``max_iters`` iterations. With ``return_history`` also returns the weighted sum-rate
     after every iteration, shape [max_iters + 1, ...].
@@ -77,7 +79,7 @@ def wmmse(
     gain_to = gain.transpose(-2, -1).contiguous()  # [..., k, j] = g_jk: rows sum over transmitters
     weighted_direct = weights * direct
     v_max = p_max.sqrt()
-    v = v_max.clone()
+    v = v_max.clone() if start is None else torch.minimum(start.to(gain.dtype).clamp(min=0).sqrt(), v_max)
     track = tol > 0 or return_history  # the rate is needed only to stop early or to report it
     history = []
     rate = None
@@ -121,3 +123,41 @@ def quantize_power(power: torch.Tensor, levels: torch.Tensor) -> torch.Tensor:
     distance = (torch.log(power.clamp(min=1e-300))[..., None] - torch.log(nonzero)).abs()
     index = distance.argmin(dim=-1) + 1
     return torch.where(power < nonzero[0] / 2, torch.zeros_like(index), index)
+
+
+def polish_levels(gain: torch.Tensor, weights: torch.Tensor, levels: torch.Tensor, noise, index: torch.Tensor,
+                  max_sweeps: int) -> torch.Tensor:
+    """Discrete coordinate ascent on the weighted sum-rate from the action indices ``index``.
+
+    Links are visited in order; each moves to the power level that most raises sum_k w_k log2(1 +
+    SINR_k) with every other link fixed, and only when that is a strict gain (relative 1e-9), so
+    the rate never falls and the ascent ends. A sweep visits every link once; it stops after a sweep
+    where no link of any problem moved, or after ``max_sweeps``. What it returns is then a discrete
+    local optimum: no single link gains by changing its level. Shapes as in ``wmmse``; ``levels``
+    (L,) in watts, ``index`` [..., k]. Problems are independent: a converged one no longer moves.
+    """
+    index = index.clone()
+    power = levels[index]
+    noise = torch.as_tensor(noise, dtype=gain.dtype, device=gain.device)
+    direct = torch.diagonal(gain, dim1=-2, dim2=-1)
+    received = batched_matvec(gain.transpose(-2, -1).contiguous(), power) + noise  # [..., k]
+    tiny = torch.finfo(gain.dtype).tiny
+    for _ in range(max_sweeps):
+        moved = torch.zeros(weights.shape[:-1], dtype=torch.bool, device=gain.device)
+        for k in range(weights.shape[-1]):
+            change = levels - power[..., k : k + 1]  # [..., L]: each level against link k's own
+            candidate = received[..., None, :] + change[..., :, None] * gain[..., k, None, :]  # [..., L, k]
+            signal = (direct * power)[..., None, :].expand_as(candidate).clone()
+            signal[..., k] = direct[..., k, None] * levels
+            rate = (weights[..., None, :] * torch.log2(candidate / (candidate - signal))).sum(dim=-1)
+            current = rate.gather(-1, index[..., k : k + 1]).squeeze(-1)
+            best_rate, best = rate.max(dim=-1)
+            better = best_rate - current > 1e-9 * current.abs().clamp(min=tiny)
+            new = torch.where(better, best, index[..., k])
+            received = received + (levels[new] - power[..., k])[..., None] * gain[..., k, :]
+            power[..., k] = levels[new]
+            index[..., k] = new
+            moved |= better
+        if not moved.any():
+            break
+    return index

@@ -133,3 +133,30 @@ def test_every_power_method_and_the_dt_play_a_large_network(rings):
     assert act(make_power_policy("wmmse", env, config.baselines), env, observation).shape == (1, K)
     played = rollout(env, DecisionTransformerPolicy(tiny_dt(env, context=2), -1e6))
     assert played.actions.shape == (3, 1, K) and torch.isfinite(played.returns).all()
+
+
+def test_scoring_batches_episodes_by_memory_with_the_same_scores(tmp_path):
+    """With a small ``evaluation.batch_gib`` the episodes are played a few at a time, and every
+    episode, baseline or DT, scores exactly what it scores when all are played together."""
+    from hodt.evaluate.scoring import episode_batches, score_baseline, score_run
+    from hodt.models.io import save_policy
+    from hodt.scenarios import SCENARIOS
+
+    network = {"power.rings": 2, "power.traffic.slots": 12, "power.traffic.arrival_rate_pps": 40}
+    together = load(overrides=network)
+    per_episode = simulator_bytes(together.power, 1)
+    apart = load(overrides={**network, "evaluation.batch_gib": 2.5 * per_episode / 2**30})
+    scenario = SCENARIOS["power"]
+    assert episode_batches(together, scenario, 5) == [range(0, 5)]
+    assert episode_batches(apart, scenario, 5) == [range(0, 2), range(2, 4), range(4, 5)]
+    for name in ("full_power", "wmmse"):
+        alone = score_baseline(apart, scenario, name, 3, 5, "cpu", purpose="test")
+        assert alone == score_baseline(together, scenario, name, 3, 5, "cpu", purpose="test"), name
+    env = PowerEnv(together.power, "test", 3, [0])
+    model = tiny_dt(env, context=3)
+    save_policy(model, tmp_path / "model.pt", -1e3, "power", "wmmse", together)
+    decisions = rollout_bytes(model.config, 19, use_cache=True)
+    dt_apart = load(overrides={**network, "evaluation.batch_gib": 2.5 * (per_episode + decisions) / 2**30})
+    assert len(episode_batches(dt_apart, scenario, 5, decisions)) == 3
+    ours = score_run(tmp_path / "model.pt", dt_apart, 3, 5, "cpu", purpose="test")
+    assert ours == score_run(tmp_path / "model.pt", together, 3, 5, "cpu", purpose="test")

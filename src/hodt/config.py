@@ -16,10 +16,16 @@ from typing import Any
 
 from hodt.errors import UserError
 
+ALWAYS = object()  # ``neutral``: no value of the field changes a result
 
-def param(default, doc: str, *, low=None, high=None, low_open=False, choices=None):
-    """A config field with a doc string and an allowed range (checked by ``validate``)."""
-    meta = {"doc": doc, "low": low, "high": high, "low_open": low_open, "choices": choices}
+
+def param(default, doc: str, *, low=None, high=None, low_open=False, choices=None, neutral=None):
+    """A config field with a doc string and an allowed range (checked by ``validate``).
+
+    ``neutral``: the value at which the field changes nothing (the behavior without it), or
+    ``ALWAYS``; there it is left out of ``key_dict``, so cached stages stay valid."""
+    meta = {"doc": doc, "low": low, "high": high, "low_open": low_open, "choices": choices,
+            "neutral": neutral}
     return field(default=default, metadata=meta)
 
 
@@ -101,7 +107,7 @@ class BaselineConfig:
     wmmse_tol: float = param(1e-6, "WMMSE stops when the weighted sum-rate changes less (relative)", low=0.0)
     wmmse_polish_sweeps: int = param(0, "sweeps of discrete coordinate ascent over the power levels "
                                      "after quantizing WMMSE, ideal and delayed alike (0: none, the "
-                                     "paper's)", low=0)
+                                     "paper's)", low=0, neutral=0)
     # lowest mean delay on the development episodes; at 15 dB and above it silences nearly no link
     # and is full power (docs/model.md)
     itlinq_m_db: float = param(5.0, "ITLinQ constant M (dB): INR <= M * SNR^eta")
@@ -256,6 +262,9 @@ class EvaluationConfig:
     # Seed 4's episode is a heavy drop like the paper's; how it was chosen: docs/evaluation-episode.md
     seed: int = param(4, "evaluation seed; its streams are disjoint from every training seed", low=0)
     episodes: int = param(1, "evaluation episodes (batched)", low=1)
+    batch_gib: float = param(4.0, "scoring plays together at most this much estimated memory (GiB) of "
+                             "episodes; more are played in consecutive batches, each episode's score "
+                             "unchanged", low=0.001, neutral=ALWAYS)
 
 
 @dataclass(frozen=True)
@@ -475,6 +484,18 @@ def parse_assignments(items: list[str]) -> dict[str, str]:
 
 def to_dict(node) -> dict:
     return dataclasses.asdict(node)
+
+
+def key_dict(node) -> dict:
+    """``to_dict`` without the fields at their neutral value: what a result depends on."""
+    out = {}
+    for f in dataclasses.fields(node):
+        value = getattr(node, f.name)
+        neutral = f.metadata.get("neutral")
+        if neutral is ALWAYS or (neutral is not None and value == neutral):
+            continue
+        out[f.name] = key_dict(value) if dataclasses.is_dataclass(value) else value
+    return out
 
 
 def from_dict(cls, values: dict):

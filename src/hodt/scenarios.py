@@ -12,7 +12,7 @@ from hodt.baselines.beam import BEAM_METHODS, make_beam_policy
 from hodt.baselines.power import POWER_METHODS, make_power_policy
 from hodt.config import Config
 from hodt.envs.beam import SHARED_FEATURES, BeamEnv, own_feature_names
-from hodt.envs.power import OWN_FEATURES, PowerEnv
+from hodt.envs.power import OWN_FEATURES, PowerEnv, simulator_bytes
 from hodt.errors import UserError
 from hodt.figures import beam_deployment
 
@@ -40,6 +40,9 @@ class Scenario:
     # fields of the section a trained policy can move to without changing its shape (the network's
     # size, the load): `hodt finetune --from` and `hodt study` may set them
     condition_fields: tuple[str, ...] = ()
+    # estimated peak memory (bytes) of one episode of the simulator, which scoring batches by
+    # (``evaluation.batch_gib``); None: small enough to play every episode together
+    episode_bytes: Callable | None = None  # (config) -> int
 
     def layer(self, preset: str) -> dict[str, Any]:
         """This scenario's config layer under ``preset``: its defaults and its datasets."""
@@ -82,6 +85,7 @@ SCENARIOS = {
         datasets={"expert": "wmmse", "medium": "delayed_wmmse"},
         dataset_episodes={"paper": 40, "quick": 8},
         condition_fields=("rings", "traffic.arrival_rate_pps"),
+        episode_bytes=lambda config: simulator_bytes(config.power, 1),
     ),
     "beam": Scenario(
         name="beam",

@@ -12,11 +12,13 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from hodt.config import Config
+from hodt.envs.traffic import PacketDelays
 from hodt.evaluate.delays import delay_stats
 from hodt.models.decision_transformer import DecisionTransformer
-from hodt.models.dt_policy import DecisionTransformerPolicy, rollout_threads
+from hodt.models.dt_policy import DecisionTransformerPolicy, rollout_bytes, rollout_threads
 from hodt.models.io import load_policy
 from hodt.rollout import EpisodeResult, rollout
 from hodt.scenarios import SCENARIOS, Scenario
@@ -57,6 +59,33 @@ def evaluate_model(model: DecisionTransformer, config: Config, scenario_name: st
     return {"return": float(result.returns.mean()), **delay_stats(result.delays)}
 
 
+def episode_batches(config: Config, scenario: Scenario, episodes: int, extra_bytes: int = 0) -> list[range]:
+    """Episodes 0..episodes-1 in consecutive batches of at most ``evaluation.batch_gib`` estimated
+    memory (the scenario's simulator per episode, plus ``extra_bytes`` per episode: a policy's)."""
+    per_episode = (scenario.episode_bytes(config) if scenario.episode_bytes else 0) + extra_bytes
+    size = episodes if per_episode == 0 else max(1, int(config.evaluation.batch_gib * 2**30 // per_episode))
+    return [range(start, min(start + size, episodes)) for start in range(0, episodes, size)]
+
+
+def joined(results: list[EpisodeResult]) -> EpisodeResult:
+    """Consecutive batches of episodes as one result (what scoring reads: delays, returns, actions,
+    the transmit counts), episode indices running on."""
+    if len(results) == 1:
+        return results[0]
+    offsets = np.cumsum([0] + [r.returns.shape[0] for r in results[:-1]])
+    delays = PacketDelays(
+        delay_s=torch.cat([r.delays.delay_s for r in results]),
+        episode=torch.cat([r.delays.episode + int(o) for r, o in zip(results, offsets, strict=True)]),
+        link=torch.cat([r.delays.link for r in results]),
+        arrival_slot=torch.cat([r.delays.arrival_slot for r in results]),
+        undelivered=torch.cat([r.delays.undelivered for r in results]),
+    )
+    return EpisodeResult(delays, torch.cat([r.returns for r in results]),
+                         torch.cat([r.actions for r in results], dim=1),
+                         queued_slots=torch.cat([r.queued_slots for r in results]),
+                         transmitting_slots=torch.cat([r.transmitting_slots for r in results]))
+
+
 def episode_scores(played: EpisodeResult, episodes: int) -> dict:
     """Pooled mean/p90/p99 (ms) and deliveries, ``episodes``: each episode's mean delay (ms; None
     where it delivered nothing), and ``transmit_fraction``: the share of queued agent-slots the
@@ -71,9 +100,11 @@ def episode_scores(played: EpisodeResult, episodes: int) -> dict:
 def score_baseline(config: Config, scenario: Scenario, name: str, seed: int, episodes: int, device,
                    on_slot: OnSlot = None, purpose: str = "evaluation") -> dict:
     """Baseline ``name`` on episodes 0..episodes-1 of (``purpose``, ``seed``), episode by episode."""
-    env = scenario.make_env(config, purpose, seed, range(episodes), device)
-    played = play_policy(env, scenario.make_policy(name, env, config, seed), device, on_slot)
-    return episode_scores(played, episodes)
+    played = []
+    for batch in episode_batches(config, scenario, episodes):
+        env = scenario.make_env(config, purpose, seed, batch, device)
+        played.append(play_policy(env, scenario.make_policy(name, env, config, seed), device, on_slot))
+    return episode_scores(joined(played), episodes)
 
 
 def play_run(model_path: Path, config: Config, seed: int, episodes: int, device,
@@ -82,8 +113,12 @@ def play_run(model_path: Path, config: Config, seed: int, episodes: int, device,
     0..episodes-1 of (``purpose``, ``seed``) in the scenario it was trained for."""
     model, state = load_policy(model_path)
     scenario = SCENARIOS[state["scenario"]]
-    return play_model(model.to(device), state["target_return"], scenario, config, purpose, seed,
-                      range(episodes), device, on_slot)
+    # an episode's decisions: the rollout of its agents (as many as links where the memory is counted)
+    agents = getattr(getattr(config, scenario.section), "num_links", 0) if scenario.episode_bytes else 0
+    decisions = rollout_bytes(model.config, agents, use_cache=True) if agents else 0
+    batches = episode_batches(config, scenario, episodes, decisions)
+    return joined([play_model(model.to(device), state["target_return"], scenario, config, purpose, seed,
+                              batch, device, on_slot) for batch in batches])
 
 
 def score_run(model_path: Path, config: Config, seed: int, episodes: int, device,

@@ -116,9 +116,9 @@ def dataset_policy(config: Config, scenario, quality: str) -> str:
 def plan(config: Config, scenario_name: str, seed: int, root: Path) -> dict[str, Stage]:
     """Every stage with the inputs it depends on."""
     scenario = SCENARIOS[scenario_name]
-    section = configuration.to_dict(getattr(config, scenario.section))
-    evaluation = configuration.to_dict(config.evaluation)
-    baselines_cfg = configuration.to_dict(config.baselines)
+    section = configuration.key_dict(getattr(config, scenario.section))
+    evaluation = configuration.key_dict(config.evaluation)
+    baselines_cfg = configuration.key_dict(config.baselines)
     r = config.reproduce
     stages = {
         "baselines": Stage(
@@ -152,8 +152,8 @@ def plan(config: Config, scenario_name: str, seed: int, root: Path) -> dict[str,
             f"pretrain-{quality}",
             {
                 "dataset": collect_stage.key,
-                "model": configuration.to_dict(config.model),
-                "pretrain": configuration.to_dict(config.pretrain),
+                "model": configuration.key_dict(config.model),
+                "pretrain": configuration.key_dict(config.pretrain),
                 "evaluation": evaluation,
             },
         ).place(root)
@@ -161,7 +161,7 @@ def plan(config: Config, scenario_name: str, seed: int, root: Path) -> dict[str,
             f"finetune-{quality}",
             {
                 "pretrained": pretrain_stage.key,
-                "finetune": configuration.to_dict(config.finetune),
+                "finetune": configuration.key_dict(config.finetune),
                 "evaluation": evaluation,
             },
         ).place(root)

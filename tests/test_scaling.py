@@ -138,7 +138,8 @@ def test_every_power_method_and_the_dt_play_a_large_network(rings):
 def test_scoring_batches_episodes_by_memory_with_the_same_scores(tmp_path):
     """With a small ``evaluation.batch_gib`` the episodes are played a few at a time, and every
     episode, baseline or DT, scores exactly what it scores when all are played together."""
-    from hodt.evaluate.scoring import episode_batches, score_baseline, score_run
+    from hodt import config as configuration
+    from hodt.evaluate.scoring import episode_batches, evaluate_model, score_baseline, score_run
     from hodt.models.io import save_policy
     from hodt.scenarios import SCENARIOS
 
@@ -160,3 +161,8 @@ def test_scoring_batches_episodes_by_memory_with_the_same_scores(tmp_path):
     assert len(episode_batches(dt_apart, scenario, 5, decisions)) == 3
     ours = score_run(tmp_path / "model.pt", dt_apart, 3, 5, "cpu", purpose="test")
     assert ours == score_run(tmp_path / "model.pt", together, 3, 5, "cpu", purpose="test")
+    # the common evaluation episodes, as `hodt evaluate` and training score them
+    five_apart = configuration.override(dt_apart, "evaluation.episodes", 5)
+    five = configuration.override(together, "evaluation.episodes", 5)
+    assert evaluate_model(model, five_apart, "power", -1e3, "cpu") == \
+        evaluate_model(model, five, "power", -1e3, "cpu")

@@ -53,9 +53,10 @@ def play_model(model: DecisionTransformer, target_return: float, scenario: Scena
 def evaluate_model(model: DecisionTransformer, config: Config, scenario_name: str, target_return: float,
                    device, use_cache: bool = True) -> dict:
     """Greedy rollout on the common evaluation episode(s): mean per-agent return and delays."""
-    evaluation = config.evaluation
-    result = play_model(model, target_return, SCENARIOS[scenario_name], config, "evaluation",
-                        evaluation.seed, range(evaluation.episodes), device, use_cache=use_cache)
+    evaluation, scenario = config.evaluation, SCENARIOS[scenario_name]
+    result = joined([play_model(model, target_return, scenario, config, "evaluation", evaluation.seed, batch,
+                                device, use_cache=use_cache)
+                     for batch in dt_batches(model, scenario, config, evaluation.episodes)])
     return {"return": float(result.returns.mean()), **delay_stats(result.delays)}
 
 
@@ -65,6 +66,14 @@ def episode_batches(config: Config, scenario: Scenario, episodes: int, extra_byt
     per_episode = (scenario.episode_bytes(config) if scenario.episode_bytes else 0) + extra_bytes
     size = episodes if per_episode == 0 else max(1, int(config.evaluation.batch_gib * 2**30 // per_episode))
     return [range(start, min(start + size, episodes)) for start in range(0, episodes, size)]
+
+
+def dt_batches(model: DecisionTransformer, scenario: Scenario, config: Config, episodes: int) -> list[range]:
+    """``episode_batches`` for a DT's rollout, whose decisions (key/value cache, activations) are
+    counted with each episode's simulator (as many agents as links where the memory is counted)."""
+    agents = getattr(getattr(config, scenario.section), "num_links", 0) if scenario.episode_bytes else 0
+    decisions = rollout_bytes(model.config, agents, use_cache=True) if agents else 0
+    return episode_batches(config, scenario, episodes, decisions)
 
 
 def joined(results: list[EpisodeResult]) -> EpisodeResult:
@@ -113,10 +122,7 @@ def play_run(model_path: Path, config: Config, seed: int, episodes: int, device,
     0..episodes-1 of (``purpose``, ``seed``) in the scenario it was trained for."""
     model, state = load_policy(model_path)
     scenario = SCENARIOS[state["scenario"]]
-    # an episode's decisions: the rollout of its agents (as many as links where the memory is counted)
-    agents = getattr(getattr(config, scenario.section), "num_links", 0) if scenario.episode_bytes else 0
-    decisions = rollout_bytes(model.config, agents, use_cache=True) if agents else 0
-    batches = episode_batches(config, scenario, episodes, decisions)
+    batches = dt_batches(model, scenario, config, episodes)
     return joined([play_model(model.to(device), state["target_return"], scenario, config, purpose, seed,
                               batch, device, on_slot) for batch in batches])
 

@@ -119,11 +119,14 @@ def _check_collect_memory(config, spec, episodes: int, device) -> None:
 def _check_baselines_memory(config, spec, device) -> None:
     """The batched simulators and the per-agent solver state (WMMSE: a few K x K matrices per
     episode) of ``baselines``, against the available memory."""
+    from hodt.evaluate.scoring import episode_batches
+
     state, observation = _episode_bytes(config, spec, "evaluation", device)
     agents = observation.own.shape[1]
-    episodes = config.evaluation.episodes
-    estimate = episodes * (4 * state + 16 * 8 * agents * agents)
-    files.check_memory(estimate, f"{episodes} evaluation episodes", "pass fewer --episodes")
+    together = max(len(batch) for batch in episode_batches(config, spec, config.evaluation.episodes))
+    estimate = together * (4 * state + 16 * 8 * agents * agents)
+    files.check_memory(estimate, f"{together} evaluation episodes played together",
+                       "pass fewer --episodes or a lower --set evaluation.batch_gib")
 
 
 def _methods(spec, chosen: list[str] | None) -> list[str]:

@@ -10,21 +10,24 @@ from rich.table import Table
 
 from hodt.config import Config
 from hodt.evaluate.delays import delay_stats, save_delays
-from hodt.evaluate.scoring import play_policy
+from hodt.evaluate.scoring import episode_batches, joined, play_policy
 from hodt.figures import delay_distribution
 from hodt.files import write_json
 from hodt.progress import stage_progress
 from hodt.scenarios import Scenario
 
 
-def _optimality(policy) -> dict:
-    """How often coordinate descent reached the exhaustive optimum (the Exhaustive policy counts)."""
+def _optimality(policies: list) -> dict:
+    """How often coordinate descent reached the exhaustive optimum (the Exhaustive policy counts,
+    summed over the batches of episodes)."""
+    slots, optimal = sum(p.slots for p in policies), sum(p.optimal_slots for p in policies)
+    contested = sum(p.contested for p in policies)
     return {
-        "slots": policy.slots,
-        "optimal_slots": policy.optimal_slots,
-        "share": policy.optimal_slots / max(policy.slots, 1),
-        "contested_slots": policy.contested,
-        "contested_share": policy.contested_optimal / max(policy.contested, 1),
+        "slots": slots,
+        "optimal_slots": optimal,
+        "share": optimal / max(slots, 1),
+        "contested_slots": contested,
+        "contested_share": sum(p.contested_optimal for p in policies) / max(contested, 1),
     }
 
 
@@ -36,14 +39,18 @@ def run_baselines(config: Config, scenario: Scenario, methods: list[str], device
     delays_ms = {}
     with stage_progress(console, progress) as progress:
         for name in methods:
-            env = scenario.make_env(config, "evaluation", seed, range(episodes), device)
-            policy = scenario.make_policy(name, env, config, seed)
-            task = progress.add_task(name, total=env.traffic.slots, status="")
-            result = play_policy(env, policy, device, lambda slot, t=task: progress.update(t, completed=slot))
+            task = progress.add_task(name, total=summary["slots"], status="")
+            played, policies = [], []
+            for batch in episode_batches(config, scenario, episodes):  # within evaluation.batch_gib
+                env = scenario.make_env(config, "evaluation", seed, batch, device)
+                policies.append(scenario.make_policy(name, env, config, seed))
+                played.append(play_policy(env, policies[-1], device,
+                                          lambda slot, t=task: progress.update(t, completed=slot)))
+            result = joined(played)
             summary["methods"][name] = delay_stats(result.delays)
             delays_ms[name] = (result.delays.delay_s * 1e3).cpu().numpy()
-            if hasattr(policy, "optimal_slots"):
-                summary["coordinate_descent_optimality"] = _optimality(policy)
+            if hasattr(policies[0], "optimal_slots"):
+                summary["coordinate_descent_optimality"] = _optimality(policies)
     write_json(summary, out / "baselines.json")
     save_delays(delays_ms, out / "delays.npz")
     kind = "ccdf" if scenario.complementary_delay_plot else "cdf"

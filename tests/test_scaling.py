@@ -149,7 +149,8 @@ def test_scoring_batches_episodes_by_memory_with_the_same_scores(tmp_path):
     apart = load(overrides={**network, "evaluation.batch_gib": 2.5 * per_episode / 2**30})
     scenario = SCENARIOS["power"]
     assert episode_batches(together, scenario, 5) == [range(0, 5)]
-    assert episode_batches(apart, scenario, 5) == [range(0, 2), range(2, 4), range(4, 5)]
+    assert episode_batches(apart, scenario, 5) == [range(0, 1), range(1, 3), range(3, 5)]
+    assert [len(b) for b in episode_batches(apart, scenario, 16)] == [2] * 8
     for name in ("full_power", "wmmse"):
         alone = score_baseline(apart, scenario, name, 3, 5, "cpu", purpose="test")
         assert alone == score_baseline(together, scenario, name, 3, 5, "cpu", purpose="test"), name

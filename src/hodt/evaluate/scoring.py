@@ -65,7 +65,9 @@ def episode_batches(config: Config, scenario: Scenario, episodes: int, extra_byt
     memory (the scenario's simulator per episode, plus ``extra_bytes`` per episode: a policy's)."""
     per_episode = (scenario.episode_bytes(config) if scenario.episode_bytes else 0) + extra_bytes
     size = episodes if per_episode == 0 else max(1, int(config.evaluation.batch_gib * 2**30 // per_episode))
-    return [range(start, min(start + size, episodes)) for start in range(0, episodes, size)]
+    count = -(-episodes // size)  # as few batches as fit, of sizes within one of each other
+    bounds = [episodes * i // count for i in range(count + 1)]
+    return [range(start, end) for start, end in zip(bounds, bounds[1:], strict=False)]
 
 
 def dt_batches(model: DecisionTransformer, scenario: Scenario, config: Config, episodes: int) -> list[range]:

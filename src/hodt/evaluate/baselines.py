@@ -10,7 +10,7 @@ from rich.table import Table
 
 from hodt.config import Config
 from hodt.evaluate.delays import delay_stats, save_delays
-from hodt.evaluate.scoring import episode_batches, joined, play_policy
+from hodt.evaluate.scoring import episode_batches, joined, play_baseline
 from hodt.figures import delay_distribution
 from hodt.files import write_json
 from hodt.progress import stage_progress
@@ -42,10 +42,10 @@ def run_baselines(config: Config, scenario: Scenario, methods: list[str], device
             task = progress.add_task(name, total=summary["slots"], status="")
             played, policies = [], []
             for batch in episode_batches(config, scenario, episodes):  # within evaluation.batch_gib
-                env = scenario.make_env(config, "evaluation", seed, batch, device)
-                policies.append(scenario.make_policy(name, env, config, seed))
-                played.append(play_policy(env, policies[-1], device,
-                                          lambda slot, t=task: progress.update(t, completed=slot)))
+                result, policy = play_baseline(config, scenario, name, seed, batch, device,
+                                               lambda slot, t=task: progress.update(t, completed=slot))
+                played.append(result)
+                policies.append(policy)
             result = joined(played)
             summary["methods"][name] = delay_stats(result.delays)
             delays_ms[name] = (result.delays.delay_s * 1e3).cpu().numpy()

@@ -111,11 +111,18 @@ def episode_scores(played: EpisodeResult, episodes: int) -> dict:
 def score_baseline(config: Config, scenario: Scenario, name: str, seed: int, episodes: int, device,
                    on_slot: OnSlot = None, purpose: str = "evaluation") -> dict:
     """Baseline ``name`` on episodes 0..episodes-1 of (``purpose``, ``seed``), episode by episode."""
-    played = []
-    for batch in episode_batches(config, scenario, episodes):
-        env = scenario.make_env(config, purpose, seed, batch, device)
-        played.append(play_policy(env, scenario.make_policy(name, env, config, seed), device, on_slot))
+    played = [play_baseline(config, scenario, name, seed, batch, device, on_slot, purpose)[0]
+              for batch in episode_batches(config, scenario, episodes)]
     return episode_scores(joined(played), episodes)
+
+
+def play_baseline(config: Config, scenario: Scenario, name: str, seed: int, episodes: Sequence, device,
+                  on_slot: OnSlot = None, purpose: str = "evaluation"):
+    """Baseline ``name`` on one batch of episodes: the result and the policy. The simulator lives
+    only here, so a batch's memory is free before the next batch's is allocated."""
+    env = scenario.make_env(config, purpose, seed, episodes, device)
+    policy = scenario.make_policy(name, env, config, seed)
+    return play_policy(env, policy, device, on_slot), policy
 
 
 def play_run(model_path: Path, config: Config, seed: int, episodes: int, device,

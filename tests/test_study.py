@@ -166,7 +166,9 @@ def test_a_dt_fine_tuned_where_the_network_moved_is_scored_there(scale, reproduc
     assert {k: v for k, v in moved["methods"].items() if k != "dt_adapted_medium"} == \
         plain["conditions"][1]["methods"]
     (row,) = moved["adapted"]
-    assert row["online_episodes"] == json.loads((adapted / "summary.json").read_text())["online_episodes"]
+    budget = json.loads((adapted / "summary.json").read_text())["online_episodes"]
+    assert row["online_episodes"] == budget["total"]
+    assert isinstance(row["online_episodes"], int)
     by_hand = np.mean(np.array(alone["episodes"])
                       / np.array(moved["methods"]["dt_finetuned_medium"]["episodes"]) - 1)
     assert row["versus_finetuned"]["value"] == pytest.approx(by_hand, rel=1e-12)

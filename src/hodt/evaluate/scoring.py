@@ -8,6 +8,7 @@ fine-tuning run's validation episodes have the ``validation`` purpose (disjoint 
 
 from __future__ import annotations
 
+import gc
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -47,6 +48,8 @@ def play_model(model: DecisionTransformer, target_return: float, scenario: Scena
                                        silence_threshold=m.silence_threshold)
     result = play_policy(env, policy, device, on_slot)
     model.train(was_training)
+    del env, policy
+    gc.collect()  # the simulator's reference cycles: at 1,027 cells gigabytes the next batch needs
     return result
 
 
@@ -122,7 +125,10 @@ def play_baseline(config: Config, scenario: Scenario, name: str, seed: int, epis
     only here, so a batch's memory is free before the next batch's is allocated."""
     env = scenario.make_env(config, purpose, seed, episodes, device)
     policy = scenario.make_policy(name, env, config, seed)
-    return play_policy(env, policy, device, on_slot), policy
+    result = play_policy(env, policy, device, on_slot)
+    del env
+    gc.collect()  # the simulator's reference cycles: at 1,027 cells gigabytes the next batch needs
+    return result, policy
 
 
 def play_run(model_path: Path, config: Config, seed: int, episodes: int, device,

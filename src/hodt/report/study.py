@@ -102,7 +102,8 @@ def write_study_report(summary: dict, out: Path) -> None:
               for name in _names(summary)}
     condition_curves(x, series, out / "figures" / "study.png", x_label=summary["axis"],
                      log_x=summary["study"] == "scale", trained=trained,
-                     title=f"{summary['scenario']}: trained at {trained:g}, no retraining elsewhere")
+                     title=f"{summary['scenario']}: trained at {trained:g}, no retraining elsewhere"
+                     + (" (but 'fine-tuned here')" if any(row.get("adapted") for row in conditions) else ""))
     test = summary["test"]
     wall = sum(row["wall_seconds"] for row in conditions)
     lines = [

@@ -133,7 +133,7 @@ def adapted_runs(config: Config, scenario: str, train_seed: int, reproduction: P
         moved = source.get("moved", {})
         if path not in moved:
             raise UserError(f"--adapted {run}: fine-tuned without moving {path} (`--set {path}=VALUE`)")
-        episodes = json.loads((run / "summary.json").read_text()).get("online_episodes")
+        episodes = json.loads((run / "summary.json").read_text()).get("online_episodes", {}).get("total")
         value = study.cast(float(moved[path]))
         found.append(Adapted(f"dt_adapted_{quality}", quality, value, run / "model.pt", episodes))
     names = [a.name for a in found]

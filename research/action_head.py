@@ -5,8 +5,9 @@ Meant for a pretraining run that differs from the reproduction's in its head or 
 greedy and with hierarchical decoding at each tau on the development episodes (the reproduction's
 held-out set), the best decoding on development is kept, and that one is scored once on the sealed
 test set, episode by episode against the reproduction's DT and against the chain's teacher (their
-episodes come from the reproduction's results.json). The run's last-epoch imitation measures are
-printed beside it.
+episodes come from the reproduction's results.json; with ``--score-teacher`` the teacher is scored
+under the run's own baselines config, e.g. a polished WMMSE). The run's last-epoch imitation
+measures are printed beside it.
 """
 
 from __future__ import annotations
@@ -16,7 +17,9 @@ import json
 import time
 from pathlib import Path
 
-from hodt.evaluate.scoring import score_run
+from hodt import config as configuration
+from hodt.config import Config
+from hodt.evaluate.scoring import score_baseline, score_run
 from hodt.report.claims import paired_interval
 from hodt.reproduce.pipeline import dataset_policy
 from hodt.scenarios import SCENARIOS, load_config
@@ -43,12 +46,23 @@ def main() -> None:
     parser.add_argument("--scenario", default="power")
     parser.add_argument("--preset", default="paper")
     parser.add_argument("--thresholds", type=float, nargs="+", default=[0.4, 0.5, 0.6, 0.7])
+    parser.add_argument("--score-teacher", action="store_true",
+                        help="score the teacher under the run's own baselines config (e.g. a polished "
+                             "WMMSE) on the same episodes, instead of reading the reproduction's")
     args = parser.parse_args()
     config = load_config(args.preset, {}, args.scenario)
     r = config.reproduce
     reference = json.loads(args.results.read_text())
     teacher = dataset_policy(config, SCENARIOS[args.scenario], args.dt.rpartition("_")[2])
     development = reference["held_out"]["methods"]
+    test = reference["test"]["methods"]
+    if args.score_teacher:
+        own = configuration.from_dict(Config, json.loads((args.run / "config.json").read_text())["config"])
+        scenario = SCENARIOS[args.scenario]
+        development = {**development, teacher: score_baseline(own, scenario, teacher, r.held_out_seed,
+                                                              r.held_out_episodes, "cpu")}
+        test = {**test, teacher: score_baseline(own, scenario, teacher, r.test_seed, r.test_episodes, "cpu",
+                                                purpose="test")}
     model = args.run / "model.pt"
     grid = []
     for tau in [None, *args.thresholds]:
@@ -58,10 +72,10 @@ def main() -> None:
         grid.append({"decoding": name, "tau": tau, "mean_ms": s["mean_ms"],
                      "transmit_fraction": s["transmit_fraction"],
                      "vs_reference": paired_interval(s["episodes"], development[args.dt]["episodes"]),
+                     "vs_teacher": paired_interval(s["episodes"], development[teacher]["episodes"]),
                      "seconds": time.perf_counter() - started})
         print(json.dumps({"set": "development", **grid[-1]}), flush=True)
     best = min(grid, key=lambda row: row["mean_ms"])
-    test = reference["test"]["methods"]
     kept = decoded(args, best["tau"])
     on_test = score_run(model, kept, r.test_seed, r.test_episodes, "cpu", purpose="test")
     summary = {

@@ -118,14 +118,18 @@ def _check_collect_memory(config, spec, episodes: int, device) -> None:
 
 def _check_baselines_memory(config, spec, device) -> None:
     """The batched simulators and the per-agent solver state (WMMSE: a few K x K matrices per
-    episode) of ``baselines``, against the available memory."""
+    episode) of the episodes ``baselines`` plays together, and what it keeps of every episode (its
+    actions and packet delays), against the available memory."""
     from hodt.evaluate.scoring import episode_batches
 
     state, observation = _episode_bytes(config, spec, "evaluation", device)
     agents = observation.own.shape[1]
-    together = max(len(batch) for batch in episode_batches(config, spec, config.evaluation.episodes))
-    estimate = together * (4 * state + 16 * 8 * agents * agents)
-    files.check_memory(estimate, f"{together} evaluation episodes played together",
+    episodes = config.evaluation.episodes
+    together = max(len(batch) for batch in episode_batches(config, spec, episodes))
+    traffic = getattr(config, spec.section).traffic
+    kept = traffic.slots * agents * 8 * (1 + 4 * max(1.0, traffic.arrival_rate_pps * traffic.slot_s))
+    estimate = together * (4 * state + 16 * 8 * agents * agents) + episodes * int(kept)
+    files.check_memory(estimate, f"{episodes} evaluation episodes ({together} played together)",
                        "pass fewer --episodes or a lower --set evaluation.batch_gib")
 
 

@@ -147,8 +147,9 @@ def _adapted_scores(condition: Config, scenario: str, run: Adapted, out: Path, d
     """The adapted DT on the condition's test episodes, cached by its model and the config."""
     path = out / "conditions" / f"{run.name}.json"
     key = {"model_sha256": file_sha256(run.model), "config": configuration.to_dict(condition)}
-    if path.is_file() and {k: v for k, v in json.loads(path.read_text()).items() if k in key} == key:
-        return json.loads(path.read_text())["scores"]
+    saved = json.loads(path.read_text()) if path.is_file() else {}
+    if all(saved.get(k) == v for k, v in key.items()):
+        return saved["scores"]
     scores = _score_condition(condition, scenario, {run.name: run.model}, run.name, device, console,
                               baselines=())[run.name]
     write_json({**key, "scores": scores}, path)

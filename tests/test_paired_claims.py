@@ -1,4 +1,5 @@
-"""Claims on the test set are judged episode by episode: mean relative change, bootstrap interval."""
+"""Claims on the test set are judged episode by episode: mean relative change, bootstrap interval,
+median."""
 
 import numpy as np
 import pytest
@@ -14,6 +15,7 @@ def test_the_value_is_the_mean_of_the_per_episode_changes():
     result = paired_change(BELOW, episodes)
     assert result["episodes"] == 3
     assert result["value"] == pytest.approx(np.mean([-0.2, -0.1, 0.2]))
+    assert result["median"] == pytest.approx(-0.1)
     low, high = result["ci95"]
     assert low <= result["value"] <= high
     assert result["holds"] and not result["robust"]  # the interval reaches above 0

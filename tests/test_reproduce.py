@@ -6,6 +6,7 @@ import json
 import shutil
 
 import pytest
+import torch
 
 import hodt.reproduce.pipeline as pipeline
 from hodt.cli import main
@@ -70,7 +71,7 @@ def test_every_artifact_and_the_results_shape(power_run):
     assert test["full_power"]["episodes"][:3] != held_out["full_power"]["episodes"]
     for claim in saved["claims"]:
         assert claim["common"] == {"value": claim["ours"], "holds": claim["holds"]}
-        assert set(claim["test"]) == {"value", "ci95", "holds", "robust", "episodes"}
+        assert set(claim["test"]) == {"value", "ci95", "median", "holds", "robust", "episodes"}
     assert "Claims on the sealed test set" in (out / "report.md").read_text()
     assert saved == json.loads(json.dumps(results))
     assert list(saved["methods"]) == [
@@ -91,6 +92,8 @@ def test_every_artifact_and_the_results_shape(power_run):
     assert set(saved["wall_seconds"]) == {*STAGES, "evaluate"} and saved["cached_stages"] == []
     report = (out / "report.md").read_text()
     assert "DT fine-tuned (Medium)" in report and "figures/delay_ccdf.png" in report
+    kernels = torch.backends.cpu.get_cpu_capability()
+    assert f"{torch.get_num_threads()} torch thread(s) on {kernels} CPU kernels in the medium chain" in report
     for quality, kept in saved["finetuned_policies"].items():
         summary = json.loads(next((out / "stages").glob(f"finetune-{quality}-*/summary.json")).read_text())
         assert kept["model"] == "selected"

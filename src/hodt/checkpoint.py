@@ -63,9 +63,20 @@ def torch_threads() -> int:
     return torch.get_num_threads()
 
 
+def cpu_capability() -> str:
+    """The vector instruction set torch's CPU kernels use here (e.g. AVX2, AVX512); it is recorded
+    beside the thread count because other kernels sum in another order too (docs/reproducibility.md)."""
+    return torch.backends.cpu.get_cpu_capability()
+
+
 def warn_thread_change(run_dir: Path, saved: dict, console) -> None:
     recorded = saved.get("torch_threads")
     if recorded is not None and recorded != torch_threads():
         console.print(f"warning: {run_dir} ran with {recorded} torch thread(s), this process has "
                       f"{torch_threads()}: the resumed weights will drift from an uninterrupted run "
                       f"(set OMP_NUM_THREADS={recorded} to continue exactly)", markup=False, soft_wrap=True)
+    kernels = saved.get("cpu_capability")
+    if kernels is not None and kernels != cpu_capability():
+        console.print(f"warning: {run_dir} ran on {kernels} CPU kernels, this machine's are "
+                      f"{cpu_capability()}: the resumed weights will drift from an uninterrupted run",
+                      markup=False, soft_wrap=True)

@@ -205,16 +205,17 @@ def _per_episode(names: tuple[str, ...], episodes: dict[str, list], pick) -> np.
 
 def paired_interval(ours, theirs, resamples: int = 10_000, seed: int = 0) -> dict:
     """Mean over episodes of the relative change ours / theirs - 1 (each episode's mean delay,
-    None where nothing was delivered) and its 95% bootstrap interval over episodes."""
+    None where nothing was delivered), its 95% bootstrap interval and its median over episodes."""
     ours = np.array([np.nan if v is None else v for v in ours], dtype=float)
     theirs = np.array([np.nan if v is None else v for v in theirs], dtype=float)
     change = ours / theirs - 1
     change = change[np.isfinite(change)]
     if change.size == 0:
-        return {"value": None, "ci95": None, "episodes": 0}
+        return {"value": None, "ci95": None, "median": None, "episodes": 0}
     draws = np.random.default_rng(seed).integers(change.size, size=(resamples, change.size))
     low, high = np.quantile(change[draws].mean(axis=1), [0.025, 0.975])
-    return {"value": float(change.mean()), "ci95": [float(low), float(high)], "episodes": int(change.size)}
+    return {"value": float(change.mean()), "ci95": [float(low), float(high)],
+            "median": float(np.median(change)), "episodes": int(change.size)}
 
 
 def paired_change(claim: Claim, episodes: dict[str, list], resamples: int = 10_000, seed: int = 0) -> dict:
@@ -231,8 +232,8 @@ def paired_change(claim: Claim, episodes: dict[str, list], resamples: int = 10_0
     # robust: the end of the interval nearest the bound is on the claim's side too
     robust = compare(high, claim.bound) if claim.holds_if in ("<", "<=") else compare(low, claim.bound)
     holds = bool(compare(paired["value"], claim.bound))
-    return {"value": paired["value"], "ci95": paired["ci95"], "holds": holds, "robust": bool(robust),
-            "episodes": paired["episodes"]}
+    return {"value": paired["value"], "ci95": paired["ci95"], "median": paired["median"], "holds": holds,
+            "robust": bool(robust), "episodes": paired["episodes"]}
 
 
 def check_claims_paired(scenario: str, methods: dict[str, dict]) -> list[dict]:

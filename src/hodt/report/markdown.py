@@ -89,17 +89,20 @@ def _test_claims(results: dict) -> list[str]:
         f"{test['slots']} slots each), played by every method once every policy was final; no default "
         "and no model was chosen on them. Each claim is judged episode by episode: the mean over "
         "episodes of the relative change of mean delay against the reference on the same episode, with "
-        "a 95% bootstrap interval over episodes. It holds on the point estimate and is robust when the "
+        "a 95% bootstrap interval over episodes, and the median of those changes. It holds on the "
+        "point estimate (the mean) and is robust when the "
         "whole interval agrees. Episodes played online by each fine-tuning run (exploration and "
         "validation): " + ", ".join(f"{q} {n}" for q, n in results.get("online_episodes", {}).items()) + ".",
         "",
-        "| claim | mean change per episode | 95% interval | holds | robust | common episode |",
-        "|---|---:|---:|:---:|:---:|---:|",
+        "| claim | mean change per episode | 95% interval | median change per episode | holds | robust "
+        "| common episode |",
+        "|---|---:|---:|---:|:---:|:---:|---:|",
     ]
     for claim in results["claims"]:
         t = claim["test"]
         lines.append(f"| {claim['text']} | {percent(t['value'])} | {_ci95(t['ci95'])} | "
-                     f"{_yes(t['holds'])} | {_yes(t['robust'])} | {percent(claim['ours'])} |")
+                     f"{percent(t.get('median'))} | {_yes(t['holds'])} | {_yes(t['robust'])} | "
+                     f"{percent(claim['ours'])} |")
     return lines + [""]
 
 
@@ -171,8 +174,7 @@ def _command(results: dict, config, stages: dict) -> list[str]:
     from hodt.scenarios import load_config
 
     scenario, algorithm = results["scenario"], results.get("algorithm", "hodt")
-    threads = {q: _threads(stages[f"finetune-{q}"].folder) for q in results["chains"]}
-    ran = ", ".join(f"{n} torch thread(s) in the {q} chain" for q, n in threads.items())
+    ran = ", ".join(f"{_threads(stages[f'finetune-{q}'].folder)} in the {q} chain" for q in results["chains"])
     if results["preset"] not in PRESETS:  # a config built in Python: no command line rebuilds it
         return [f"Produced from Python with a config labelled `{results['preset']}` (every stage's "
                 f"resolved config is in its config.json); training ran with {ran}.", ""]
@@ -195,9 +197,12 @@ def _changed(plain: dict, actual: dict, prefix: str = "") -> list[tuple[str, obj
     return out
 
 
-def _threads(run_dir: Path):
+def _threads(run_dir: Path) -> str:
+    """How a training run computed: its torch thread count and, where recorded, its CPU kernels."""
     saved = json.loads((Path(run_dir) / "config.json").read_text())
-    return saved.get("torch_threads", "an unrecorded number of")
+    threads = f"{saved.get('torch_threads', 'an unrecorded number of')} torch thread(s)"
+    kernels = saved.get("cpu_capability")
+    return threads if kernels is None else f"{threads} on {kernels} CPU kernels"
 
 
 def _preset_note(results: dict) -> list[str]:

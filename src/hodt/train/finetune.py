@@ -442,6 +442,7 @@ def _resumable(identity: dict) -> dict:
     continues exactly as a run started with that many."""
     kept = json.loads(json.dumps(identity))
     kept.pop("torch_threads", None)
+    kept.pop("cpu_capability", None)
     kept["config"].pop("reproduce", None)
     kept["config"]["finetune"].pop("iterations", None)
     return kept
@@ -457,6 +458,7 @@ def _open_run(run_dir: Path, source: Source, resume: bool, console: Console) -> 
         "source": source.identity,
         "scenario": source.scenario_name,
         "torch_threads": checkpoint.torch_threads(),
+        "cpu_capability": checkpoint.cpu_capability(),
     }
     if resume:
         saved = json.loads((run_dir / "config.json").read_text())

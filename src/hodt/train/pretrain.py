@@ -139,7 +139,7 @@ def _identity(config: Config, dataset_path: Path, dataset: Dataset) -> dict:
     return {"config": configuration.to_dict(config), "dataset": str(dataset_path),
             "dataset_policy": dataset.policy, "dataset_scenario": dataset.scenario,
             "dataset_shape": list(dataset.shape), "dataset_checksum": dataset.checksum,
-            "torch_threads": checkpoint.torch_threads()}
+            "torch_threads": checkpoint.torch_threads(), "cpu_capability": checkpoint.cpu_capability()}
 
 
 def _resumable_part(identity: dict, scenario_name: str) -> dict:

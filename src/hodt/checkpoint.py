@@ -69,7 +69,9 @@ def cpu_capability() -> str:
     return torch.backends.cpu.get_cpu_capability()
 
 
-def warn_thread_change(run_dir: Path, saved: dict, console) -> None:
+def warn_compute_change(run_dir: Path, saved: dict, console) -> None:
+    """Warn when a resumed run computes differently from how it started: another thread count or
+    other CPU kernels (either changes the order of floating-point sums)."""
     recorded = saved.get("torch_threads")
     if recorded is not None and recorded != torch_threads():
         console.print(f"warning: {run_dir} ran with {recorded} torch thread(s), this process has "

@@ -232,8 +232,7 @@ def paired_change(claim: Claim, episodes: dict[str, list], resamples: int = 10_0
     # robust: the end of the interval nearest the bound is on the claim's side too
     robust = compare(high, claim.bound) if claim.holds_if in ("<", "<=") else compare(low, claim.bound)
     holds = bool(compare(paired["value"], claim.bound))
-    return {"value": paired["value"], "ci95": paired["ci95"], "median": paired["median"], "holds": holds,
-            "robust": bool(robust), "episodes": paired["episodes"]}
+    return {**paired, "holds": holds, "robust": bool(robust)}
 
 
 def check_claims_paired(scenario: str, methods: dict[str, dict]) -> list[dict]:

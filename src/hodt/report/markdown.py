@@ -90,9 +90,9 @@ def _test_claims(results: dict) -> list[str]:
         "and no model was chosen on them. Each claim is judged episode by episode: the mean over "
         "episodes of the relative change of mean delay against the reference on the same episode, with "
         "a 95% bootstrap interval over episodes, and the median of those changes. It holds on the "
-        "point estimate (the mean) and is robust when the "
-        "whole interval agrees. Episodes played online by each fine-tuning run (exploration and "
-        "validation): " + ", ".join(f"{q} {n}" for q, n in results.get("online_episodes", {}).items()) + ".",
+        "point estimate (the mean) and is robust when the whole interval agrees. Episodes played "
+        "online by each fine-tuning run (exploration and validation): "
+        + ", ".join(f"{q} {n}" for q, n in results.get("online_episodes", {}).items()) + ".",
         "",
         "| claim | mean change per episode | 95% interval | median change per episode | holds | robust "
         "| common episode |",

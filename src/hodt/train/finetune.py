@@ -468,7 +468,7 @@ def _open_run(run_dir: Path, source: Source, resume: bool, console: Console) -> 
         if wanted < done:
             raise UserError(f"--resume: {run_dir} has run {done} iterations; finetune.iterations = "
                             f"{wanted} cannot shorten it")
-        checkpoint.warn_thread_change(run_dir, saved, console)
+        checkpoint.warn_compute_change(run_dir, saved, console)
     write_json(identity, run_dir / "config.json")
     return saved_state
 

@@ -198,7 +198,7 @@ def _open_run(run_dir: Path, identity: dict, scenario_name: str, resume: bool, c
         saved = json.loads((run_dir / "config.json").read_text())
         checkpoint.refuse_changed_resume(run_dir, _resumable_part(saved, scenario_name),
                                          _resumable_part(identity, scenario_name), "config or dataset")
-        checkpoint.warn_thread_change(run_dir, saved, console)
+        checkpoint.warn_compute_change(run_dir, saved, console)
     else:
         run_dir.mkdir(parents=True, exist_ok=True)
         write_json(identity, run_dir / "config.json")

@@ -8,9 +8,10 @@ full power) is played for L slots (one context of the DT) and timed three ways:
   step for all K agents batched, argmax), replayed on the recorded observations, once per
   ``--threads`` entry; a repeat's value is the mean over the L slots (a context's slots see 0 to
   3 L - 1 cached tokens, so the mean is the cost per slot of a long rollout). The model is the
-  default power ``ModelConfig`` (d_model 128, 3 blocks, 4 heads, L = 20) with PyTorch's default
-  layer initialization and a scaler fitted on the recorded observations; timings do not depend on
-  trained weights;
+  power ``ModelConfig`` (by default d_model 128, 3 blocks, 4 heads, L = 20; ``--set
+  model.d_model=64 --set model.n_layer=2`` times another size) with PyTorch's default layer
+  initialization and a scaler fitted on the recorded observations; timings do not depend on trained
+  weights;
 - WMMSE: one ``IdealWMMSE.act`` (the baselines' iterations and tolerance, quantized) on the global
   state of the recorded episode's last slot;
 - simulator: the mean ``PowerEnv.step`` over the L slots (channel, queues, rewards, observations;
@@ -20,8 +21,11 @@ Each is repeated ``--repeats`` times; medians are reported. FLOPs per DT slot ar
 cached step counted exactly (``slot_flops``: projections and MLPs of every new token, attention of
 every new query against every cached key, embeddings and head), against the FLOP/s of this machine's
 matmul on the step's widest layer shape (3 K rows x d @ d x 4 d) and on a dense 2048 x 2048 one.
+The attention reads every cached key and value at every slot (``cache_bytes``); at this machine's
+copy bandwidth (a 256 MiB ``copy_``) that read alone is a floor under the step's time.
 
 Run:  uv run python benchmarks/scaling.py [--quick] [--repeats 5] [--threads 1,2] [--figure F.png]
+          [--set model.d_model=64 --set model.n_layer=2]
 The last line printed is one JSON object {name, value, unit, reference, ratio}: the DT's ms per
 slot at the largest K under the package's rollout setting (``rollout_threads``), against ideal
 WMMSE's ms per solve there.
@@ -39,7 +43,7 @@ from pathlib import Path
 import torch
 
 from hodt.baselines.power import FullPower, IdealWMMSE
-from hodt.config import ModelConfig, load
+from hodt.config import load, parse_assignments
 from hodt.envs.power import PowerEnv
 from hodt.figures import plt, save_figure
 from hodt.models.decision_transformer import DecisionTransformer, DTConfig
@@ -59,9 +63,9 @@ def rings_of(cells: int) -> int:
     return rings
 
 
-def make_model(env: PowerEnv, observations) -> DecisionTransformer:
-    """The default power DT, PyTorch's default initialization, scaler fitted on ``observations``."""
-    m = ModelConfig()
+def make_model(config, env: PowerEnv, observations) -> DecisionTransformer:
+    """``config.model``'s power DT, PyTorch's default initialization, scaler fitted on ``observations``."""
+    m = config.model
     torch.manual_seed(0)
     first = observations[0]
     model = DecisionTransformer(DTConfig(
@@ -79,9 +83,9 @@ def make_model(env: PowerEnv, observations) -> DecisionTransformer:
     return model.eval()
 
 
-def record(rings: int, slots: int):
+def record(rings: int, slots: int, overrides: dict):
     """L slots of one full-power episode: the observations, the mean step time, the last state."""
-    config = load(overrides={"power.rings": rings, "power.traffic.slots": slots + 1})
+    config = load(overrides={**overrides, "power.rings": rings, "power.traffic.slots": slots + 1})
     env = PowerEnv(config.power, "evaluation", config.evaluation.seed, [0])
     policy = FullPower(env)
     observation = env.reset()
@@ -126,6 +130,26 @@ def slot_flops(config: DTConfig, rows: int) -> float:
     return rows * total / L
 
 
+def cache_bytes(config: DTConfig, rows: int) -> float:
+    """Bytes of cached keys and values the attention reads in one decision slot for ``rows``
+    agents (float32), averaged over a context."""
+    d, L = config.d_model, config.context
+    keys = sum((3 * position - 1 if position else 0) + (2 if position == 0 else 3) for position in range(L))
+    return rows * config.n_layer * 2 * d * 4 * keys / L
+
+
+def copy_bandwidth(repeats: int) -> float:
+    """Bytes per second moved by ``copy_`` between two 256 MiB float32 tensors (read plus write)."""
+    src, dst = torch.randn(64 * 2**20), torch.empty(64 * 2**20)
+    dst.copy_(src)
+    times = []
+    for _ in range(repeats):
+        started = time.perf_counter()
+        dst.copy_(src)
+        times.append(time.perf_counter() - started)
+    return 2 * src.numel() * 4 / statistics.median(times)
+
+
 def matmul_flops(m: int, k: int, n: int, repeats: int) -> float:
     a, b = torch.randn(m, k), torch.randn(k, n)
     out = torch.empty(m, n)
@@ -138,10 +162,10 @@ def matmul_flops(m: int, k: int, n: int, repeats: int) -> float:
     return 2 * m * k * n / statistics.median(times)
 
 
-def measure(cells: int, repeats: int, threads: list[int]) -> dict:
-    m = ModelConfig()
-    config, env, observations, _ = record(rings_of(cells), m.context)
-    model = make_model(env, observations)
+def measure(cells: int, repeats: int, threads: list[int], overrides: dict) -> dict:
+    context = load(overrides=overrides).model.context
+    config, env, observations, _ = record(rings_of(cells), context, overrides)
+    model = make_model(config, env, observations)
     time_decisions(model, observations, None)  # warm-up
     dt = {t: [] for t in ["package", *threads]}
     wmmse, steps = [], []
@@ -152,10 +176,11 @@ def measure(cells: int, repeats: int, threads: list[int]) -> dict:
         started = time.perf_counter()
         solver.act(state)
         wmmse.append(time.perf_counter() - started)
-        steps.append(record(rings_of(cells), m.context)[3])
+        steps.append(record(rings_of(cells), context, overrides)[3])
     ms = {t: 1e3 * statistics.median(v) for t, v in dt.items()}
     return {"cells": cells, "dt_ms": ms, "wmmse_ms": 1e3 * statistics.median(wmmse),
-            "step_ms": 1e3 * statistics.median(steps), "flops": slot_flops(model.config, cells)}
+            "step_ms": 1e3 * statistics.median(steps), "flops": slot_flops(model.config, cells),
+            "cache_bytes": cache_bytes(model.config, cells)}
 
 
 def figure(rows: list[dict], threads: list[int], path: Path) -> None:
@@ -183,15 +208,21 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=None, help="repeats (median; default 5, quick 2)")
     parser.add_argument("--threads", default="1,2", help="thread counts the DT is also timed at")
     parser.add_argument("--figure", type=Path, default=Path("results/benchmarks/scaling.png"))
+    parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                        help="config override, e.g. model.d_model=64 (repeatable)")
     args = parser.parse_args()
+    overrides = parse_assignments(args.set)
+    m = load(overrides=overrides).model
     default = QUICK_CELLS if args.quick else CELLS
     cells = [int(c) for c in args.cells.split(",")] if args.cells else list(default)
     repeats = args.repeats or (2 if args.quick else 5)
     threads = [int(t) for t in args.threads.split(",") if t]
     load_avg = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads (WMMSE, simulator), load "
-          f"{load_avg:.2f}, {os.cpu_count()} CPUs; {repeats} repeats, medians")
-    rows = [measure(k, repeats, threads) for k in cells]
+    print(f"torch {torch.__version__} on {torch.backends.cpu.get_cpu_capability()} kernels, "
+          f"{torch.get_num_threads()} threads (WMMSE, simulator), load {load_avg:.2f}, "
+          f"{os.cpu_count()} CPUs; {repeats} repeats, medians; "
+          f"DT d_model {m.d_model}, {m.n_layer} blocks, {m.n_head} heads, L = {m.context}")
+    rows = [measure(k, repeats, threads, overrides) for k in cells]
     header = " ".join(f"{'DT ' + str(t) + 'T ms':>11}" for t in threads)
     print(f"{'K':>5} {'DT ms':>8} {'µs/agent':>9} {header} {'WMMSE ms':>9} {'step ms':>8} {'GFLOP':>6} "
           f"{'GFLOP/s':>8}")
@@ -201,16 +232,26 @@ def main() -> None:
         print(f"{r['cells']:>5} {dt:>8.2f} {1e3 * dt / r['cells']:>9.1f} {others} {r['wmmse_ms']:>9.1f} "
               f"{r['step_ms']:>8.2f} {r['flops'] / 1e9:>6.3f} {r['flops'] / dt / 1e6:>8.1f}")
     largest = rows[-1]
-    m = ModelConfig()
+    per_agent = [r["dt_ms"]["package"] / r["cells"] for r in rows if r["cells"] >= 127]
+    if per_agent:
+        mean = statistics.fmean(per_agent)
+        print(f"per-agent cost from 127 cells up: {1e3 * min(per_agent):.1f} to "
+              f"{1e3 * max(per_agent):.1f} µs, "
+              f"within {100 * max(abs(v / mean - 1) for v in per_agent):.0f}% of their mean")
     for t in threads:
         torch.set_num_threads(t)
         layer = matmul_flops(3 * largest["cells"], m.d_model, 4 * m.d_model, 3 * repeats)
         dense = matmul_flops(2048, 2048, 2048, repeats)
-        best = largest["flops"] / (largest["dt_ms"][t] / 1e3)
-        print(f"{t} thread(s), K = {largest['cells']}: DT {best / 1e9:.1f} GFLOP/s = "
-              f"{100 * best / layer:.0f}% "
+        bandwidth = copy_bandwidth(repeats)
+        seconds = largest["dt_ms"][t] / 1e3
+        floor = largest["flops"] / layer + largest["cache_bytes"] / bandwidth
+        print(f"{t} thread(s), K = {largest['cells']}: DT {largest['flops'] / seconds / 1e9:.1f} GFLOP/s = "
+              f"{100 * largest['flops'] / seconds / layer:.0f}% "
               f"of the matmul {3 * largest['cells']} x {m.d_model} @ {m.d_model} x {4 * m.d_model} "
-              f"({layer / 1e9:.1f} GFLOP/s), {100 * best / dense:.0f}% of a dense 2048^3 ({dense / 1e9:.1f})")
+              f"({layer / 1e9:.1f} GFLOP/s), {100 * largest['flops'] / seconds / dense:.0f}% of a dense "
+              f"2048^3 ({dense / 1e9:.1f}); cache read {largest['cache_bytes'] / 2**20:.0f} MiB per slot at "
+              f"{bandwidth / 1e9:.1f} GB/s copy bandwidth; floor (FLOPs at the layer's rate + cache read) "
+              f"{1e3 * floor:.1f} ms against {1e3 * seconds:.1f} measured")
     figure(rows, threads, args.figure)
     print(f"wrote {args.figure}")
     value, reference = largest["dt_ms"]["package"], largest["wmmse_ms"]

@@ -120,6 +120,23 @@ def test_the_benchmark_counts_the_flops_the_cached_step_runs(n_layer, context):
     assert [benchmark.rings_of(k) for k in benchmark.CELLS] == [1, 2, 3, 4, 6, 9, 13, 18]
 
 
+def test_the_benchmark_counts_the_cache_the_attention_reads():
+    """``cache_bytes`` = every layer's cached keys and values after each slot's append, in float32."""
+    benchmark = load_benchmark()
+    env = PowerEnv(power(1).power, "evaluation", 0, [0])
+    model = tiny_dt(env, d_model=32, n_layer=2, context=4)
+    rows, read = 5, 0
+    cache = model.new_cache()
+    with torch.inference_mode():
+        for slot in range(model.config.context):
+            previous = None if slot == 0 else torch.zeros(rows, dtype=torch.long)
+            model.step(cache, torch.zeros(rows), torch.zeros(rows, model.config.x_dim), slot, previous)
+            read += sum(layer.keys.element_size() * (layer.keys[:, :, : layer.length].numel()
+                                                     + layer.values[:, :, : layer.length].numel())
+                        for layer in cache)
+    assert benchmark.cache_bytes(model.config, rows) == pytest.approx(read / model.config.context, rel=1e-12)
+
+
 @pytest.mark.parametrize("rings", [4, pytest.param(18, marks=pytest.mark.slow)])
 def test_every_power_method_and_the_dt_play_a_large_network(rings):
     config = power(rings)

@@ -102,6 +102,19 @@ def test_report_figure_and_a_rerun_that_scores_nothing(scale, reproduction, tiny
     monkeypatch.setattr(study, "score_methods", lambda *args, **kw: calls.append(args) or saved["methods"])
     study.run_study("scale", "power", power_config(tiny), 0, reproduction, [2], out, "cpu", "hodt study")
     assert len(calls) == 1 and json.loads(moved.read_text())["config"] == saved["config"]
+    # a DT whose model file changed is scored again alone, the other methods kept
+    stale = "dt_finetuned_medium"
+    saved = json.loads(moved.read_text())
+    moved.write_text(json.dumps({**saved, "models": {**saved["models"], stale: "another model"}}))
+    calls.clear()
+    monkeypatch.setattr(study, "score_methods", lambda *args, **kw: calls.append(args)
+                        or {stale: {**saved["methods"][stale], "mean_ms": -1.0}})
+    study.run_study("scale", "power", power_config(tiny), 0, reproduction, [2], out, "cpu", "hodt study")
+    assert [(list(c[2]), list(c[3])) for c in calls] == [([], [stale])]
+    rescored = json.loads(moved.read_text())
+    assert rescored["models"] == saved["models"] and rescored["methods"][stale]["mean_ms"] == -1.0
+    assert {k: v for k, v in rescored["methods"].items() if k != stale} == \
+        {k: v for k, v in saved["methods"].items() if k != stale}
 
 
 @pytest.mark.slow

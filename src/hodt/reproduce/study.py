@@ -6,8 +6,9 @@ A condition is one value of one field of the scenario's config section (``power.
 config. Every method plays the same test episodes of each condition (the ``test`` seed purpose,
 ``reproduce.test_seed``, ``reproduce.test_episodes``). The trained condition is the reproduction's
 own test set, read from its test stage when that is done. Each condition is scored once into
-``OUT/conditions/<field>=<value>.json`` with the config it was scored under, so an interrupted
-study resumes where it stopped and a changed config scores again.
+``OUT/conditions/<field>=<value>.json`` with the config it was scored under and the SHA-256 of every
+DT's model file, so an interrupted study resumes where it stopped, a changed config scores again,
+and a DT whose model changed (another reproduction in the same ``--out``) is scored again alone.
 """
 
 from __future__ import annotations
@@ -176,6 +177,31 @@ def _score_condition(condition: Config, scenario: str, models: dict[str, Path], 
                              r.test_seed, r.test_episodes, "test", device, progress, label)
 
 
+def _update_condition(path: Path, value, condition: Config, scenario: str, models: dict[str, Path],
+                      digests: dict[str, str], own: dict | None, device, console: Console | None,
+                      label: str) -> None:
+    """Score what ``path`` lacks for this condition: everything when its config changed, else the DTs
+    whose model file is not the one it was scored with. ``own``: the reproduction's own test-set
+    scores (the trained condition), taken instead of scoring when there."""
+    resolved = configuration.to_dict(condition)
+    saved = json.loads(path.read_text()) if path.is_file() else {}
+    if saved.get("config") != resolved:
+        saved = {}
+    stale = [name for name in models if saved.get("models", {}).get(name) != digests[name]]
+    if saved and not stale:
+        return
+    started = time.perf_counter()
+    scored = own
+    if scored is None and saved:
+        scored = {**saved["methods"], **_score_condition(condition, scenario, {n: models[n] for n in stale},
+                                                         label, device, console, baselines=())}
+    elif scored is None:
+        scored = _score_condition(condition, scenario, models, label, device, console)
+    wall = saved.get("wall_seconds", 0.0) + time.perf_counter() - started
+    write_json({"value": value, "config": resolved, "models": digests, "methods": scored,
+                "wall_seconds": wall}, path)
+
+
 def run_study(study_name: str, scenario: str, config: Config, train_seed: int, reproduction: Path,
               values: list, out: Path, device, command: str, console: Console | None = None,
               adapted: list[Path] = ()) -> dict:
@@ -193,18 +219,13 @@ def run_study(study_name: str, scenario: str, config: Config, train_seed: int, r
     conditions = [condition_config(config, scenario, study, v) for v in values]  # validated before any work
     section_name = SCENARIOS[scenario].section
     rows = []
+    digests = {name: file_sha256(model) for name, model in models.items()}
     for value, condition in zip(values, conditions, strict=True):
         path = out / "conditions" / f"{study.field}={value}.json"
-        resolved = configuration.to_dict(condition)
-        if not path.is_file() or json.loads(path.read_text()).get("config") != resolved:
-            started = time.perf_counter()
-            scored = None
-            if value == trained:
-                scored = _trained_condition_scores(config, scenario, train_seed, reproduction)
-            label = f"{study.field}={value}"
-            scored = scored or _score_condition(condition, scenario, models, label, device, console)
-            wall = time.perf_counter() - started
-            write_json({"value": value, "config": resolved, "methods": scored, "wall_seconds": wall}, path)
+        own = _trained_condition_scores(config, scenario, train_seed, reproduction) if value == trained \
+            else None
+        _update_condition(path, value, condition, scenario, models, digests, own, device, console,
+                          f"{study.field}={value}")
         saved = json.loads(path.read_text())
         here = [run for run in runs if run.value == value]
         methods = dict(saved["methods"])

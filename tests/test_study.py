@@ -198,3 +198,18 @@ def test_an_adapted_run_must_have_moved_the_studied_field(reproduction, adapted,
     err = capsys.readouterr().err.strip()
     assert "without moving power.traffic.arrival_rate_pps" in err and len(err.splitlines()) == 1, err
     assert not out.exists()
+
+
+def test_a_cached_config_matches_as_stage_keys_compare():
+    """Fields at their neutral value (or added since, at their default) do not make scores stale."""
+    from hodt import config as configuration
+
+    condition = load_config("paper", {}, "power")
+    saved = configuration.to_dict(condition)
+    assert study._scored_under(saved, condition)
+    older = {**saved, "evaluation": {k: v for k, v in saved["evaluation"].items() if k != "batch_gib"},
+             "baselines": {k: v for k, v in saved["baselines"].items() if k != "wmmse_polish_sweeps"}}
+    assert study._scored_under(older, condition)
+    polished = load_config("paper", {"baselines.wmmse_polish_sweeps": 10}, "power")
+    assert not study._scored_under(saved, polished) and not study._scored_under(None, condition)
+    assert not study._scored_under({"power": {"rings": -1}}, condition)

@@ -7,8 +7,9 @@ config. Every method plays the same test episodes of each condition (the ``test`
 ``reproduce.test_seed``, ``reproduce.test_episodes``). The trained condition is the reproduction's
 own test set, read from its test stage when that is done. Each condition is scored once into
 ``OUT/conditions/<field>=<value>.json`` with the config it was scored under and the SHA-256 of every
-DT's model file, so an interrupted study resumes where it stopped, a changed config scores again,
-and a DT whose model changed (another reproduction in the same ``--out``) is scored again alone.
+DT's model file, so an interrupted study resumes where it stopped, a changed config scores again
+(compared as stage keys are: fields at their neutral value left out), and a DT whose model changed
+(another reproduction in the same ``--out``) is scored again alone.
 """
 
 from __future__ import annotations
@@ -143,13 +144,26 @@ def adapted_runs(config: Config, scenario: str, train_seed: int, reproduction: P
     return found
 
 
+def _scored_under(saved: dict | None, condition: Config) -> bool:
+    """Whether scores cached under the config ``saved`` (``to_dict`` output) are this condition's:
+    equal but for fields at their neutral value, as stage keys compare (``key_dict``); a field
+    added since then takes its default."""
+    if saved is None:
+        return False
+    try:
+        cached = configuration.from_dict(Config, saved)
+    except (UserError, TypeError, ValueError):
+        return False
+    return configuration.key_dict(cached) == configuration.key_dict(condition)
+
+
 def _adapted_scores(condition: Config, scenario: str, run: Adapted, out: Path, device,
                     console: Console | None) -> dict:
     """The adapted DT on the condition's test episodes, cached by its model and the config."""
     path = out / "conditions" / f"{run.name}.json"
     key = {"model_sha256": file_sha256(run.model), "config": configuration.to_dict(condition)}
     saved = json.loads(path.read_text()) if path.is_file() else {}
-    if all(saved.get(k) == v for k, v in key.items()):
+    if saved.get("model_sha256") == key["model_sha256"] and _scored_under(saved.get("config"), condition):
         return saved["scores"]
     scores = _score_condition(condition, scenario, {run.name: run.model}, run.name, device, console,
                               baselines=())[run.name]
@@ -185,7 +199,7 @@ def _update_condition(path: Path, value, condition: Config, scenario: str, model
     scores (the trained condition), taken instead of scoring when there."""
     resolved = configuration.to_dict(condition)
     saved = json.loads(path.read_text()) if path.is_file() else {}
-    if saved.get("config") != resolved:
+    if not _scored_under(saved.get("config"), condition):
         saved = {}
     stale = [name for name in models if saved.get("models", {}).get(name) != digests[name]]
     if saved and not stale:

@@ -114,13 +114,19 @@ def time_decisions(model, observations, threads: int | None) -> float:
     return total / len(observations)
 
 
+def cached_tokens(position: int) -> int:
+    """Tokens in each layer's cache after slot ``position`` of a context appended its own: R_t and
+    X_t, and a_{t-1} except at the context's first slot."""
+    return 3 * position + 2
+
+
 def slot_flops(config: DTConfig, rows: int) -> float:
     """Matmul FLOPs of one cached decision slot for ``rows`` agents, averaged over a context."""
     d, L, A = config.d_model, config.context, config.num_actions
     total = 0
     for position in range(L):
         new = 2 if position == 0 else 3
-        keys = (3 * position - 1 if position else 0) + new  # the cache after this slot's append
+        keys = cached_tokens(position)
         macs = config.x_dim * d + d * d + d + d * A  # X embedding (two layers), return, head
         for depth in range(config.n_layer):
             queries = 1 if depth == config.n_layer - 1 else new  # the top block: a_t's query only
@@ -134,7 +140,7 @@ def cache_bytes(config: DTConfig, rows: int) -> float:
     """Bytes of cached keys and values the attention reads in one decision slot for ``rows``
     agents (float32), averaged over a context."""
     d, L = config.d_model, config.context
-    keys = sum((3 * position - 1 if position else 0) + (2 if position == 0 else 3) for position in range(L))
+    keys = sum(cached_tokens(position) for position in range(L))
     return rows * config.n_layer * 2 * d * 4 * keys / L
 
 
@@ -244,11 +250,12 @@ def main() -> None:
         dense = matmul_flops(2048, 2048, 2048, repeats)
         bandwidth = copy_bandwidth(repeats)
         seconds = largest["dt_ms"][t] / 1e3
+        rate = largest["flops"] / seconds
         floor = largest["flops"] / layer + largest["cache_bytes"] / bandwidth
-        print(f"{t} thread(s), K = {largest['cells']}: DT {largest['flops'] / seconds / 1e9:.1f} GFLOP/s = "
-              f"{100 * largest['flops'] / seconds / layer:.0f}% "
+        print(f"{t} thread(s), K = {largest['cells']}: DT {rate / 1e9:.1f} GFLOP/s = "
+              f"{100 * rate / layer:.0f}% "
               f"of the matmul {3 * largest['cells']} x {m.d_model} @ {m.d_model} x {4 * m.d_model} "
-              f"({layer / 1e9:.1f} GFLOP/s), {100 * largest['flops'] / seconds / dense:.0f}% of a dense "
+              f"({layer / 1e9:.1f} GFLOP/s), {100 * rate / dense:.0f}% of a dense "
               f"2048^3 ({dense / 1e9:.1f}); cache read {largest['cache_bytes'] / 2**20:.0f} MiB per slot at "
               f"{bandwidth / 1e9:.1f} GB/s copy bandwidth; floor (FLOPs at the layer's rate + cache read) "
               f"{1e3 * floor:.1f} ms against {1e3 * seconds:.1f} measured")

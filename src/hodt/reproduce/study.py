@@ -205,11 +205,12 @@ def _update_condition(path: Path, value, condition: Config, scenario: str, model
     if saved and not stale:
         return
     started = time.perf_counter()
-    scored = own
-    if scored is None and saved:
+    if own is not None:
+        scored = own
+    elif saved:
         scored = {**saved["methods"], **_score_condition(condition, scenario, {n: models[n] for n in stale},
                                                          label, device, console, baselines=())}
-    elif scored is None:
+    else:
         scored = _score_condition(condition, scenario, models, label, device, console)
     wall = saved.get("wall_seconds", 0.0) + time.perf_counter() - started
     write_json({"value": value, "config": resolved, "models": digests, "methods": scored,

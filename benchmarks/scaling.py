@@ -5,11 +5,13 @@ default those K, ``--quick`` only 7 and 19), one episode of a real ``PowerEnv`` 
 full power) is played for L slots (one context of the DT) and timed three ways:
 
 - DT: every ``DecisionTransformerPolicy.act`` of the L slots (features, scaler, the key/value-cached
-  step for all K agents batched, argmax), replayed on the recorded observations, once per
-  ``--threads`` entry; a repeat's value is the mean over the L slots (a context's slots see 0 to
-  3 L - 1 cached tokens, so the mean is the cost per slot of a long rollout). The model is the
-  power ``ModelConfig`` (by default d_model 128, 3 blocks, 4 heads, L = 20; ``--set
-  model.d_model=64 --set model.n_layer=2`` times another size) with PyTorch's default layer
+  step for all K agents batched, argmax), replayed on the recorded observations, as the package
+  rolls out (blocks of agents on ``rollout_workers`` threads, one intra-op thread each) and with
+  all agents in one block on each ``--threads`` entry's intra-op threads; a repeat's value is the
+  mean over the L slots (a context's slots see 0 to 3 L - 1 cached tokens, so the mean is the cost
+  per slot of a long rollout). The model is the power ``ModelConfig`` (by default d_model 128, 3
+  blocks, 4 heads, L = 20; ``--set model.d_model=64 --set model.n_layer=2`` times another size)
+  with PyTorch's default layer
   initialization and a scaler fitted on the recorded observations; timings do not depend on trained
   weights;
 - WMMSE: one ``IdealWMMSE.act`` (the baselines' iterations and tolerance, quantized) on the global
@@ -47,7 +49,7 @@ from hodt.config import load, parse_assignments
 from hodt.envs.power import PowerEnv
 from hodt.figures import plt, save_figure
 from hodt.models.decision_transformer import DecisionTransformer, DTConfig
-from hodt.models.dt_policy import DecisionTransformerPolicy, rollout_threads
+from hodt.models.dt_policy import DecisionTransformerPolicy, agent_blocks, rollout_threads, rollout_workers
 
 CELLS = (7, 19, 37, 61, 127, 271, 547, 1027)
 QUICK_CELLS = (7, 19)
@@ -99,9 +101,10 @@ def record(rings: int, slots: int, overrides: dict):
 
 
 def time_decisions(model, observations, threads: int | None) -> float:
-    """Mean seconds per slot of ``policy.act`` over the recorded slots (``threads`` None: under
-    ``rollout_threads``, as the package rolls out)."""
-    policy = DecisionTransformerPolicy(model, -1e6)
+    """Mean seconds per slot of ``policy.act`` over the recorded slots (``threads`` None: as the
+    package rolls out, blocks of agents on ``rollout_workers`` threads; else all agents in one
+    block on ``threads`` intra-op threads)."""
+    policy = DecisionTransformerPolicy(model, -1e6, workers=None if threads is None else 1)
     total = 0.0
     with rollout_threads("cpu"):
         if threads is not None:
@@ -228,6 +231,10 @@ def main() -> None:
           f"{torch.get_num_threads()} threads (WMMSE, simulator), load {load_avg:.2f}, "
           f"{os.cpu_count()} CPUs; {repeats} repeats, medians; "
           f"DT d_model {m.d_model}, {m.n_layer} blocks, {m.n_head} heads, L = {m.context}")
+    workers = rollout_workers()
+    print(f"DT ms: the rollout setting, agents in blocks of at least 128 on up to {workers} worker "
+          f"thread(s) ({len(agent_blocks(max(cells), workers))} at K = {max(cells)}); "
+          f"DT nT ms: one block on n intra-op threads")
     rows = [measure(k, repeats, threads, overrides) for k in cells]
     header = " ".join(f"{'DT ' + str(t) + 'T ms':>11}" for t in threads)
     print(f"{'K':>5} {'DT ms':>8} {'µs/agent':>9} {header} {'WMMSE ms':>9} {'step ms':>8} {'GFLOP':>6} "
@@ -244,26 +251,36 @@ def main() -> None:
         print(f"per-agent cost from 127 cells up: {1e3 * min(per_agent):.1f} to "
               f"{1e3 * max(per_agent):.1f} µs, "
               f"within {100 * max(abs(v / mean - 1) for v in per_agent):.0f}% of their mean")
-    for t in threads:
+    blocks = len(agent_blocks(largest["cells"], workers))
+    for t in sorted({*threads, blocks}):
         torch.set_num_threads(t)
         layer = matmul_flops(3 * largest["cells"], m.d_model, 4 * m.d_model, 3 * repeats)
         dense = matmul_flops(2048, 2048, 2048, repeats)
         bandwidth = copy_bandwidth(repeats)
-        seconds = largest["dt_ms"][t] / 1e3
-        rate = largest["flops"] / seconds
         floor = largest["flops"] / layer + largest["cache_bytes"] / bandwidth
-        print(f"{t} thread(s), K = {largest['cells']}: DT {rate / 1e9:.1f} GFLOP/s = "
-              f"{100 * rate / layer:.0f}% "
-              f"of the matmul {3 * largest['cells']} x {m.d_model} @ {m.d_model} x {4 * m.d_model} "
-              f"({layer / 1e9:.1f} GFLOP/s), {100 * rate / dense:.0f}% of a dense "
-              f"2048^3 ({dense / 1e9:.1f}); cache read {largest['cache_bytes'] / 2**20:.0f} MiB per slot at "
-              f"{bandwidth / 1e9:.1f} GB/s copy bandwidth; floor (FLOPs at the layer's rate + cache read) "
-              f"{1e3 * floor:.1f} ms against {1e3 * seconds:.1f} measured")
+        timed = [(f"{t} thread(s)", largest["dt_ms"][t])] if t in threads else []
+        if t == blocks:
+            timed.append((f"rollout setting ({blocks} block(s), {t} core(s))", largest["dt_ms"]["package"]))
+        for label, ms in timed:
+            print_rate(label, largest, m, ms / 1e3, layer, dense, bandwidth, floor)
     figure(rows, threads, args.figure)
     print(f"wrote {args.figure}")
     value, reference = largest["dt_ms"]["package"], largest["wmmse_ms"]
     print(json.dumps({"name": f"dt_decision_ms_{largest['cells']}", "value": value, "unit": "ms",
                       "reference": reference, "ratio": reference / value}))
+
+
+def print_rate(label: str, largest: dict, m, seconds: float, layer: float, dense: float, bandwidth: float,
+               floor: float) -> None:
+    """The DT's FLOP/s at the largest K against the matmul rates and the floor on the same cores."""
+    rate = largest["flops"] / seconds
+    print(f"{label}, K = {largest['cells']}: DT {rate / 1e9:.1f} GFLOP/s = "
+          f"{100 * rate / layer:.0f}% "
+          f"of the matmul {3 * largest['cells']} x {m.d_model} @ {m.d_model} x {4 * m.d_model} "
+          f"({layer / 1e9:.1f} GFLOP/s), {100 * rate / dense:.0f}% of a dense "
+          f"2048^3 ({dense / 1e9:.1f}); cache read {largest['cache_bytes'] / 2**20:.0f} MiB per slot at "
+          f"{bandwidth / 1e9:.1f} GB/s copy bandwidth; floor (FLOPs at the layer's rate + cache read) "
+          f"{1e3 * floor:.1f} ms against {1e3 * seconds:.1f} measured")
 
 
 if __name__ == "__main__":

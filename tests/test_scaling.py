@@ -18,7 +18,8 @@ from hodt.config import load
 from hodt.envs.power import FADING_CHUNK, PowerEnv, fading_chunk, simulator_bytes
 from hodt.errors import UserError
 from hodt.models.decision_transformer import DecisionTransformer, DTConfig
-from hodt.models.dt_policy import DecisionTransformerPolicy, rollout_bytes
+from hodt.models.dt_policy import (MIN_BLOCK_ROWS, DecisionTransformerPolicy, agent_blocks, rollout_bytes,
+                                   rollout_threads, rollout_workers)
 from hodt.rollout import rollout
 
 BENCHMARK = Path(__file__).resolve().parents[1] / "benchmarks" / "scaling.py"
@@ -90,6 +91,56 @@ def test_a_rollout_that_does_not_fit_is_refused_at_its_first_slot(monkeypatch):
         DecisionTransformerPolicy(model, -1e6).act(observation)
     short_of_memory(monkeypatch, needed)
     assert DecisionTransformerPolicy(model, -1e6).act(observation).shape == (2, 7)
+
+
+def test_agent_blocks_split_rows_evenly_and_never_below_the_minimum():
+    assert agent_blocks(2 * MIN_BLOCK_ROWS - 1, 2) == [slice(0, 2 * MIN_BLOCK_ROWS - 1)]
+    assert agent_blocks(1027, 2) == [slice(0, 513), slice(513, 1027)]
+    assert agent_blocks(1027, 1) == [slice(0, 1027)]
+    assert len(agent_blocks(1027, 16)) == 1027 // MIN_BLOCK_ROWS
+    assert all(b.stop - b.start >= MIN_BLOCK_ROWS for b in agent_blocks(1027, 16))
+
+
+def test_a_rollout_splits_over_the_threads_it_replaced():
+    threads = torch.get_num_threads()
+    with rollout_threads("cpu"):
+        assert torch.get_num_threads() == 1 and rollout_workers() == threads
+        with rollout_threads("cpu"):
+            assert rollout_workers() == threads
+    assert rollout_workers() == torch.get_num_threads() == threads
+
+
+@pytest.mark.parametrize("d_model, n_layer", [(128, 3), (64, 2)])
+def test_blocks_of_agents_on_worker_threads_give_the_same_logits_as_one_batch(d_model, n_layer):
+    """At the package's model sizes and a row count that splits, every slot's logits are the same
+    bits whether the agents are stepped as one batch or as blocks on two threads."""
+    config = power(2, slots=7)
+    env = PowerEnv(config.power, "evaluation", 0, range(14))  # 266 agent rows: two blocks
+    first = env.reset()
+    model = DecisionTransformer(DTConfig(
+        num_actions=env.num_actions, own_features=first.own.shape[-1], shared_features=first.neighbors.shape[-1],
+        max_neighbors=first.neighbors.shape[-2], context=3, max_slots=64, d_model=d_model, n_layer=n_layer,
+        n_head=4, dropout=0.0))
+    generator = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        for parameter in model.parameters():
+            if parameter.ndim >= 2:
+                parameter.copy_(torch.randn(parameter.shape, generator=generator) * 0.3)
+    model.scaler.fit(first.own, first.neighbors[first.neighbor_mask], torch.tensor([-1e3]))
+    model.eval()
+    logits = {}
+    for workers in (1, 2):
+        policy = DecisionTransformerPolicy(model, -1e3, workers=workers)
+        head, logits[workers] = model.step_head, []
+        model.step_head = lambda hidden, log=logits[workers], head=head: log.append(head(hidden)) or log[-1]
+        try:
+            actions = rollout(env, policy).actions
+        finally:
+            del model.step_head
+        assert len(policy.blocks) == workers
+    assert len(logits[1]) == 7 and len(torch.unique(actions)) > 1
+    for one, two in zip(logits[1], logits[2], strict=True):
+        assert torch.equal(one, two)
 
 
 def load_benchmark():

@@ -296,6 +296,12 @@ class DecisionTransformer(nn.Module):
 
         returns (B,), x (B, x_dim), previous_action (B,) or None at a context start.
         """
+        return self.step_head(self.step_hidden(cache, returns, x, slot, previous_action))
+
+    def step_hidden(self, cache: list[LayerCache], returns, x, slot: int,
+                    previous_action=None) -> torch.Tensor:
+        """``step`` up to the last block's output at X_slot (B, d). Each row depends on its own
+        agent's inputs and cache only, so blocks of agents may be stepped separately."""
         B = x.shape[0]
         slot_embedding = self.embed_slot.weight[slot]
         r = incremental_linear(self.embed_return, returns.view(B, 1, 1)) + slot_embedding
@@ -311,7 +317,11 @@ class DecisionTransformer(nn.Module):
         last = len(self.blocks) - 1
         for depth, (block, layer_cache) in enumerate(zip(self.blocks, cache, strict=True)):
             h = block.incremental(h, layer_cache, bias, last_only=depth == last)
-        return self._actions(incremental_linear(self.head, _layer_norm(self.ln_f, h[:, -1])))
+        return h[:, -1]
+
+    def step_head(self, hidden: torch.Tensor) -> torch.Tensor:
+        """The last block's outputs (B, d) -> logits (B, A): final layer norm and action head."""
+        return self._actions(incremental_linear(self.head, _layer_norm(self.ln_f, hidden)))
 
     def _causal_bias(self, new: int, past: int, device) -> torch.Tensor:
         """(new, past + new) additive mask: 0 where a new token may attend, -inf elsewhere; built

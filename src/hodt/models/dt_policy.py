@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
+from functools import cache
 
 import torch
 
@@ -11,6 +13,13 @@ from hodt.baselines.policy import LocalPolicy
 from hodt.envs.base import Observation
 from hodt.files import check_memory
 from hodt.models.decision_transformer import DecisionTransformer, DTConfig, context_start
+
+# Intra-op thread counts that enclosing ``rollout_threads`` replaced (the outermost is the process's).
+_replaced_threads: list[int] = []
+
+# Fewest agent rows a worker steps: below this the hand-off costs more than a second core saves
+# (docs/scaling.md, "Agents in blocks").
+MIN_BLOCK_ROWS = 128
 
 
 @contextmanager
@@ -25,17 +34,42 @@ def rollout_threads(device) -> Iterator[None]:
     - other processes contending: 19 agents 3.9 ms against 12.0 ms; 38 agents 7.3 against 23.9;
       304 agents 37.5 against 55.6.
     Training batches are large enough to gain from threads (``dt_train_throughput``: 42 against
-    38 GFLOP/s), so only rollouts run under this.
+    38 GFLOP/s), so only rollouts run under this. Many agents use the other cores as blocks of
+    agents instead (``rollout_workers``, ``DecisionTransformerPolicy``).
     """
     if torch.device(device).type != "cpu":
         yield
         return
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
+    _replaced_threads.append(threads)
     try:
         yield
     finally:
+        _replaced_threads.pop()
         torch.set_num_threads(threads)
+
+
+def rollout_workers() -> int:
+    """Threads a CPU rollout may step blocks of agents on: torch's intra-op thread count, the one
+    the outermost ``rollout_threads`` replaced while inside it."""
+    return _replaced_threads[0] if _replaced_threads else torch.get_num_threads()
+
+
+def agent_blocks(rows: int, workers: int) -> list[slice]:
+    """At most ``workers`` contiguous, near-equal blocks of ``rows`` agent rows, none smaller than
+    ``MIN_BLOCK_ROWS`` (one block when ``rows`` is below twice that)."""
+    count = max(1, min(workers, rows // MIN_BLOCK_ROWS))
+    bounds = [rows * i // count for i in range(count + 1)]
+    return [slice(start, end) for start, end in zip(bounds[:-1], bounds[1:], strict=True)]
+
+
+@cache
+def _block_pool(workers: int) -> ThreadPoolExecutor:
+    """Worker threads for blocks of agents, each on one intra-op thread (torch releases the GIL
+    inside its operations, so the blocks run on separate cores)."""
+    return ThreadPoolExecutor(workers, thread_name_prefix="hodt-agents", initializer=torch.set_num_threads,
+                              initargs=(1,))
 
 
 def rollout_bytes(config: DTConfig, rows: int, use_cache: bool) -> int:
@@ -65,12 +99,18 @@ class DecisionTransformerPolicy(LocalPolicy):
     and is decremented by each agent's realized reward (paper Sec. II-B). ``use_cache`` selects the
     incremental key/value path; False recomputes the whole context every slot (the reference).
     ``greedy`` picks actions by ``decide`` with ``decoding`` and ``silence_threshold``; False samples.
+
+    On a CPU the cached step splits the E K agents into ``agent_blocks`` over ``workers`` threads
+    (None: ``rollout_workers``), each block with its own cache, and applies the action head to all
+    rows at once. A block's rows give the same bits as the whole batch's (tests/test_scaling.py), so
+    actions never depend on the number of workers.
     """
 
     def __init__(self, model: DecisionTransformer, target_return: float, greedy: bool = True,
                  use_cache: bool = True, generator: torch.Generator | None = None,
-                 decoding: str = "greedy", silence_threshold: float = 0.5):
+                 decoding: str = "greedy", silence_threshold: float = 0.5, workers: int | None = None):
         self.model = model.eval()
+        self.workers = workers
         self.target_return = float(target_return)
         self.greedy = greedy
         self.decoding, self.silence_threshold = decoding, silence_threshold
@@ -80,7 +120,8 @@ class DecisionTransformerPolicy(LocalPolicy):
 
     def _reset(self):
         self.remaining = None  # (E, K) return-to-go still to collect
-        self.cache = None
+        self.cache = None  # one per block of agents
+        self.blocks: list[slice] = [slice(None)]
         self.previous_action = None
         self.history: dict[str, list] = {"returns": [], "x": [], "actions": []}
 
@@ -99,6 +140,8 @@ class DecisionTransformerPolicy(LocalPolicy):
             check_memory(rollout_bytes(self.model.config, E * K, self.use_cache),
                          f"the decision transformer's rollout of {E} x {K} agents", "use fewer episodes")
             self.remaining = torch.full((E, K), self.target_return, dtype=torch.float64, device=device)
+            if device.type == "cpu":
+                self.blocks = agent_blocks(E * K, self.workers or rollout_workers())
         model = self.model
         x = model.scaler(observation.own, observation.neighbors, observation.neighbor_mask).reshape(E * K, -1)
         returns = model.scaler.returns(self.remaining).reshape(E * K)
@@ -106,9 +149,9 @@ class DecisionTransformerPolicy(LocalPolicy):
         restart = slot == context_start(slot, model.config.context)
         if self.use_cache:
             if restart:
-                self.cache = model.new_cache()
+                self.cache = [model.new_cache() for _ in self.blocks]
             previous = None if restart else self.previous_action
-            logits = model.step(self.cache, returns, x, slot, previous)
+            logits = self._step(returns, x, slot, previous)
         else:
             if restart:
                 self.history = {"returns": [], "x": [], "actions": []}
@@ -128,6 +171,20 @@ class DecisionTransformerPolicy(LocalPolicy):
         if not self.use_cache:
             self.history["actions"][-1] = action
         return action.reshape(E, K)
+
+    def _step(self, returns, x, slot: int, previous) -> torch.Tensor:
+        """The cached step of every block of agents, then the head over all rows (whose narrow
+        matmul may round differently for fewer rows)."""
+        def block(cache, rows):
+            with torch.inference_mode():  # a per-thread mode: the worker needs its own
+                return self.model.step_hidden(cache, returns[rows], x[rows], slot,
+                                              None if previous is None else previous[rows])
+
+        if len(self.blocks) == 1:
+            hidden = block(self.cache[0], self.blocks[0])
+        else:
+            hidden = torch.cat(list(_block_pool(len(self.blocks)).map(block, self.cache, self.blocks)))
+        return self.model.step_head(hidden)
 
     def played(self, actions: torch.Tensor) -> None:
         """The actions (E, K) actually played this slot, when a wrapper (exploration) replaced some:

@@ -40,6 +40,7 @@ import json
 import os
 import statistics
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import torch
@@ -171,6 +172,22 @@ def matmul_flops(m: int, k: int, n: int, repeats: int) -> float:
     return 2 * m * k * n / statistics.median(times)
 
 
+def block_matmul_flops(blocks: list[slice], k: int, n: int, repeats: int) -> float:
+    """FLOP/s of one matmul per block of rows (``blocks``' sizes x k @ k x n), all at once, one
+    thread each: the rate the rollout setting's widest layer can reach on those cores."""
+    operands = [(torch.randn(b.stop - b.start, k), torch.randn(k, n)) for b in blocks]
+    outputs = [torch.empty(a.shape[0], n) for a, _ in operands]
+    with ThreadPoolExecutor(len(blocks), initializer=torch.set_num_threads, initargs=(1,)) as pool:
+        def run(i):
+            for _ in range(repeats):
+                torch.mm(*operands[i], out=outputs[i])
+        list(pool.map(run, range(len(blocks))))
+        started = time.perf_counter()
+        list(pool.map(run, range(len(blocks))))
+        seconds = time.perf_counter() - started
+    return 2 * repeats * sum(a.shape[0] for a, _ in operands) * k * n / seconds
+
+
 def measure(cells: int, repeats: int, threads: list[int], overrides: dict) -> dict:
     context = load(overrides=overrides).model.context
     config, env, observations, _ = record(rings_of(cells), context, overrides)
@@ -251,18 +268,19 @@ def main() -> None:
         print(f"per-agent cost from 127 cells up: {1e3 * min(per_agent):.1f} to "
               f"{1e3 * max(per_agent):.1f} µs, "
               f"within {100 * max(abs(v / mean - 1) for v in per_agent):.0f}% of their mean")
-    blocks = len(agent_blocks(largest["cells"], workers))
-    for t in sorted({*threads, blocks}):
+    blocks = agent_blocks(largest["cells"], workers)
+    for t in sorted({*threads, len(blocks)}):
         torch.set_num_threads(t)
         layer = matmul_flops(3 * largest["cells"], m.d_model, 4 * m.d_model, 3 * repeats)
         dense = matmul_flops(2048, 2048, 2048, repeats)
         bandwidth = copy_bandwidth(repeats)
-        floor = largest["flops"] / layer + largest["cache_bytes"] / bandwidth
-        timed = [(f"{t} thread(s)", largest["dt_ms"][t])] if t in threads else []
-        if t == blocks:
-            timed.append((f"rollout setting ({blocks} block(s), {t} core(s))", largest["dt_ms"]["package"]))
-        for label, ms in timed:
-            print_rate(label, largest, m, ms / 1e3, layer, dense, bandwidth, floor)
+        if t in threads:
+            print_rate(f"{t} thread(s)", largest, m, largest["dt_ms"][t] / 1e3, layer, dense, bandwidth)
+        if t == len(blocks):
+            tokens = [slice(3 * b.start, 3 * b.stop) for b in blocks]  # each block's 3 new tokens per agent
+            layer = block_matmul_flops(tokens, m.d_model, 4 * m.d_model, 3 * repeats)
+            print_rate(f"rollout setting ({t} block(s) on {t} core(s))", largest, m,
+                       largest["dt_ms"]["package"] / 1e3, layer, dense, bandwidth)
     figure(rows, threads, args.figure)
     print(f"wrote {args.figure}")
     value, reference = largest["dt_ms"]["package"], largest["wmmse_ms"]
@@ -270,10 +288,12 @@ def main() -> None:
                       "reference": reference, "ratio": reference / value}))
 
 
-def print_rate(label: str, largest: dict, m, seconds: float, layer: float, dense: float, bandwidth: float,
-               floor: float) -> None:
-    """The DT's FLOP/s at the largest K against the matmul rates and the floor on the same cores."""
+def print_rate(label: str, largest: dict, m, seconds: float, layer: float, dense: float,
+               bandwidth: float) -> None:
+    """The DT's FLOP/s at the largest K against the matmul rates on the same cores, and the floor:
+    its FLOPs at the widest layer's rate plus the cache read at the copy bandwidth."""
     rate = largest["flops"] / seconds
+    floor = largest["flops"] / layer + largest["cache_bytes"] / bandwidth
     print(f"{label}, K = {largest['cells']}: DT {rate / 1e9:.1f} GFLOP/s = "
           f"{100 * rate / layer:.0f}% "
           f"of the matmul {3 * largest['cells']} x {m.d_model} @ {m.d_model} x {4 * m.d_model} "

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
@@ -65,9 +66,10 @@ def agent_blocks(rows: int, workers: int) -> list[slice]:
 
 
 @cache
-def _block_pool(workers: int) -> ThreadPoolExecutor:
+def _block_pool(workers: int, process: int) -> ThreadPoolExecutor:
     """Worker threads for blocks of agents, each on one intra-op thread (torch releases the GIL
-    inside its operations, so the blocks run on separate cores)."""
+    inside its operations, so the blocks run on separate cores); one pool per ``process`` id, as a
+    forked child inherits the pool but not its threads."""
     return ThreadPoolExecutor(workers, thread_name_prefix="hodt-agents", initializer=torch.set_num_threads,
                               initargs=(1,))
 
@@ -183,7 +185,8 @@ class DecisionTransformerPolicy(LocalPolicy):
         if len(self.blocks) == 1:
             hidden = block(self.cache[0], self.blocks[0])
         else:
-            hidden = torch.cat(list(_block_pool(len(self.blocks)).map(block, self.cache, self.blocks)))
+            pool = _block_pool(len(self.blocks), os.getpid())
+            hidden = torch.cat(list(pool.map(block, self.cache, self.blocks)))
         return self.model.step_head(hidden)
 
     def played(self, actions: torch.Tensor) -> None:

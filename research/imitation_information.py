@@ -51,19 +51,20 @@ def log_gain(gain: torch.Tensor) -> torch.Tensor:
 
 
 def privileged(env: PowerEnv, inputs: str) -> torch.Tensor:
-    """This slot's extra inputs (E, K, n) for ``inputs`` (none for ``local``), unscaled."""
+    """This slot's extra inputs (E, K, n) for ``inputs`` (none for ``local``), unscaled; NaN in a
+    padded neighbor's place."""
     E, K = env.backlog.shape
     gain = env.gain.float()  # (E, K, K): transmitter j -> receiver k
     if inputs == "local":
         return gain.new_zeros(E, K, 0)
     if inputs == "cross":
         index = env.neighbor_index.clamp(min=0)  # (E, K, N)
-        mask = env.neighbor_mask.float()
+        padded = ~env.neighbor_mask
         rows = torch.arange(K).view(1, K, 1).expand_as(index)
         episodes = torch.arange(E).view(E, 1, 1).expand_as(index)
-        incoming = log_gain(gain[episodes, index, rows]) * mask  # neighbor's transmitter -> my receiver
-        outgoing = log_gain(gain[episodes, rows, index]) * mask  # my transmitter -> neighbor's receiver
-        return torch.cat([incoming, outgoing], dim=-1)
+        incoming = log_gain(gain[episodes, index, rows])  # a neighbor's transmitter -> my receiver
+        outgoing = log_gain(gain[episodes, rows, index])  # my transmitter -> a neighbor's receiver
+        return torch.cat([incoming, outgoing], dim=-1).masked_fill(padded.repeat(1, 1, 2), float("nan"))
     incoming = log_gain(gain.transpose(1, 2))  # [e, k, j] = gain j -> k
     outgoing = log_gain(gain)  # [e, k, j] = gain k -> j
     backlogs = torch.log1p(env.backlog.float() / env.traffic.packet_bits).unsqueeze(1).expand(E, K, K)
@@ -106,8 +107,9 @@ class Inputs:
         self.name = name
         self.scaler = FeatureScaler(train["own"].shape[-1], train["neighbors"].shape[-1])
         self.scaler.fit(train["own"], train["neighbors"][train["mask"]], torch.tensor([1.0]))
-        extra = self.extra(train).flatten(0, -2)
-        self.mean, self.std = (extra.mean(0), extra.std(0).clamp(min=1e-6)) if extra.shape[-1] else (0.0, 1.0)
+        extra = self.extra(train).flatten(0, -2)  # statistics over real entries only
+        self.mean = extra.nanmean(0).nan_to_num(0.0)
+        self.std = (extra - self.mean).square().nanmean(0).sqrt().nan_to_num(1.0).clamp(min=1e-3)
 
     def extra(self, slots: dict) -> torch.Tensor:
         if self.name == "local":
@@ -116,7 +118,8 @@ class Inputs:
 
     def __call__(self, slots: dict) -> torch.Tensor:
         x = self.scaler(slots["own"], slots["neighbors"], slots["mask"])
-        return torch.cat([x, (self.extra(slots) - self.mean) / self.std], dim=-1)
+        extra = ((self.extra(slots) - self.mean) / self.std).nan_to_num(0.0)  # padded: 0, the mean
+        return torch.cat([x, extra], dim=-1)
 
 
 def train_imitator(x: torch.Tensor, y: torch.Tensor, num_actions: int, epochs: int, seed: int) -> nn.Module:

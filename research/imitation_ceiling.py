@@ -15,7 +15,15 @@ own episodes, once per input set, and then plays the common evaluation episode g
 WMMSE, the previous slot's for delayed WMMSE. If the ``global`` imitator stays far from its
 teacher, the gap is imitation error, not missing information.
 
+Each imitator is scored teacher-forced on 4 further dataset-purpose episodes (accuracy, and on the
+queued agent-slots the measures of ``hodt.evaluate.imitation``), then plays the common evaluation
+episode greedily, or the episodes ``--eval-seed``/``--eval-episodes`` name (``--eval-seed 100
+--eval-episodes 8``: the development episodes), also with hierarchical decoding at each
+``--thresholds`` tau. ``--set`` changes the config, e.g. the teacher
+(``baselines.wmmse_polish_sweeps=10``).
+
 Run:  uv run python research/imitation_ceiling.py --teacher wmmse [--episodes 16 --steps 6000]
+          [--eval-seed 100 --eval-episodes 8 --thresholds 0.5 0.6] [--set FIELD=VALUE ...]
 The last line printed is one JSON object with every number of the table.
 """
 
@@ -30,8 +38,11 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from hodt.baselines.policy import act
+from hodt.config import parse_assignments
 from hodt.evaluate.delays import delay_stats
+from hodt.evaluate.imitation import imitation_metrics
 from hodt.models.decision_transformer import FeatureScaler
+from hodt.models.dt_policy import decide as decide_actions
 from hodt.scenarios import SCENARIOS, load_config
 
 INPUTS = ("local", "history", "neighbors", "global")
@@ -66,7 +77,8 @@ def global_features(env, gain: torch.Tensor) -> torch.Tensor:
 
 def play(config, teacher: str, purpose: str, seed: int, episodes: int, decide=None):
     """One batched episode; the teacher acts unless ``decide(observation, extras)`` is given.
-    Returns the environment and, per slot, (observation, extra features, the teacher's action)."""
+    Returns the environment and, per slot, (observation, extra features, the teacher's action,
+    which agents have packets queued)."""
     scenario = SCENARIOS["power"]
     env = scenario.make_env(config, purpose, seed, range(episodes), "cpu")
     teacher_policy = scenario.make_policy(teacher, env, config, seed)
@@ -75,7 +87,7 @@ def play(config, teacher: str, purpose: str, seed: int, episodes: int, decide=No
         gain = teacher_gain(env, teacher)
         extras = (neighbor_features(env, gain), global_features(env, gain))
         target = act(teacher_policy, env, observation)
-        record.append((observation, extras, target))
+        record.append((observation, extras, target, env.backlog > 0))
         action = target if decide is None else decide(observation, extras)
         step = env.step(action)
         observation, done = step.observation, step.done
@@ -101,11 +113,12 @@ class Inputs:
         return x
 
 
-def tensors(record, inputs: Inputs) -> tuple[torch.Tensor, torch.Tensor]:
+def tensors(record, inputs: Inputs) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     inputs.previous = None
-    x = torch.stack([inputs(observation, extras) for observation, extras, _ in record], dim=1)
-    y = torch.stack([target for *_, target in record], dim=1)
-    return x.reshape(-1, x.shape[-1]), y.reshape(-1)
+    x = torch.stack([inputs(observation, extras) for observation, extras, *_ in record], dim=1)
+    y = torch.stack([target for *_, target, _ in record], dim=1)
+    queued = torch.stack([queued for *_, queued in record], dim=1)
+    return x.reshape(-1, x.shape[-1]), y.reshape(-1), queued.reshape(-1)
 
 
 def main() -> None:
@@ -114,12 +127,18 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=16, help="teacher episodes to learn from")
     parser.add_argument("--steps", type=int, default=6000, help="AdamW steps of batch 512")
     parser.add_argument("--inputs", default=",".join(INPUTS), help="input sets, comma-separated")
+    parser.add_argument("--eval-seed", type=int, help="evaluation seed (default: the common episode's)")
+    parser.add_argument("--eval-episodes", type=int, default=1, help="evaluation episodes played")
+    parser.add_argument("--thresholds", type=float, nargs="*", default=[],
+                        help="also play hierarchical decoding at each tau")
+    parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="config override")
     args = parser.parse_args()
     kinds = args.inputs.split(",")
     if any(kind not in INPUTS for kind in kinds) or min(args.episodes, args.steps) < 1:
         raise SystemExit(f"--inputs must be among {', '.join(INPUTS)}; --episodes, --steps >= 1")
     torch.manual_seed(0)
-    config = load_config("paper", scenario="power")
+    config = load_config("paper", parse_assignments(args.set), scenario="power")
+    eval_seed = config.evaluation.seed if args.eval_seed is None else args.eval_seed
     started = time.perf_counter()
     _, train = play(config, args.teacher, "dataset", TRAIN_SEED, args.episodes)
     _, test = play(config, args.teacher, "dataset", TEST_SEED, 4)
@@ -129,12 +148,15 @@ def main() -> None:
     mask = torch.stack([observation.neighbor_mask for observation, *_ in train])
     scaler = FeatureScaler(own.shape[-1], neighbors.shape[-1])
     scaler.fit(own, neighbors[mask], torch.ones(1))
-    teacher_env, _ = play(config, args.teacher, "evaluation", config.evaluation.seed, 1)
-    results = {"teacher": args.teacher, "teacher_mean_ms": delay_stats(teacher_env.delays())["mean_ms"]}
+    teacher_env, _ = play(config, args.teacher, "evaluation", eval_seed, args.eval_episodes)
+    results = {"teacher": args.teacher, "overrides": args.set, "eval_seed": eval_seed,
+               "eval_episodes": args.eval_episodes,
+               "teacher_mean_ms": delay_stats(teacher_env.delays())["mean_ms"]}
+    decodings = [("greedy", 0.5)] + [("hierarchical", tau) for tau in args.thresholds]
 
     for kind in kinds:
-        x_train, y_train = tensors(train, Inputs(kind, scaler))
-        x_test, y_test = tensors(test, Inputs(kind, scaler))
+        x_train, y_train, _ = tensors(train, Inputs(kind, scaler))
+        x_test, y_test, queued_test = tensors(test, Inputs(kind, scaler))
         net = nn.Sequential(nn.Linear(x_train.shape[-1], 256), nn.GELU(), nn.Linear(256, 256), nn.GELU(),
                             nn.Linear(256, teacher_env.num_actions))
         optimizer = torch.optim.AdamW(net.parameters(), lr=1e-3)
@@ -155,20 +177,27 @@ def main() -> None:
                    "test_ce": F.cross_entropy(logits, y_test).item(),
                    "test_accuracy": 1.0 - wrong.double().mean().item(),
                    "errors_transmit_vs_silent": (silence.sum() / wrong.sum().clamp(min=1)).item(),
-                   "teacher_silent": (y_test == 0).double().mean().item()}
-            live_inputs = Inputs(kind, scaler)
+                   "teacher_silent": (y_test == 0).double().mean().item(),
+                   "queued": imitation_metrics(predicted, y_test, queued_test)}
+            for decoding, tau in decodings:
+                live_inputs = Inputs(kind, scaler)
 
-            def decide(observation, extras, net=net, inputs=live_inputs):
-                return net(inputs(observation, extras)).argmax(-1)
+                def decide(observation, extras, net=net, inputs=live_inputs, decoding=decoding, tau=tau):
+                    return decide_actions(net(inputs(observation, extras)), decoding, tau)
 
-            env, _ = play(config, args.teacher, "evaluation", config.evaluation.seed, 1, decide)
-        row["eval_mean_ms"] = delay_stats(env.delays())["mean_ms"]
+                env, _ = play(config, args.teacher, "evaluation", eval_seed, args.eval_episodes, decide)
+                key = "eval_mean_ms" if decoding == "greedy" else f"eval_mean_ms_tau_{tau}"
+                row[key] = delay_stats(env.delays())["mean_ms"]
         results[kind] = row
         silent_share = 100 * row["errors_transmit_vs_silent"]
+        queued = row["queued"]
+        plays = ", ".join(f"{key.removeprefix('eval_mean_ms').removeprefix('_') or 'greedy'} {ms:.1f}"
+                          for key, ms in row.items() if key.startswith("eval_mean_ms"))
         print(f"{kind:9s} train CE {row['train_ce']:.3f}  test CE {row['test_ce']:.3f}  accuracy "
-              f"{100 * row['test_accuracy']:.1f}%  (transmit-vs-silent {silent_share:.0f}% of errors)  "
-              f"common episode {row['eval_mean_ms']:.1f} ms (teacher {results['teacher_mean_ms']:.1f})",
-              flush=True)
+              f"{100 * row['test_accuracy']:.1f}%  (transmit-vs-silent {silent_share:.0f}% of errors); "
+              f"queued: accuracy {queued['queued_accuracy']:.1%}, silent/transmit errors "
+              f"{queued['silent_when_teacher_transmits']:.1%}/{queued['transmit_when_teacher_silent']:.1%}; "
+              f"played: {plays} ms (teacher {results['teacher_mean_ms']:.1f})", flush=True)
     print(json.dumps(results))
 
 

@@ -18,8 +18,14 @@ from hodt.config import load
 from hodt.envs.power import FADING_CHUNK, PowerEnv, fading_chunk, simulator_bytes
 from hodt.errors import UserError
 from hodt.models.decision_transformer import DecisionTransformer, DTConfig
-from hodt.models.dt_policy import (MIN_BLOCK_ROWS, DecisionTransformerPolicy, agent_blocks, rollout_bytes,
-                                   rollout_threads, rollout_workers)
+from hodt.models.dt_policy import (
+    MIN_BLOCK_ROWS,
+    DecisionTransformerPolicy,
+    agent_blocks,
+    rollout_bytes,
+    rollout_threads,
+    rollout_workers,
+)
 from hodt.rollout import rollout
 
 BENCHMARK = Path(__file__).resolve().parents[1] / "benchmarks" / "scaling.py"
@@ -118,9 +124,9 @@ def test_blocks_of_agents_on_worker_threads_give_the_same_logits_as_one_batch(d_
     env = PowerEnv(config.power, "evaluation", 0, range(14))  # 266 agent rows: two blocks
     first = env.reset()
     model = DecisionTransformer(DTConfig(
-        num_actions=env.num_actions, own_features=first.own.shape[-1], shared_features=first.neighbors.shape[-1],
-        max_neighbors=first.neighbors.shape[-2], context=3, max_slots=64, d_model=d_model, n_layer=n_layer,
-        n_head=4, dropout=0.0))
+        num_actions=env.num_actions, own_features=first.own.shape[-1],
+        shared_features=first.neighbors.shape[-1], max_neighbors=first.neighbors.shape[-2], context=3,
+        max_slots=64, d_model=d_model, n_layer=n_layer, n_head=4, dropout=0.0))
     generator = torch.Generator().manual_seed(0)
     with torch.no_grad():
         for parameter in model.parameters():

@@ -213,7 +213,7 @@ def figure(rows: list[dict], threads: list[int], path: Path) -> None:
     cells = [r["cells"] for r in rows]
     fig, (ax, per_agent) = plt.subplots(1, 2, figsize=(11, 4.4))
     for t in ["package", *threads]:
-        label = "DT, rollout setting" if t == "package" else f"DT, {t} thread(s)"
+        label = "DT, rollout setting (blocks)" if t == "package" else f"DT, one block, {t} thread(s)"
         ax.loglog(cells, [r["dt_ms"][t] for r in rows], "o-", label=label)
         per_agent.semilogx(cells, [1e3 * r["dt_ms"][t] / r["cells"] for r in rows], "o-", label=label)
     ax.loglog(cells, [r["wmmse_ms"] for r in rows], "s--", label="ideal WMMSE solve")
@@ -262,12 +262,14 @@ def main() -> None:
         print(f"{r['cells']:>5} {dt:>8.2f} {1e3 * dt / r['cells']:>9.1f} {others} {r['wmmse_ms']:>9.1f} "
               f"{r['step_ms']:>8.2f} {r['flops'] / 1e9:>6.3f} {r['flops'] / dt / 1e6:>8.1f}")
     largest = rows[-1]
-    per_agent = [r["dt_ms"]["package"] / r["cells"] for r in rows if r["cells"] >= 127]
-    if per_agent:
-        mean = statistics.fmean(per_agent)
-        print(f"per-agent cost from 127 cells up: {1e3 * min(per_agent):.1f} to "
-              f"{1e3 * max(per_agent):.1f} µs, "
-              f"within {100 * max(abs(v / mean - 1) for v in per_agent):.0f}% of their mean")
+    for t in ["package", *threads]:
+        per_agent = [r["dt_ms"][t] / r["cells"] for r in rows if r["cells"] >= 127]
+        if per_agent:
+            mean = statistics.fmean(per_agent)
+            setting = "rollout setting" if t == "package" else f"one block, {t} thread(s)"
+            print(f"per-agent cost from 127 cells up, {setting}: {1e3 * min(per_agent):.1f} to "
+                  f"{1e3 * max(per_agent):.1f} µs, "
+                  f"within {100 * max(abs(v / mean - 1) for v in per_agent):.0f}% of their mean")
     blocks = agent_blocks(largest["cells"], workers)
     for t in sorted({*threads, len(blocks)}):
         torch.set_num_threads(t)

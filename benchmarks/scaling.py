@@ -50,7 +50,13 @@ from hodt.config import load, parse_assignments
 from hodt.envs.power import PowerEnv
 from hodt.figures import plt, save_figure
 from hodt.models.decision_transformer import DecisionTransformer, DTConfig
-from hodt.models.dt_policy import DecisionTransformerPolicy, agent_blocks, rollout_threads, rollout_workers
+from hodt.models.dt_policy import (
+    MIN_BLOCK_ROWS,
+    DecisionTransformerPolicy,
+    agent_blocks,
+    rollout_threads,
+    rollout_workers,
+)
 
 CELLS = (7, 19, 37, 61, 127, 271, 547, 1027)
 QUICK_CELLS = (7, 19)
@@ -249,8 +255,8 @@ def main() -> None:
           f"{os.cpu_count()} CPUs; {repeats} repeats, medians; "
           f"DT d_model {m.d_model}, {m.n_layer} blocks, {m.n_head} heads, L = {m.context}")
     workers = rollout_workers()
-    print(f"DT ms: the rollout setting, agents in blocks of at least 128 on up to {workers} worker "
-          f"thread(s) ({len(agent_blocks(max(cells), workers))} at K = {max(cells)}); "
+    print(f"DT ms: the rollout setting, agents in blocks of at least {MIN_BLOCK_ROWS} on up to {workers} "
+          f"worker thread(s) ({len(agent_blocks(max(cells), workers))} at K = {max(cells)}); "
           f"DT nT ms: one block on n intra-op threads")
     rows = [measure(k, repeats, threads, overrides) for k in cells]
     header = " ".join(f"{'DT ' + str(t) + 'T ms':>11}" for t in threads)

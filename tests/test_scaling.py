@@ -108,12 +108,16 @@ def test_agent_blocks_split_rows_evenly_and_never_below_the_minimum():
 
 
 def test_a_rollout_splits_over_the_threads_it_replaced():
-    threads = torch.get_num_threads()
-    with rollout_threads("cpu"):
-        assert torch.get_num_threads() == 1 and rollout_workers() == threads
+    before = torch.get_num_threads()
+    torch.set_num_threads(3)  # not 1, so that the count replaced and the one set differ
+    try:
         with rollout_threads("cpu"):
-            assert rollout_workers() == threads
-    assert rollout_workers() == torch.get_num_threads() == threads
+            assert torch.get_num_threads() == 1 and rollout_workers() == 3
+            with rollout_threads("cpu"):
+                assert rollout_workers() == 3
+        assert rollout_workers() == torch.get_num_threads() == 3
+    finally:
+        torch.set_num_threads(before)
 
 
 @pytest.mark.parametrize("d_model, n_layer", [(128, 3), (64, 2)])

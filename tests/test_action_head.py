@@ -163,6 +163,24 @@ def test_sampler_marks_empty_queues_and_the_mask_changes_the_loss(power_data, ti
     assert losses[True] != losses[False]
 
 
+def test_a_perturbed_teachers_labels_are_imitated_with_the_played_actions_in_the_context(tiny_config):
+    config = tiny_config()
+    dataset = collect(config, SCENARIOS["power"], "wmmse", 2, 0, "cpu", action_noise=0.5)
+    trainer = Pretrainer(build_model(config, dataset), config)
+    sampler = WindowSampler(trainer.model, dataset, "cpu")
+    N, T, K = dataset.shape
+    assert torch.equal(sampler.targets, torch.from_numpy(dataset.labels.astype("int64")).permute(0, 2, 1).reshape(N * K, T))
+    state = trainer.generator.get_state()
+    returns, x, actions, targets, slots, _ = sampler.sample(config.pretrain.batch_size, trainer.generator)
+    trainer.generator.set_state(state)
+    assert not torch.equal(actions, targets)
+    with torch.no_grad():
+        logits = trainer.model(returns, x, actions, slots)
+    loss = trainer.step(sampler)
+    assert loss == pytest.approx(float(imitation_loss(logits, targets)), rel=1e-6)
+    assert loss != pytest.approx(float(imitation_loss(logits, actions)), rel=1e-3)
+
+
 # --- decoding ----------------------------------------------------------------------------------------
 
 
@@ -209,8 +227,8 @@ def test_dataset_imitation_covers_the_first_episodes_in_context_blocks(power_dat
     sampler = WindowSampler(model, dataset, "cpu")
     N, T, K = dataset.shape
     blocks = list(sampler.blocks(1))
-    assert sum(block[3].shape[1] for block in blocks) == T
-    assert all(block[3].shape[0] == K and block[3][0, 0] % config.model.context == 0 for block in blocks)
+    assert sum(block[4].shape[1] for block in blocks) == T
+    assert all(block[4].shape[0] == K and block[4][0, 0] % config.model.context == 0 for block in blocks)
     model.train()
     m = dataset_imitation(model, sampler, config)
     assert model.training

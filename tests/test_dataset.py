@@ -7,6 +7,7 @@ import dataclasses
 import h5py
 import numpy as np
 import pytest
+import torch
 
 from hodt.baselines.policy import act
 from hodt.cli import main
@@ -289,3 +290,69 @@ def test_missing_or_corrupt_attribute_is_a_user_error(power_file, tmp_path, attr
         else:
             f.attrs[attribute] = value
     assert_one_line_user_error(path, str(path))
+
+
+# --- a perturbed teacher --------------------------------------------------------------------------------
+
+NOISE = 0.4
+
+
+@pytest.fixture(scope="module")
+def perturbed():
+    config = tiny_config()
+    return config, collect(config, SCENARIOS["power"], "itlinq", EPISODES, SEED, "cpu", action_noise=NOISE)
+
+
+def test_perturbed_labels_are_the_teachers_choice_on_the_states_the_played_actions_reach(perturbed):
+    config, d = perturbed
+    spec = SCENARIOS["power"]
+    env = spec.make_env(config, "dataset", SEED, range(EPISODES), "cpu")
+    teacher = spec.make_policy("itlinq", env, config, SEED)
+    observation = env.reset()
+    for t in range(SLOTS):
+        np.testing.assert_array_equal(d.own[:, t], observation.own.float().numpy())
+        np.testing.assert_array_equal(d.labels[:, t], act(teacher, env, observation).numpy())
+        step = env.step(torch.from_numpy(d.actions[:, t].astype(np.int64)))
+        np.testing.assert_array_equal(d.rewards[:, t], step.reward.numpy())
+        observation = step.observation
+    assert d.action_noise == NOISE and d.targets is d.labels
+
+
+def test_perturbation_touches_queued_slots_only_at_its_rate(perturbed):
+    _, d = perturbed
+    changed, queued = d.actions != d.labels, d.queued()
+    assert not changed[~queued].any()
+    # a uniform draw over A actions keeps the teacher's with probability 1/A
+    expected = NOISE * (1 - 1 / d.num_actions)
+    assert abs(changed[queued].mean() - expected) < 0.1, changed[queued].mean()
+    plain = collect(tiny_config(), SCENARIOS["power"], "itlinq", EPISODES, SEED, "cpu")
+    assert plain.labels is None and plain.targets is plain.actions and plain.action_noise == 0.0
+    np.testing.assert_array_equal(d.labels[:, 0], plain.actions[:, 0])  # same state, same choice
+    assert not np.array_equal(d.own, plain.own)
+
+
+def test_perturbed_round_trip_and_an_edited_label_fails_the_checksum(perturbed, tmp_path):
+    _, d = perturbed
+    path = tmp_path / "p.h5"
+    save(d, path)
+    back = load(path, scenario="power")
+    np.testing.assert_array_equal(back.labels, d.labels)
+    assert back.action_noise == NOISE and back.checksum == d.checksum
+    with h5py.File(path, "r+") as f:
+        f["labels"][0, 0, 0] = (f["labels"][0, 0, 0] + 1) % d.num_actions
+    assert_one_line_user_error(path, "checksum")
+
+
+def test_an_unperturbed_file_has_no_labels(power_file):
+    with h5py.File(power_file, "r") as f:
+        assert "labels" not in f and "action_noise" not in f.attrs
+    assert load(power_file).labels is None
+
+
+def test_collect_rejects_action_noise_out_of_range(capsys, tmp_path):
+    out = tmp_path / "d.h5"
+    code = main(["collect", "power", "--policy", "itlinq", "--episodes", "1", "--out", str(out),
+                 "--action-noise", "1.5", *TINY])
+    captured = capsys.readouterr()
+    assert code == 2 and len(captured.err.splitlines()) == 1 and "action noise" in captured.err
+    assert not list(tmp_path.iterdir())

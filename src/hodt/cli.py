@@ -212,6 +212,8 @@ def collect(
     out: Annotated[Path, typer.Option(help="HDF5 file to write")],
     slots: Annotated[int | None, typer.Option(help="slots per episode")] = None,
     dataset_seed: Annotated[int, typer.Option(help="dataset seed (streams disjoint from evaluation)")] = 0,
+    action_noise: Annotated[float, typer.Option(
+        help="share of queued agent-slots played at random, the policy's own choice kept as the label")] = 0.0,
     device: Device = "cpu",
     force: Annotated[bool, typer.Option(help="replace an existing dataset at --out")] = False,
     preset: Preset = "quick",
@@ -239,6 +241,7 @@ def collect(
             dataset_seed,
             torch_device,
             on_slot=lambda slot: progress.update(task, completed=slot),
+            action_noise=action_noise,
         )
     save(dataset, out)
     returns = dataset.episode_returns

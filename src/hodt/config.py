@@ -245,6 +245,10 @@ class ReproduceConfig:
     expert_policy: str = param("", "behavior policy of the expert dataset (empty: the scenario's)")
     medium_policy: str = param("", "behavior policy of the medium dataset (empty: the scenario's)")
     dataset_episodes: int = param(0, "episodes per dataset (0: the scenario's)", low=0)
+    dataset_action_noise: float = param(0.0, "epsilon: share of queued agent-slots on which the behavior "
+                                        "policy plays a uniformly random action while its own choice is "
+                                        "recorded as the label (0: none, the paper's datasets)",
+                                        low=0.0, high=1.0, neutral=0.0)
     # Here, not in ``evaluation``: they feed no training stage, so changing them reruns only this
     # scoring; why one common episode is not enough: docs/model.md.
     held_out_seed: int = param(100, "evaluation seed of the report's further held-out episodes", low=0)

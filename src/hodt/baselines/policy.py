@@ -46,8 +46,40 @@ class UniformRandom(LocalPolicy):
         return self.draws.next()
 
 
+class NoisyTeacher:
+    """A teacher whose played actions are perturbed while its own choices are kept as labels.
+
+    On each agent-slot with packets queued, with probability ``epsilon`` the action played is
+    drawn uniformly from all actions (the teacher's included); ``labels`` collects what the teacher
+    chose on every slot. Recording a dataset this way puts states off the teacher's own path, with
+    the teacher's decision on each, into the data (docs/pretraining-results.md, perturbed teacher).
+    Draws come from the episode's ``action-noise`` stream, so they do not depend on the batch.
+    """
+
+    def __init__(self, teacher, env, epsilon: float, seed: int = 0):
+        self.teacher, self.epsilon, self.num_actions = teacher, epsilon, env.num_actions
+        self.labels: list[torch.Tensor] = []
+        shape = (ACTION_CHUNK, env.num_agents)
+
+        def draw(generator, _chunk):
+            return torch.rand(shape, generator=generator, dtype=torch.float64)
+
+        gens = generators("dataset", seed, env.episode_ids, "action-noise")
+        self.draws = ChunkedDraws(gens, draw, ACTION_CHUNK, env.device, limit=env.traffic.slots)
+
+    def choose(self, env, observation: Observation) -> torch.Tensor:
+        label = act(self.teacher, env, observation)
+        self.labels.append(label)
+        uniform = self.draws.next()  # one draw decides both whether and what: u < eps, floor(u A / eps)
+        replaced = (uniform < self.epsilon) & (env.backlog > 0)
+        random_action = (uniform / self.epsilon * self.num_actions).long().clamp(max=self.num_actions - 1)
+        return torch.where(replaced, random_action, label)
+
+
 def act(policy, env, observation: Observation) -> torch.Tensor:
     """Hand each policy exactly the information its type allows."""
+    if isinstance(policy, NoisyTeacher):
+        return policy.choose(env, observation)
     if isinstance(policy, LocalPolicy):
         return policy.act(observation)
     if isinstance(policy, GlobalPolicy):

@@ -12,10 +12,12 @@ HDF5 schema (version 2), one file per dataset; N episodes, T slots, K agents:
     returns_to_go  (N, T, K)         float64  R_k(t) = sum_{l >= t} r_k(l)
     episode_returns(N, K)            float64  R_k(0)
     episodes       (N,)              int64    episode index within the seed's dataset stream
+    labels         (N, T, K)         int16    optional: the teacher's own action where ``actions``
+                                              holds a perturbed one (attr action_noise > 0)
 
 Attributes: schema_version, scenario, policy, seed, purpose ("dataset"), slots, num_agents,
 num_actions, own_features, shared_features, scenario_config (JSON of the resolved section),
-hodt_version, checksum (SHA-256 over every array's bytes in name order, then every other attribute
+action_noise (epsilon of the perturbed teacher, 0: none), hodt_version, checksum (SHA-256 over every array's bytes in name order, then every other attribute
 as sorted JSON: an edited attribute fails it like an edited array).
 """
 
@@ -31,15 +33,18 @@ from pathlib import Path
 
 import h5py
 import numpy as np
+import torch
 
 from hodt.config import Config
 from hodt.errors import UserError
 from hodt.files import atomic_path
+from hodt.baselines.policy import NoisyTeacher
 from hodt.rollout import rollout
 
 SCHEMA_VERSION = 2
 ARRAYS = ("own", "neighbors", "neighbor_mask", "neighbor_index", "actions", "rewards",
           "returns_to_go", "episode_returns", "episodes")
+OPTIONAL_ARRAYS = ("labels",)  # present only in a dataset a perturbed teacher played
 
 
 @dataclass
@@ -60,7 +65,15 @@ class Dataset:
     own_features: tuple[str, ...]
     shared_features: tuple[str, ...]
     scenario_config: dict
+    action_noise: float = 0.0  # epsilon of the perturbed teacher that played the episodes
+    labels: np.ndarray | None = None  # (N, T, K) the teacher's actions, where action_noise > 0
     checksum: str = ""  # SHA-256 of the arrays and attributes, set when saved or loaded
+
+    @property
+    def targets(self) -> np.ndarray:
+        """(N, T, K) the actions to imitate: the teacher's own (``labels``) where its played
+        actions were perturbed, else the actions played."""
+        return self.actions if self.labels is None else self.labels
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -88,14 +101,24 @@ class Dataset:
 
 
 def collect(config: Config, scenario, policy_name: str, episodes: int, seed: int, device,
-            on_slot: Callable[[int], None] | None = None) -> Dataset:
-    """Run ``policy_name`` on ``episodes`` dataset episodes (batched) and record everything."""
+            on_slot: Callable[[int], None] | None = None, action_noise: float = 0.0) -> Dataset:
+    """Run ``policy_name`` on ``episodes`` dataset episodes (batched) and record everything.
+
+    ``action_noise`` > 0: the policy plays as a ``NoisyTeacher`` and its own choices are recorded
+    as ``labels``."""
     if policy_name not in scenario.methods:
         raise UserError(f"unknown policy {policy_name!r} for {scenario.name}; expected one of "
                         f"{', '.join(scenario.methods)}")
+    if not 0.0 <= action_noise <= 1.0:
+        raise UserError(f"action noise must be within [0, 1], got {action_noise}")
     env = scenario.make_env(config, "dataset", seed, range(episodes), device)
     policy = scenario.make_policy(policy_name, env, config, seed)
+    if action_noise > 0:
+        policy = NoisyTeacher(policy, env, action_noise, seed)
     played = rollout(env, policy, on_slot, record_rows=episodes, keep_rewards=True)
+    labels = None
+    if action_noise > 0:
+        labels = torch.stack(policy.labels).transpose(0, 1).cpu().numpy().astype(np.int16)
     rewards_t = played.rewards.permute(1, 0, 2).contiguous()  # (N, T, K)
     returns_to_go = rewards_t.flip(1).cumsum(1).flip(1)
     section = getattr(config, scenario.section)
@@ -116,6 +139,8 @@ def collect(config: Config, scenario, policy_name: str, episodes: int, seed: int
         own_features=tuple(scenario.own_features(section)),
         shared_features=tuple(scenario.shared_features(section)),
         scenario_config=dataclasses.asdict(section),
+        action_noise=float(action_noise),
+        labels=labels,
     )
 
 
@@ -130,7 +155,7 @@ def _plain(value):
 
 def _checksum(arrays: dict[str, np.ndarray], attrs: dict) -> str:
     digest = hashlib.sha256()
-    for name in ARRAYS:
+    for name in ARRAYS + tuple(name for name in OPTIONAL_ARRAYS if name in arrays):
         array = np.ascontiguousarray(arrays[name])
         digest.update(name.encode())
         digest.update(str(array.dtype).encode())
@@ -144,7 +169,7 @@ def _checksum(arrays: dict[str, np.ndarray], attrs: dict) -> str:
 def _attributes(dataset: Dataset) -> dict:
     from hodt import __version__
 
-    return {
+    attrs = {
         "schema_version": SCHEMA_VERSION, "scenario": dataset.scenario, "policy": dataset.policy,
         "seed": dataset.seed, "purpose": "dataset", "slots": dataset.shape[1],
         "num_agents": dataset.shape[2], "num_actions": dataset.num_actions,
@@ -152,6 +177,16 @@ def _attributes(dataset: Dataset) -> dict:
         "shared_features": json.dumps(list(dataset.shared_features)),
         "scenario_config": json.dumps(dataset.scenario_config), "hodt_version": __version__,
     }
+    if dataset.labels is not None:  # absent otherwise: an unperturbed dataset's bytes stay as they were
+        attrs["action_noise"] = dataset.action_noise
+    return attrs
+
+
+def _arrays(dataset: Dataset) -> dict[str, np.ndarray]:
+    arrays = {name: getattr(dataset, name) for name in ARRAYS}
+    if dataset.labels is not None:
+        arrays["labels"] = dataset.labels
+    return arrays
 
 
 def save(dataset: Dataset, path: Path) -> None:
@@ -159,7 +194,7 @@ def save(dataset: Dataset, path: Path) -> None:
 
     The HDF5 image is built in memory and written by Python: a full disk then fails one plain
     write, where HDF5 writing the file itself would leave a half-closed file behind."""
-    arrays = {name: getattr(dataset, name) for name in ARRAYS}
+    arrays = _arrays(dataset)
     image = io.BytesIO()
     with h5py.File(image, "w") as f:
         for name, array in arrays.items():
@@ -186,7 +221,7 @@ def _read(path: Path) -> tuple[dict, dict]:
             missing = [name for name in ARRAYS if name not in f]
             if missing:
                 raise UserError(f"dataset {path} is missing {', '.join(missing)}; re-run hodt collect")
-            return attrs, {name: f[name][()] for name in ARRAYS}
+            return attrs, {name: f[name][()] for name in ARRAYS + OPTIONAL_ARRAYS if name in f}
     except UserError:
         raise
     except (OSError, KeyError, ValueError) as error:
@@ -200,6 +235,8 @@ def _check_shapes(path: Path, arrays: dict, attrs: dict) -> None:
     expected = {"own": (N, T, K), "neighbors": (N, T, K), "rewards": (N, T, K),
                 "returns_to_go": (N, T, K), "episode_returns": (N, K), "neighbor_mask": (N, K),
                 "neighbor_index": (N, K), "episodes": (N,)}
+    if "labels" in arrays:
+        expected["labels"] = (N, T, K)
     for name, prefix in expected.items():
         if arrays[name].shape[: len(prefix)] != prefix:
             raise UserError(f"dataset {path}: {name} has shape {arrays[name].shape}, expected {prefix}+...")
@@ -227,6 +264,7 @@ def load(path: Path, scenario: str | None = None) -> Dataset:
             num_actions=int(attrs["num_actions"]), own_features=tuple(json.loads(attrs["own_features"])),
             shared_features=tuple(json.loads(attrs["shared_features"])),
             scenario_config=json.loads(attrs["scenario_config"]), checksum=str(attrs["checksum"]),
+            action_noise=float(attrs.get("action_noise", 0.0)),
         )
     except (KeyError, TypeError, ValueError) as error:  # json.JSONDecodeError is a ValueError
         raise UserError(f"dataset {path} has a missing or malformed attribute ({error}); "

@@ -18,7 +18,7 @@ from hodt.errors import UserError
 
 # appended, never reordered: a purpose's index is part of every derived seed
 PURPOSES = ("evaluation", "dataset", "exploration", "policy", "validation", "test")
-STREAMS = ("layout", "fading", "arrivals", "mobility", "actions")
+STREAMS = ("layout", "fading", "arrivals", "mobility", "actions", "action-noise")
 
 
 def stream_seed(purpose: str, seed: int, episode: int, stream: str) -> int:

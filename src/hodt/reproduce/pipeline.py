@@ -146,6 +146,7 @@ def plan(config: Config, scenario_name: str, seed: int, root: Path) -> dict[str,
                 "policy": policy,
                 "episodes": r.dataset_episodes or scenario.dataset_episodes["paper"],
                 "seed": seed,
+                **({"action_noise": r.dataset_action_noise} if r.dataset_action_noise else {}),
             },
         ).place(root)
         pretrain_stage = Stage(
@@ -451,7 +452,8 @@ def _collect(stage: Stage, c: _Runner) -> None:
     slots = getattr(c.config, c.scenario.section).traffic.slots
     task = c.progress.add_task(f"collect {quality}", total=slots, status=policy)
     dataset = collect(c.config, c.scenario, policy, stage.inputs["episodes"], c.seed, c.device,
-                      on_slot=lambda slot: c.progress.update(task, completed=slot))
+                      on_slot=lambda slot: c.progress.update(task, completed=slot),
+                      action_noise=stage.inputs.get("action_noise", 0.0))
     save(dataset, stage.folder / "dataset.h5")
     c.progress.remove_task(task)
 

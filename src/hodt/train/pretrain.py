@@ -1,6 +1,7 @@
 """Offline pretraining of the decision transformer (paper Sec. II-B, Eq. offline loss).
 
-Cross-entropy of the dataset's actions on random windows of L slots drawn from every agent's
+Cross-entropy of the dataset's actions (its teacher's labels where a perturbed teacher played,
+``Dataset.targets``) on random windows of L slots drawn from every agent's
 trajectory (with ``pretrain.mask_forced_silent``, over the slots with packets queued only); AdamW
 with linear warmup and cosine decay, gradient clipping. Each epoch ends with a greedy evaluation on
 the common evaluation episode, the target return set to the mean of the dataset's top-quartile
@@ -62,6 +63,10 @@ class WindowSampler:
         self.returns = scaler.returns(rtg).to(device)
         self.actions = torch.from_numpy(dataset.actions.astype(np.int64)).permute(0, 2, 1).reshape(N * K, T)
         self.actions = self.actions.contiguous().to(device)
+        self.targets = self.actions  # what the loss imitates; the context holds the actions played
+        if dataset.labels is not None:
+            labels = torch.from_numpy(dataset.labels.astype(np.int64)).permute(0, 2, 1).reshape(N * K, T)
+            self.targets = labels.contiguous().to(device)
         queued = torch.from_numpy(dataset.queued()).permute(0, 2, 1).reshape(N * K, T)
         self.queued = queued.contiguous().to(device)
         self.context = min(model.config.context, T)
@@ -73,19 +78,19 @@ class WindowSampler:
         start = torch.randint(self.slots - self.context + 1, (batch,), generator=generator)
         slots = (start[:, None] + torch.arange(self.context)).to(self.device)  # (B, L)
         rows = sequence[:, None].to(self.device)
-        return (self.returns[rows, slots], self.x[rows, slots], self.actions[rows, slots], slots,
-                self.queued[rows, slots])
+        return (self.returns[rows, slots], self.x[rows, slots], self.actions[rows, slots],
+                self.targets[rows, slots], slots, self.queued[rows, slots])
 
     def blocks(self, episodes: int):
         """Every slot of every agent of the first ``episodes`` episodes, one context block at a
-        time as a rollout sees it (the context restarts every L slots): (returns, x, actions, slots,
-        queued), each (episodes K, L) (the last block shorter when L does not divide T)."""
+        time as a rollout sees it (the context restarts every L slots): (returns, x, actions,
+        targets, slots, queued), each (episodes K, L) (the last block shorter when L does not divide T)."""
         rows = min(episodes, self.sequences // self.agents) * self.agents
         for start in range(0, self.slots, self.context):
             end = min(start + self.context, self.slots)
             slots = torch.arange(start, end, device=self.device).expand(rows, -1)
             yield (self.returns[:rows, start:end], self.x[:rows, start:end], self.actions[:rows, start:end],
-                   slots, self.queued[:rows, start:end])
+                   self.targets[:rows, start:end], slots, self.queued[:rows, start:end])
 
 
 @torch.no_grad()
@@ -95,9 +100,9 @@ def dataset_imitation(model: DecisionTransformer, sampler: WindowSampler, config
     m, was_training = config.model, model.training
     model.eval()
     predicted, teacher, queued = [], [], []
-    for returns, x, actions, slots, block_queued in sampler.blocks(config.pretrain.metric_episodes):
+    for returns, x, actions, targets, slots, block_queued in sampler.blocks(config.pretrain.metric_episodes):
         predicted.append(decide(model(returns, x, actions, slots), m.decoding, m.silence_threshold))
-        teacher.append(actions)
+        teacher.append(targets)
         queued.append(block_queued)
     model.train(was_training)
     return imitation_metrics(torch.cat(predicted, 1), torch.cat(teacher, 1), torch.cat(queued, 1))
@@ -137,8 +142,8 @@ def _schedule(config: Config):
 
 def _identity(config: Config, dataset_path: Path, dataset: Dataset) -> dict:
     return {"config": configuration.to_dict(config), "dataset": str(dataset_path),
-            "dataset_policy": dataset.policy, "dataset_scenario": dataset.scenario,
-            "dataset_shape": list(dataset.shape), "dataset_checksum": dataset.checksum,
+            "dataset_policy": dataset.policy, "dataset_action_noise": dataset.action_noise,
+            "dataset_scenario": dataset.scenario, "dataset_shape": list(dataset.shape), "dataset_checksum": dataset.checksum,
             "torch_threads": checkpoint.torch_threads(), "cpu_capability": checkpoint.cpu_capability()}
 
 
@@ -166,9 +171,9 @@ class Pretrainer:
 
     def step(self, sampler: WindowSampler) -> float:
         """One cross-entropy step (Eq. offline loss) on a batch of windows."""
-        returns, x, actions, slots, queued = sampler.sample(self.p.batch_size, self.generator)
+        returns, x, actions, targets, slots, queued = sampler.sample(self.p.batch_size, self.generator)
         logits = self.model(returns, x, actions, slots)
-        loss = imitation_loss(logits, actions, queued if self.p.mask_forced_silent else None)
+        loss = imitation_loss(logits, targets, queued if self.p.mask_forced_silent else None)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.p.grad_clip)

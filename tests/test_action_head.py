@@ -169,7 +169,8 @@ def test_a_perturbed_teachers_labels_are_imitated_with_the_played_actions_in_the
     trainer = Pretrainer(build_model(config, dataset), config)
     sampler = WindowSampler(trainer.model, dataset, "cpu")
     N, T, K = dataset.shape
-    assert torch.equal(sampler.targets, torch.from_numpy(dataset.labels.astype("int64")).permute(0, 2, 1).reshape(N * K, T))
+    labels = torch.from_numpy(dataset.labels.astype("int64")).permute(0, 2, 1).reshape(N * K, T)
+    assert torch.equal(sampler.targets, labels)
     state = trainer.generator.get_state()
     returns, x, actions, targets, slots, _ = sampler.sample(config.pretrain.batch_size, trainer.generator)
     trainer.generator.set_state(state)

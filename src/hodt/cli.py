@@ -213,7 +213,7 @@ def collect(
     slots: Annotated[int | None, typer.Option(help="slots per episode")] = None,
     dataset_seed: Annotated[int, typer.Option(help="dataset seed (streams disjoint from evaluation)")] = 0,
     action_noise: Annotated[float, typer.Option(
-        help="share of queued agent-slots played at random, the policy's own choice kept as the label")] = 0.0,
+        help="share of queued agent-slots played at random, the policy's choice kept as the label")] = 0.0,
     device: Device = "cpu",
     force: Annotated[bool, typer.Option(help="replace an existing dataset at --out")] = False,
     preset: Preset = "quick",

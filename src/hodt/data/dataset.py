@@ -17,8 +17,9 @@ HDF5 schema (version 2), one file per dataset; N episodes, T slots, K agents:
 
 Attributes: schema_version, scenario, policy, seed, purpose ("dataset"), slots, num_agents,
 num_actions, own_features, shared_features, scenario_config (JSON of the resolved section),
-action_noise (epsilon of the perturbed teacher, 0: none), hodt_version, checksum (SHA-256 over every array's bytes in name order, then every other attribute
-as sorted JSON: an edited attribute fails it like an edited array).
+action_noise (only with labels: epsilon of the perturbed teacher), hodt_version, checksum (SHA-256
+over every array's bytes in name order, then every other attribute as sorted JSON: an edited
+attribute fails it like an edited array).
 """
 
 from __future__ import annotations
@@ -35,10 +36,10 @@ import h5py
 import numpy as np
 import torch
 
+from hodt.baselines.policy import NoisyTeacher
 from hodt.config import Config
 from hodt.errors import UserError
 from hodt.files import atomic_path
-from hodt.baselines.policy import NoisyTeacher
 from hodt.rollout import rollout
 
 SCHEMA_VERSION = 2

@@ -143,7 +143,8 @@ def _schedule(config: Config):
 def _identity(config: Config, dataset_path: Path, dataset: Dataset) -> dict:
     return {"config": configuration.to_dict(config), "dataset": str(dataset_path),
             "dataset_policy": dataset.policy, "dataset_action_noise": dataset.action_noise,
-            "dataset_scenario": dataset.scenario, "dataset_shape": list(dataset.shape), "dataset_checksum": dataset.checksum,
+            "dataset_scenario": dataset.scenario, "dataset_shape": list(dataset.shape),
+            "dataset_checksum": dataset.checksum,
             "torch_threads": checkpoint.torch_threads(), "cpu_capability": checkpoint.cpu_capability()}
 
 

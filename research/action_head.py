@@ -4,10 +4,10 @@ Meant for a pretraining run that differs from the reproduction's in its head or 
 ``--set model.action_head=factorized --set pretrain.mask_forced_silent=true``): the run is scored
 greedy and with hierarchical decoding at each tau on the development episodes (the reproduction's
 held-out set), the best decoding on development is kept, and that one is scored once on the sealed
-test set, episode by episode against the reproduction's DT and against the chain's teacher (their
-episodes come from the reproduction's results.json; with ``--score-teacher`` the teacher is scored
-under the run's own baselines config, e.g. a polished WMMSE). The run's last-epoch imitation
-measures are printed beside it.
+test set (not with ``--development-only``), episode by episode against the reproduction's DT and
+against the chain's teacher (their episodes come from the reproduction's results.json; with
+``--score-teacher`` the teacher is scored under the run's own baselines config, e.g. a polished
+WMMSE). The run's last-epoch imitation measures are printed beside it.
 """
 
 from __future__ import annotations
@@ -49,6 +49,9 @@ def main() -> None:
     parser.add_argument("--score-teacher", action="store_true",
                         help="score the teacher under the run's own baselines config (e.g. a polished "
                              "WMMSE) on the same episodes, instead of reading the reproduction's")
+    parser.add_argument("--development-only", action="store_true",
+                        help="score the development episodes only (to decide whether a change is worth "
+                             "its test-set score)")
     args = parser.parse_args()
     config = load_config(args.preset, {}, args.scenario)
     r = config.reproduce
@@ -61,8 +64,9 @@ def main() -> None:
         scenario = SCENARIOS[args.scenario]
         development = {**development, teacher: score_baseline(own, scenario, teacher, r.held_out_seed,
                                                               r.held_out_episodes, "cpu")}
-        test = {**test, teacher: score_baseline(own, scenario, teacher, r.test_seed, r.test_episodes, "cpu",
-                                                purpose="test")}
+        if not args.development_only:
+            test = {**test, teacher: score_baseline(own, scenario, teacher, r.test_seed, r.test_episodes,
+                                                    "cpu", purpose="test")}
     model = args.run / "model.pt"
     grid = []
     for tau in [None, *args.thresholds]:
@@ -75,6 +79,8 @@ def main() -> None:
                      "vs_teacher": paired_interval(s["episodes"], development[teacher]["episodes"]),
                      "seconds": time.perf_counter() - started})
         print(json.dumps({"set": "development", **grid[-1]}), flush=True)
+    if args.development_only:
+        return
     best = min(grid, key=lambda row: row["mean_ms"])
     kept = decoded(args, best["tau"])
     on_test = score_run(model, kept, r.test_seed, r.test_episodes, "cpu", purpose="test")

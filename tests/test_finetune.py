@@ -23,7 +23,7 @@ from hodt.models.io import load_policy
 from hodt.scenarios import SCENARIOS
 from hodt.train.finetune import FineTuner, finetune, lambda_rl_at
 from hodt.train.losses import critic_regression, hybrid_actor_loss, td_target
-from hodt.train.pretrain import pretrain
+from hodt.train.pretrain import build_model, pretrain
 
 # what fine-tuning adds to the shared tiny config (tests/conftest.py)
 FINETUNE = {
@@ -964,3 +964,14 @@ def test_fine_tuning_at_moved_conditions_plays_the_moved_network(pretrained, tmp
     with pytest.raises(UserError, match="power.max_neighbors"):
         finetune(tiny_config(), tmp_path / "x", "cpu", pretrained=pretrained["power"],
                  moved={"power.max_neighbors": "3"})
+
+
+def test_a_perturbed_teachers_random_actions_are_exploratory_in_the_anchors(tiny_config):
+    config = tiny_config()
+    dataset = collect(config, SCENARIOS["power"], "itlinq", 3, 0, "cpu", action_noise=0.5)
+    anchors = finetune_module._anchors(dataset, build_model(config, dataset), 2, lambda r: r.float())
+    best = sorted(np.argsort(-dataset.episode_returns.mean(axis=1), kind="stable")[:2].tolist())
+    for n, episode in zip(best, anchors, strict=True):
+        replaced = torch.from_numpy(dataset.actions[n] != dataset.labels[n])
+        assert replaced.any() and torch.equal(episode.explored, replaced)
+        assert torch.equal(episode.actions, torch.from_numpy(dataset.actions[n].astype(np.int64)))

@@ -129,7 +129,7 @@ def make_episode(
 ) -> Episode:
     """own (T, K, F), neighbors (T, K, N, F_s), neighbor_mask/index (K, N), actions/rewards (T, K);
     ``critic_view`` maps the float64 rewards to what the critics regress on (``critic_rewards``);
-    ``explored`` (T, K) marks exploratory actions (none in offline data)."""
+    ``explored`` (T, K) marks exploratory actions (in offline data, a perturbed teacher's random ones)."""
     own, neighbors = torch.as_tensor(own), torch.as_tensor(neighbors)
     mask = torch.as_tensor(neighbor_mask).bool()
     rewards = torch.as_tensor(rewards, dtype=torch.float64)
@@ -420,6 +420,8 @@ def _from_scratch(config: Config, scenario_name: str) -> Source:
 
 
 def _anchors(dataset: Dataset, model, count: int, critic_view) -> list[Episode]:
+    """The dataset's ``count`` best episodes as played; a perturbed teacher's random actions count
+    as exploratory (the critics learn from them, the actor does not imitate them)."""
     order = np.argsort(-dataset.episode_returns.mean(axis=1), kind="stable")[:count]
     return [
         make_episode(
@@ -431,6 +433,7 @@ def _anchors(dataset: Dataset, model, count: int, critic_view) -> list[Episode]:
             dataset.actions[n].astype(np.int64),
             dataset.rewards[n],
             critic_view,
+            explored=None if dataset.labels is None else dataset.actions[n] != dataset.labels[n],
         )
         for n in sorted(order.tolist())
     ]

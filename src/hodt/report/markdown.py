@@ -146,8 +146,10 @@ def _imitation(imitation: dict | None) -> list[str]:
     lines = [
         "## Offline imitation",
         "",
-        "Each pretrained DT's greedy actions against its teacher's on the teacher's own states (the "
-        "dataset's first `pretrain.metric_episodes` episodes), after the last epoch. Agent-slots with "
+        "Each pretrained DT's greedy actions against its teacher's on the states of the dataset's "
+        "first `pretrain.metric_episodes` episodes (the teacher's own play, or with "
+        "`reproduce.dataset_action_noise` the perturbed play, against the teacher's labels), after "
+        "the last epoch. Agent-slots with "
         "an empty queue are silent whatever the policy chooses, so every share below counts the "
         "queued ones only; the three error shares add up to 100% minus the accuracy.",
         "",

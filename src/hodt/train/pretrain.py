@@ -47,6 +47,12 @@ from hodt.scenarios import SCENARIOS
 from hodt.train.losses import imitation_loss
 
 
+def _by_agent(array: np.ndarray, device) -> torch.Tensor:
+    """(N, T, K) -> (N K, T): one row per agent trajectory, on ``device``."""
+    N, T, K = array.shape
+    return torch.from_numpy(array).permute(0, 2, 1).reshape(N * K, T).contiguous().to(device)
+
+
 class WindowSampler:
     """Random windows of L slots from the S = N K agent trajectories of a dataset."""
 
@@ -61,14 +67,11 @@ class WindowSampler:
         self.x = x.permute(0, 2, 1, 3).reshape(N * K, T, -1).contiguous().to(device)
         rtg = torch.from_numpy(dataset.returns_to_go).permute(0, 2, 1).reshape(N * K, T)
         self.returns = scaler.returns(rtg).to(device)
-        self.actions = torch.from_numpy(dataset.actions.astype(np.int64)).permute(0, 2, 1).reshape(N * K, T)
-        self.actions = self.actions.contiguous().to(device)
-        self.targets = self.actions  # what the loss imitates; the context holds the actions played
-        if dataset.labels is not None:
-            labels = torch.from_numpy(dataset.labels.astype(np.int64)).permute(0, 2, 1).reshape(N * K, T)
-            self.targets = labels.contiguous().to(device)
-        queued = torch.from_numpy(dataset.queued()).permute(0, 2, 1).reshape(N * K, T)
-        self.queued = queued.contiguous().to(device)
+        self.actions = _by_agent(dataset.actions.astype(np.int64), device)
+        # what the loss imitates; the context holds the actions played
+        labelled = dataset.labels is not None
+        self.targets = _by_agent(dataset.targets.astype(np.int64), device) if labelled else self.actions
+        self.queued = _by_agent(dataset.queued(), device)
         self.context = min(model.config.context, T)
         self.sequences, self.slots, self.agents = N * K, T, K
         self.device = device

@@ -1,13 +1,14 @@
 """A pretrained DT against a reproduction's DT of the same chain, on the same episodes.
 
-Meant for a pretraining run that differs from the reproduction's in its head or loss (e.g.
+Meant for a pretraining run that differs from the reproduction's in its head, loss or dataset (e.g.
 ``--set model.action_head=factorized --set pretrain.mask_forced_silent=true``): the run is scored
 greedy and with hierarchical decoding at each tau on the development episodes (the reproduction's
-held-out set), the best decoding on development is kept, and that one is scored once on the sealed
-test set (not with ``--development-only``), episode by episode against the reproduction's DT and
-against the chain's teacher (their episodes come from the reproduction's results.json; with
-``--score-teacher`` the teacher is scored under the run's own baselines config, e.g. a polished
-WMMSE). The run's last-epoch imitation measures are printed beside it.
+held-out set, or the first ``--development-episodes`` of its seed), the best decoding on
+development is kept, and that one is scored once on the sealed test set (not with
+``--development-only``), episode by episode against the reproduction's DT and against the chain's
+teacher (their episodes come from the reproduction's results.json; with ``--score-teacher`` the
+teacher is scored under the run's own baselines config, e.g. a polished WMMSE). The run's
+last-epoch imitation measures are printed beside it.
 """
 
 from __future__ import annotations
@@ -49,6 +50,10 @@ def main() -> None:
     parser.add_argument("--score-teacher", action="store_true",
                         help="score the teacher under the run's own baselines config (e.g. a polished "
                              "WMMSE) on the same episodes, instead of reading the reproduction's")
+    parser.add_argument("--development-episodes", type=int,
+                        help="development episodes 0..N-1 of the held-out seed (default: the "
+                             "reproduction's); with another count the reproduction's DT has no scores on "
+                             "them, so only the teacher (--score-teacher) is compared with")
     parser.add_argument("--development-only", action="store_true",
                         help="score the development episodes only (to decide whether a change is worth "
                              "its test-set score)")
@@ -58,12 +63,17 @@ def main() -> None:
     reference = json.loads(args.results.read_text())
     teacher = dataset_policy(config, SCENARIOS[args.scenario], args.dt.rpartition("_")[2])
     development = reference["held_out"]["methods"]
+    episodes = args.development_episodes or r.held_out_episodes
+    if episodes != r.held_out_episodes:
+        if not args.score_teacher:
+            parser.error("--development-episodes other than the reproduction's needs --score-teacher")
+        development = {}
     test = reference["test"]["methods"]
     if args.score_teacher:
         own = configuration.from_dict(Config, json.loads((args.run / "config.json").read_text())["config"])
         scenario = SCENARIOS[args.scenario]
         development = {**development, teacher: score_baseline(own, scenario, teacher, r.held_out_seed,
-                                                              r.held_out_episodes, "cpu")}
+                                                              episodes, "cpu")}
         if not args.development_only:
             test = {**test, teacher: score_baseline(own, scenario, teacher, r.test_seed, r.test_episodes,
                                                     "cpu", purpose="test")}
@@ -71,11 +81,12 @@ def main() -> None:
     grid = []
     for tau in [None, *args.thresholds]:
         started = time.perf_counter()
-        s = score_run(model, decoded(args, tau), r.held_out_seed, r.held_out_episodes, "cpu")
+        s = score_run(model, decoded(args, tau), r.held_out_seed, episodes, "cpu")
         name = "greedy" if tau is None else f"tau={tau}"
         grid.append({"decoding": name, "tau": tau, "mean_ms": s["mean_ms"],
                      "transmit_fraction": s["transmit_fraction"],
-                     "vs_reference": paired_interval(s["episodes"], development[args.dt]["episodes"]),
+                     "vs_reference": (paired_interval(s["episodes"], development[args.dt]["episodes"])
+                                      if args.dt in development else None),
                      "vs_teacher": paired_interval(s["episodes"], development[teacher]["episodes"]),
                      "seconds": time.perf_counter() - started})
         print(json.dumps({"set": "development", **grid[-1]}), flush=True)
@@ -87,7 +98,8 @@ def main() -> None:
     summary = {
         "run": str(args.run), "dt": args.dt, "teacher": teacher, "kept": best["decoding"],
         "imitation": last_imitation(args.run),
-        "development": {"reference_ms": development[args.dt]["mean_ms"],
+        "development": {"episodes": episodes,
+                        "reference_ms": development[args.dt]["mean_ms"] if args.dt in development else None,
                         "teacher_ms": development[teacher]["mean_ms"], "grid": grid},
         "test": {
             "ms": on_test["mean_ms"], "reference_ms": test[args.dt]["mean_ms"],

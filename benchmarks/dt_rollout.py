@@ -68,7 +68,8 @@ def make_model(config: Config) -> tuple[DecisionTransformer, float]:
     N, T, K = dataset.shape
     mask = torch.from_numpy(dataset.neighbor_mask)[:, None].expand(N, T, K, -1)
     shared = torch.from_numpy(dataset.neighbors)[mask]
-    model.scaler.fit(torch.from_numpy(dataset.own), shared, torch.from_numpy(dataset.episode_returns))
+    model.scaler.fit(torch.from_numpy(dataset.own), shared, torch.from_numpy(dataset.episode_returns),
+                     torch.from_numpy(dataset.returns_to_go))
     target = dataset.top_quartile_return() * config.power.traffic.slots / FIT_SLOTS
     return model.eval(), target
 

@@ -88,7 +88,8 @@ def make_model(config, env: PowerEnv, observations) -> DecisionTransformer:
             module.reset_parameters()
     own = torch.cat([o.own.reshape(-1, o.own.shape[-1]) for o in observations])
     shared = torch.cat([o.neighbors[o.neighbor_mask] for o in observations])
-    model.scaler.fit(own, shared, torch.tensor([-1e6 * len(observations)]))
+    returns = torch.tensor([-1e6 * len(observations)])
+    model.scaler.fit(own, shared, returns, returns)
     return model.eval()
 
 

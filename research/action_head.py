@@ -27,7 +27,9 @@ from hodt.scenarios import SCENARIOS, load_config
 
 
 def decoded(args, tau: float | None):
-    overrides = {} if tau is None else {"model.decoding": "hierarchical", "model.silence_threshold": tau}
+    overrides = configuration.parse_assignments(args.set)
+    if tau is not None:
+        overrides |= {"model.decoding": "hierarchical", "model.silence_threshold": tau}
     return load_config(args.preset, overrides, args.scenario)
 
 
@@ -54,6 +56,10 @@ def main() -> None:
                         help="development episodes 0..N-1 of the held-out seed (default: the "
                              "reproduction's); with another count the reproduction's DT has no scores on "
                              "them, so only the teacher (--score-teacher) is compared with")
+    parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                        help="a config field the run is played with, e.g. model.cap_return_to_go=true")
+    parser.add_argument("--hierarchical-only", action="store_true",
+                        help="leave greedy decoding out of the development grid")
     parser.add_argument("--development-only", action="store_true",
                         help="score the development episodes only (to decide whether a change is worth "
                              "its test-set score)")
@@ -79,7 +85,7 @@ def main() -> None:
                                                     "cpu", purpose="test")}
     model = args.run / "model.pt"
     grid = []
-    for tau in [None, *args.thresholds]:
+    for tau in ([] if args.hierarchical_only else [None]) + args.thresholds:
         started = time.perf_counter()
         s = score_run(model, decoded(args, tau), r.held_out_seed, episodes, "cpu")
         name = "greedy" if tau is None else f"tau={tau}"

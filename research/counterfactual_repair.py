@@ -68,7 +68,7 @@ def play(model, state, config, make_env_and_teacher, repair: str) -> dict:
     env, teacher = make_env_and_teacher()
     m = config.model
     dt = DecisionTransformerPolicy(model, state["target_return"], decoding=m.decoding,
-                                   silence_threshold=m.silence_threshold)
+                                   silence_threshold=m.silence_threshold, cap_return=m.cap_return_to_go)
     policy = Repaired(dt, teacher, env, repair)
     with rollout_threads("cpu"):
         played = rollout(env, policy)

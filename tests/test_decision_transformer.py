@@ -180,6 +180,68 @@ def test_policy_cache_and_full_recompute_choose_identical_actions(scenario):
     assert torch.equal(rollout(env, policy).actions, first)
 
 
+def test_build_model_records_the_largest_return_to_go_of_its_dataset():
+    config, _ = tiny_power_env()
+    dataset = collect(config, SCENARIOS["power"], "itlinq", 1, 0, "cpu")
+    from hodt.train.pretrain import build_model
+
+    model = build_model(config, dataset)
+    assert float(model.scaler.return_ceiling) == float(dataset.returns_to_go.max())
+
+
+class Conditioning(DecisionTransformerPolicy):
+    """Records the target each slot's tokens are conditioned on, before the decision."""
+
+    def _decide(self, observation):
+        action = super()._decide(observation)
+        self.seen.append(self.remaining.clone())
+        return action
+
+
+@pytest.mark.parametrize("cap", [False, True])
+def test_a_capped_target_never_rises_above_the_datas_largest_return_to_go(cap):
+    config, env = tiny_power_env()
+    model = model_for(config, "power", "itlinq")
+    ceiling = float(model.scaler.return_ceiling)
+    # a target far above what any dataset episode collects, and rewards that are never positive:
+    # the plain decrement asks for ever more than the data ever held
+    policy = Conditioning(model, ceiling + 1e9, cap_return=cap)
+    policy.seen = []
+    played = rollout(env, policy)
+    seen = torch.stack(policy.seen)
+    if cap:
+        assert torch.all(seen == ceiling)
+    else:
+        assert seen.min() > ceiling
+    assert played.actions.shape == (30, 2, env.num_agents)
+
+
+def test_below_its_ceiling_a_capped_target_is_the_plain_decrement():
+    config, env = tiny_power_env()
+    model = model_for(config, "power", "itlinq")
+    seen = {}
+    for cap in (False, True):
+        policy = Conditioning(model, float(model.scaler.return_ceiling) - 1e12, cap_return=cap)
+        policy.seen = []
+        seen[cap] = (rollout(env, policy).actions, torch.stack(policy.seen))
+    assert torch.equal(seen[False][0], seen[True][0])
+    assert torch.equal(seen[False][1], seen[True][1])
+    assert len(torch.unique(seen[True][1])) > 2  # the target moved
+
+
+def test_a_model_saved_without_a_return_ceiling_loads_uncapped_and_refuses_a_cap():
+    from hodt.errors import UserError
+
+    model = tiny_model()
+    old = {k: v for k, v in model.state_dict().items() if k != "scaler.return_ceiling"}
+    loaded = tiny_model(seed=3)
+    loaded.load_state_dict(old)
+    assert torch.isinf(loaded.scaler.return_ceiling)
+    DecisionTransformerPolicy(loaded, -1e6)  # uncapped: the paper's rollout
+    with pytest.raises(UserError, match="no return ceiling"):
+        DecisionTransformerPolicy(loaded, -1e6, cap_return=True)
+
+
 # --- causal mask --------------------------------------------------------------------------------------
 
 
@@ -273,7 +335,8 @@ def fitted_scaler(own=3, shared=2, seed=0) -> FeatureScaler:
     scaler = FeatureScaler(own, shared)
     own_values = torch.randn(50, own, generator=generator).exp() * torch.tensor([1e-12, 1e6, 0.1])[:own]
     shared_values = torch.randn(40, shared, generator=generator) * 1e3
-    scaler.fit(own_values, shared_values, -torch.rand(10, generator=generator) * 1e7)
+    returns = -torch.rand(10, generator=generator) * 1e7
+    scaler.fit(own_values, shared_values, returns, returns)
     return scaler
 
 
@@ -302,7 +365,7 @@ def test_scaler_standardizes_its_training_data():
     own = torch.randn(2000, 2, generator=generator).exp() * torch.tensor([1e-12, 1e6])
     shared = torch.randn(2000, 1, generator=generator).exp() * 1e3
     scaler = FeatureScaler(2, 1)
-    scaler.fit(own, shared, -torch.full((4,), 5e6))
+    scaler.fit(own, shared, -torch.full((4,), 5e6), -torch.full((4, 9), 1e6))
     out = scaler(own, shared.reshape(2000, 1, 1), torch.ones(2000, 1, dtype=torch.bool))
     standardized = out[:, :3]  # two own features, then the one shared feature of the one neighbor
     torch.testing.assert_close(standardized.mean(0), torch.zeros(3), atol=1e-4, rtol=0)
@@ -310,6 +373,7 @@ def test_scaler_standardizes_its_training_data():
     # the squashing scale is the median non-zero magnitude: the median itself maps to log1p(1)
     torch.testing.assert_close(scaler.own_scale, own.median(0).values, rtol=1e-6, atol=0)
     assert float(scaler.return_scale) == pytest.approx(5e6)
+    assert float(scaler.return_ceiling) == -1e6  # the largest return-to-go
     scaled = scaler.returns(torch.tensor([-5e6], dtype=torch.float64))
     torch.testing.assert_close(scaled, torch.tensor([-1.0]))
 
@@ -319,7 +383,8 @@ def test_scaler_statistics_are_buffers_that_survive_state_dict():
     model.scaler.load_state_dict(fitted_scaler().state_dict())
     names = {name for name, _ in model.named_buffers()}
     for expected in ("scaler.own_scale", "scaler.own_mean", "scaler.own_std", "scaler.shared_scale",
-                     "scaler.shared_mean", "scaler.shared_std", "scaler.return_scale"):
+                     "scaler.shared_mean", "scaler.shared_std", "scaler.return_scale",
+                     "scaler.return_ceiling"):
         assert expected in names
     assert not any(name.startswith("scaler.") for name, _ in model.named_parameters())  # not trained
     state = model.state_dict()
@@ -336,7 +401,7 @@ def test_scaler_statistics_are_buffers_that_survive_state_dict():
 def test_scaler_constant_zero_feature_is_finite():
     scaler = FeatureScaler(2, 1)
     own = torch.stack([torch.zeros(20), torch.rand(20) + 1], dim=-1)
-    scaler.fit(own, torch.rand(20, 1) + 1, -torch.ones(3))
+    scaler.fit(own, torch.rand(20, 1) + 1, -torch.ones(3), -torch.ones(3))
     out = scaler(own, torch.rand(20, 1, 1), torch.ones(20, 1, dtype=torch.bool))
     assert torch.isfinite(out).all()
 
@@ -344,7 +409,7 @@ def test_scaler_constant_zero_feature_is_finite():
 @pytest.mark.filterwarnings(r"ignore:std\(\)")
 def test_scaler_without_any_real_neighbor_stays_finite():
     scaler = FeatureScaler(2, 2)
-    scaler.fit(torch.rand(20, 2) + 1, torch.zeros(0, 2), -torch.ones(3))
+    scaler.fit(torch.rand(20, 2) + 1, torch.zeros(0, 2), -torch.ones(3), -torch.ones(3))
     out = scaler(torch.rand(4, 2) + 1, torch.zeros(4, 3, 2), torch.zeros(4, 3, dtype=torch.bool))
     assert torch.isfinite(out).all()
 

@@ -136,7 +136,8 @@ def test_blocks_of_agents_on_worker_threads_give_the_same_logits_as_one_batch(d_
         for parameter in model.parameters():
             if parameter.ndim >= 2:
                 parameter.copy_(torch.randn(parameter.shape, generator=generator) * 0.3)
-    model.scaler.fit(first.own, first.neighbors[first.neighbor_mask], torch.tensor([-1e3]))
+    model.scaler.fit(first.own, first.neighbors[first.neighbor_mask], torch.tensor([-1e3]),
+                     torch.tensor([-1e3]))
     model.eval()
     logits = {}
     for workers in (1, 2):

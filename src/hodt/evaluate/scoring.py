@@ -45,7 +45,7 @@ def play_model(model: DecisionTransformer, target_return: float, scenario: Scena
     was_training = model.training
     m = config.model
     policy = DecisionTransformerPolicy(model, target_return, use_cache=use_cache, decoding=m.decoding,
-                                       silence_threshold=m.silence_threshold)
+                                       silence_threshold=m.silence_threshold, cap_return=m.cap_return_to_go)
     result = play_policy(env, policy, device, on_slot)
     model.train(was_training)
     del env, policy

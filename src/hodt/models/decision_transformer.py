@@ -77,14 +77,18 @@ class FeatureScaler(nn.Module):
             self.register_buffer(f"{prefix}_mean", torch.zeros(n))
             self.register_buffer(f"{prefix}_std", torch.ones(n))
         self.register_buffer("return_scale", torch.ones(()))
+        # the largest return-to-go of the training data: the cap of a capped rollout's target
+        self.register_buffer("return_ceiling", torch.tensor(float("inf"), dtype=torch.float64))
 
     @staticmethod
     def _squash(x: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
         return torch.sign(x) * torch.log1p(x.abs() / scale)
 
     @torch.no_grad()
-    def fit(self, own: torch.Tensor, shared: torch.Tensor, episode_returns: torch.Tensor) -> None:
-        """own (..., F); shared (M, F_s) rows of real neighbors only; returns of the dataset."""
+    def fit(self, own: torch.Tensor, shared: torch.Tensor, episode_returns: torch.Tensor,
+            returns_to_go: torch.Tensor) -> None:
+        """own (..., F); shared (M, F_s) rows of real neighbors only; episode returns and every
+        return-to-go of the dataset."""
         for prefix, values in (("own", own.reshape(-1, own.shape[-1])), ("shared", shared)):
             if values.shape[0] == 0:  # e.g. a single link: no neighbor ever shares anything
                 continue  # keep the identity transform (scale 1, mean 0, std 1)
@@ -99,6 +103,12 @@ class FeatureScaler(nn.Module):
             getattr(self, f"{prefix}_mean").copy_(squashed.mean(0))
             getattr(self, f"{prefix}_std").copy_(squashed.std(0).clamp(min=1e-6))
         self.return_scale.copy_(episode_returns.double().abs().mean().clamp(min=1.0))
+        self.return_ceiling.copy_(returns_to_go.double().max())
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # a model saved before the ceiling existed loads uncapped (+inf)
+        state_dict.setdefault(prefix + "return_ceiling", self.return_ceiling.clone())
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def forward(self, own: torch.Tensor, neighbors: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """own (..., F), neighbors (..., N, F_s), mask (..., N) -> X token input (..., x_dim)."""

@@ -12,6 +12,7 @@ import torch
 
 from hodt.baselines.policy import LocalPolicy
 from hodt.envs.base import Observation
+from hodt.errors import UserError
 from hodt.files import check_memory
 from hodt.models.decision_transformer import DecisionTransformer, DTConfig, context_start
 
@@ -101,6 +102,8 @@ class DecisionTransformerPolicy(LocalPolicy):
     and is decremented by each agent's realized reward (paper Sec. II-B). ``use_cache`` selects the
     incremental key/value path; False recomputes the whole context every slot (the reference).
     ``greedy`` picks actions by ``decide`` with ``decoding`` and ``silence_threshold``; False samples.
+    ``cap_return`` keeps the target at or below the largest return-to-go of the model's training data
+    (``FeatureScaler.return_ceiling``), where the paper's plain decrement would leave it.
 
     On a CPU the cached step splits the E K agents into ``agent_blocks`` over ``workers`` threads
     (None: ``rollout_workers``), each block with its own cache, and applies the action head to all
@@ -110,8 +113,13 @@ class DecisionTransformerPolicy(LocalPolicy):
 
     def __init__(self, model: DecisionTransformer, target_return: float, greedy: bool = True,
                  use_cache: bool = True, generator: torch.Generator | None = None,
-                 decoding: str = "greedy", silence_threshold: float = 0.5, workers: int | None = None):
+                 decoding: str = "greedy", silence_threshold: float = 0.5, workers: int | None = None,
+                 cap_return: bool = False):
+        if cap_return and not torch.isfinite(model.scaler.return_ceiling):
+            raise UserError("this model has no return ceiling (saved before hodt recorded one): pretrain it "
+                            "again, or set model.cap_return_to_go=false")
         self.model = model.eval()
+        self.cap_return = cap_return
         self.workers = workers
         self.target_return = float(target_return)
         self.greedy = greedy
@@ -141,7 +149,8 @@ class DecisionTransformerPolicy(LocalPolicy):
             self._reset()
             check_memory(rollout_bytes(self.model.config, E * K, self.use_cache),
                          f"the decision transformer's rollout of {E} x {K} agents", "use fewer episodes")
-            self.remaining = torch.full((E, K), self.target_return, dtype=torch.float64, device=device)
+            self.remaining = self._capped(torch.full((E, K), self.target_return, dtype=torch.float64,
+                                                     device=device))
             if device.type == "cpu":
                 self.blocks = agent_blocks(E * K, self.workers or rollout_workers())
         model = self.model
@@ -198,4 +207,9 @@ class DecisionTransformerPolicy(LocalPolicy):
 
     def record(self, reward: torch.Tensor) -> None:
         """Decrement each agent's target by the reward it just received."""
-        self.remaining = self.remaining - reward.to(self.remaining.dtype)
+        self.remaining = self._capped(self.remaining - reward.to(self.remaining.dtype))
+
+    def _capped(self, remaining: torch.Tensor) -> torch.Tensor:
+        if not self.cap_return:
+            return remaining
+        return remaining.clamp(max=float(self.model.scaler.return_ceiling))

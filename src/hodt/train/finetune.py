@@ -413,8 +413,10 @@ def _from_scratch(config: Config, scenario_name: str) -> Source:
         config, env.num_actions, F, arrays["neighbors"].shape[-1], arrays["neighbors"].shape[-2], T
     )
     mask = arrays["neighbor_mask"][None].expand(T, K, -1)
-    model.scaler.fit(arrays["own"], arrays["neighbors"][mask], arrays["rewards"].sum(0)[None])
-    initial_target = float(arrays["rewards"].sum(0).double().mean())
+    rewards = arrays["rewards"]
+    model.scaler.fit(arrays["own"], arrays["neighbors"][mask], rewards.sum(0)[None],
+                     rewards.flip(0).cumsum(0).flip(0))
+    initial_target = float(rewards.sum(0).double().mean())
     identity = {"scratch": scenario_name, "dataset_policy": "scratch"}
     return Source(model, scenario_name, config, identity, initial_target, first_episode=arrays)
 
@@ -627,7 +629,8 @@ class OnlineRun:
 
         m = self.config.model
         actor = DecisionTransformerPolicy(self.model, self.state.target_return, decoding=m.decoding,
-                                          silence_threshold=m.silence_threshold)
+                                          silence_threshold=m.silence_threshold,
+                                          cap_return=m.cap_return_to_go)
         policy = ExploringPolicy(actor, 1, exploration)
         with rollout_threads(self.device):
             played = rollout(env, policy, record_rows=1, keep_rewards=True)

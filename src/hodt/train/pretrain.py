@@ -118,7 +118,8 @@ def build_model(config: Config, dataset: Dataset) -> DecisionTransformer:
                       dataset.neighbors.shape[-2], T)
     shared = torch.from_numpy(dataset.neighbors)[torch.from_numpy(dataset.neighbor_mask)[:, None]
                                                  .expand(N, T, K, -1)]
-    model.scaler.fit(torch.from_numpy(dataset.own), shared, torch.from_numpy(dataset.episode_returns))
+    model.scaler.fit(torch.from_numpy(dataset.own), shared, torch.from_numpy(dataset.episode_returns),
+                     torch.from_numpy(dataset.returns_to_go))
     return model
 
 

@@ -19,6 +19,7 @@ import h5py
 import pytest
 import torch
 
+from hodt import checkpoint
 from hodt.cli import main
 
 COLLECT = ["--slots", "24", "--set", "power.rings=1"]
@@ -46,6 +47,11 @@ def world(tmp_path_factory, tiny_config):
     identity = json.loads((mixed / "config.json").read_text())
     identity["dataset_scenario"] = "beam"
     (mixed / "config.json").write_text(json.dumps(identity))
+    uncapped = root / "uncapped"  # saved before hodt recorded the data's largest return-to-go
+    shutil.copytree(run, uncapped)
+    state = checkpoint.load(uncapped / "model.pt")
+    del state["state_dict"]["scaler.return_ceiling"]
+    checkpoint.save(state, uncapped / "model.pt")
     results = root / "results"
     results.mkdir()
     (results / "baselines.json").write_text("{}\n")
@@ -117,6 +123,7 @@ BAD_INPUTS = [
     (["collect", "beam", "--policy", "itlinq", "--episodes", "1", "--out", "{w}/x.h5"], "itlinq"),
     (["pretrain", "--dataset", "{w}/d.h5", "--out", "{w}/r", "--set", "model.bogus=1"], "model.bogus"),
     (["evaluate", "--run", "{w}/run", "--eval-seed", "-1"], "evaluation.seed"),
+    (["evaluate", "--run", "{w}/uncapped", "--set", "model.cap_return_to_go=true"], "no return ceiling"),
     (["reproduce", "power", "--train-seed", "-1", "--out", "{w}/x"], "--train-seed"),
     (["reproduce", "power", "--seed", "0", "--out", "{w}/x"], "--seed"),
     (["reproduce", "radar", "--out", "{w}/x"], "radar"),
@@ -231,6 +238,7 @@ HARNESS = """
 import resource, signal, sys
 from pathlib import Path
 import hodt.checkpoint as checkpoint
+from hodt import checkpoint
 from hodt.cli import main
 
 signal.signal(signal.SIGXFSZ, signal.SIG_IGN)

@@ -116,6 +116,11 @@ class ExploringPolicy(LocalPolicy):
         self.actor.record(reward)
 
 
+def returns_to_go(rewards: torch.Tensor) -> torch.Tensor:
+    """rewards (T, ...) -> the sum of each slot's reward and every later one's."""
+    return rewards.flip(0).cumsum(0).flip(0)
+
+
 def make_episode(
     model: DecisionTransformer,
     own,
@@ -134,7 +139,7 @@ def make_episode(
     mask = torch.as_tensor(neighbor_mask).bool()
     rewards = torch.as_tensor(rewards, dtype=torch.float64)
     T, K = rewards.shape
-    rtg = rewards.flip(0).cumsum(0).flip(0)
+    rtg = returns_to_go(rewards)
     with torch.no_grad():
         x = model.scaler(own, neighbors, mask[None].expand(T, K, -1)).cpu()
         returns = model.scaler.returns(rtg.to(model.scaler.return_scale.device)).cpu()
@@ -414,8 +419,7 @@ def _from_scratch(config: Config, scenario_name: str) -> Source:
     )
     mask = arrays["neighbor_mask"][None].expand(T, K, -1)
     rewards = arrays["rewards"]
-    model.scaler.fit(arrays["own"], arrays["neighbors"][mask], rewards.sum(0)[None],
-                     rewards.flip(0).cumsum(0).flip(0))
+    model.scaler.fit(arrays["own"], arrays["neighbors"][mask], rewards.sum(0)[None], returns_to_go(rewards))
     initial_target = float(rewards.sum(0).double().mean())
     identity = {"scratch": scenario_name, "dataset_policy": "scratch"}
     return Source(model, scenario_name, config, identity, initial_target, first_episode=arrays)

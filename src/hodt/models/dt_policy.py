@@ -115,11 +115,12 @@ class DecisionTransformerPolicy(LocalPolicy):
                  use_cache: bool = True, generator: torch.Generator | None = None,
                  decoding: str = "greedy", silence_threshold: float = 0.5, workers: int | None = None,
                  cap_return: bool = False):
-        if cap_return and not torch.isfinite(model.scaler.return_ceiling):
+        # read once: a per-slot read of a device buffer would synchronize with the device every slot
+        self.ceiling = float(model.scaler.return_ceiling) if cap_return else None
+        if self.ceiling == float("inf"):
             raise UserError("this model has no return ceiling (saved before hodt recorded one): pretrain it "
                             "again, or set model.cap_return_to_go=false")
         self.model = model.eval()
-        self.cap_return = cap_return
         self.workers = workers
         self.target_return = float(target_return)
         self.greedy = greedy
@@ -210,6 +211,4 @@ class DecisionTransformerPolicy(LocalPolicy):
         self.remaining = self._capped(self.remaining - reward.to(self.remaining.dtype))
 
     def _capped(self, remaining: torch.Tensor) -> torch.Tensor:
-        if not self.cap_return:
-            return remaining
-        return remaining.clamp(max=float(self.model.scaler.return_ceiling))
+        return remaining if self.ceiling is None else remaining.clamp(max=self.ceiling)

@@ -65,8 +65,7 @@ class WindowSampler:
         with torch.no_grad():
             x = scaler(own, neighbors, mask)  # (N, T, K, D)
         self.x = x.permute(0, 2, 1, 3).reshape(N * K, T, -1).contiguous().to(device)
-        rtg = torch.from_numpy(dataset.returns_to_go).permute(0, 2, 1).reshape(N * K, T)
-        self.returns = scaler.returns(rtg).to(device)
+        self.returns = scaler.returns(_by_agent(dataset.returns_to_go, "cpu")).to(device)
         self.actions = _by_agent(dataset.actions.astype(np.int64), device)
         # what the loss imitates; the context holds the actions played
         labelled = dataset.labels is not None

@@ -7,8 +7,12 @@ about *how* (both transmit, different power levels or beams). Four plays, one ba
 
   dt        the DT's own actions
   transmit  the DT's actions, the teacher's where the two disagree on whether to transmit
+  missed    the same, only where the DT is silent and the teacher transmits
+  extra     the same, only where the DT transmits and the teacher is silent
   levels    the DT's actions, the teacher's where both transmit with different actions
   teacher   the teacher alone
+
+``missed`` and ``extra`` split ``transmit`` by the direction of the error.
 
 The DT's context holds the actions played. Each DT play reports its mean delay, the share of the
 gap dt - teacher it closes, and the imitation measures (``hodt.evaluate.imitation``) of the DT's
@@ -36,7 +40,7 @@ from hodt.models.io import load_policy
 from hodt.rollout import rollout
 from hodt.scenarios import SCENARIOS
 
-REPAIRS = ("dt", "transmit", "levels")
+REPAIRS = ("dt", "transmit", "missed", "extra", "levels")
 
 
 class Repaired(LocalPolicy):
@@ -54,7 +58,8 @@ class Repaired(LocalPolicy):
         self.seen.append((proposed, target, queued))
         wrong = queued & (proposed != target)
         whether = (proposed == 0) != (target == 0)
-        fix = {"dt": torch.zeros_like(wrong), "transmit": wrong & whether, "levels": wrong & ~whether}
+        fix = {"dt": torch.zeros_like(wrong), "transmit": wrong & whether, "levels": wrong & ~whether,
+               "missed": wrong & whether & (proposed == 0), "extra": wrong & whether & (target == 0)}
         played = torch.where(fix[self.repair], target, proposed)
         self.dt.played(played)
         return played

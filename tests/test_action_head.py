@@ -283,7 +283,11 @@ def test_counterfactual_repair_study(factorized_run, tmp_path, capsys, monkeypat
     assert result["teacher"] == "wmmse" and result["episodes"] == 1
     # unrepaired, the DT plays exactly as `hodt evaluate` scores it
     assert result["dt"]["mean_ms"] == pytest.approx(evaluated["mean_ms"], rel=1e-12)
-    for repair in ("dt", "transmit", "levels"):
+    # always transmitting, the DT is never silent: it misses no transmission, and every
+    # transmit/silent error is an extra transmission
+    assert result["missed"]["mean_ms"] == pytest.approx(result["dt"]["mean_ms"], rel=1e-12)
+    assert result["extra"]["mean_ms"] == pytest.approx(result["transmit"]["mean_ms"], rel=1e-12)
+    for repair in ("dt", "transmit", "missed", "extra", "levels"):
         row = result[repair]
         parts = ("queued_accuracy", "silent_when_teacher_transmits", "transmit_when_teacher_silent",
                  "level_errors")

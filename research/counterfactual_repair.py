@@ -3,7 +3,7 @@
 A trained DT plays the common evaluation episode (or the given ones) while its dataset's teacher
 decides on the same state at every slot. On a queued slot (an empty queue is silent whatever the
 action) where the two disagree, the error is about *whether* to transmit (one of them silent) or
-about *how* (both transmit, different power levels or beams). Four plays, one batched episode each:
+about *how* (both transmit, different power levels or beams). Six plays, one batched episode each:
 
   dt        the DT's own actions
   transmit  the DT's actions, the teacher's where the two disagree on whether to transmit

@@ -287,6 +287,7 @@ def test_counterfactual_repair_study(factorized_run, tmp_path, capsys, monkeypat
     # transmit/silent error is an extra transmission
     assert result["missed"]["mean_ms"] == pytest.approx(result["dt"]["mean_ms"], rel=1e-12)
     assert result["extra"]["mean_ms"] == pytest.approx(result["transmit"]["mean_ms"], rel=1e-12)
+    assert result["transmit"]["mean_ms"] != result["dt"]["mean_ms"]  # there are errors to repair
     for repair in ("dt", "transmit", "missed", "extra", "levels"):
         row = result[repair]
         parts = ("queued_accuracy", "silent_when_teacher_transmits", "transmit_when_teacher_silent",

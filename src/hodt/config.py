@@ -153,6 +153,11 @@ class PretrainConfig:
     seed: int = param(0, "seed of initialization, window sampling and dropout", low=0)
     mask_forced_silent: bool = param(False, "slots with an empty queue (silent whatever the action) carry "
                                      "no cross-entropy; they stay in the context")
+    # the average smooths the last epochs' step-to-step noise (docs/pretraining-results.md)
+    weight_average_decay: float = param(0.0, "decay of an exponential moving average of the weights, "
+                                        "updated every step; each epoch evaluates it and model.pt holds "
+                                        "it (0: the last step's weights, the paper's)", low=0.0, high=0.9999,
+                                        neutral=0.0)
     metric_episodes: int = param(1, "dataset episodes (the first ones, also trained on) on which each "
                                  "epoch measures imitation: accuracy on queued slots, transmit/silent "
                                  "and level errors (0: none)", low=0)

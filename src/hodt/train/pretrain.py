@@ -28,6 +28,7 @@ import numpy as np
 import torch
 from rich.console import Console
 from rich.progress import Progress
+from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 from hodt import checkpoint
 from hodt import config as configuration
@@ -161,7 +162,8 @@ def _resumable_part(identity: dict, scenario_name: str) -> dict:
 
 
 class Pretrainer:
-    """The model, its AdamW optimizer, the warmup-cosine schedule and the window-sampling RNG."""
+    """The model, its AdamW optimizer, the warmup-cosine schedule, the window-sampling RNG and,
+    with ``pretrain.weight_average_decay``, the moving average of the weights."""
 
     def __init__(self, model: DecisionTransformer, config: Config):
         p = config.pretrain
@@ -172,6 +174,13 @@ class Pretrainer:
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, _schedule(config))
         self.generator = torch.Generator().manual_seed(p.seed)
         torch.manual_seed(p.seed)
+        self.average = (AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(p.weight_average_decay))
+                        if p.weight_average_decay > 0 else None)
+
+    @property
+    def policy(self) -> DecisionTransformer:
+        """The weights the run evaluates and saves: the moving average, or the last step's."""
+        return self.model if self.average is None else self.average.module
 
     def step(self, sampler: WindowSampler) -> float:
         """One cross-entropy step (Eq. offline loss) on a batch of windows."""
@@ -183,12 +192,15 @@ class Pretrainer:
         torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.p.grad_clip)
         self.optimizer.step()
         self.scheduler.step()
+        if self.average is not None:
+            self.average.update_parameters(self.model)
         return loss.item()
 
     def state_dict(self, epoch: int) -> dict:
         return {"model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
                 "scheduler": self.scheduler.state_dict(), "sampler_rng": self.generator.get_state(),
-                "torch_rng": torch.get_rng_state(), "epoch": epoch}
+                "torch_rng": torch.get_rng_state(), "epoch": epoch,
+                **({} if self.average is None else {"average": self.average.state_dict()})}
 
     def load_state_dict(self, state: dict) -> int:
         """Restores a checkpoint; returns the epoch it ended."""
@@ -197,6 +209,8 @@ class Pretrainer:
         self.scheduler.load_state_dict(state["scheduler"])
         self.generator.set_state(state["sampler_rng"])
         torch.set_rng_state(state["torch_rng"])
+        if self.average is not None:
+            self.average.load_state_dict(state["average"])
         return state["epoch"]
 
 
@@ -271,14 +285,14 @@ def pretrain(config: Config, dataset_path: Path, run_dir: Path, device, resume: 
             for _ in range(p.steps_per_epoch):
                 losses.append(trainer.step(sampler))
                 progress.update(steps, advance=1, status=f"loss {losses[-1]:.4f}")
-            evaluation = evaluate_model(model, config, dataset.scenario, target_return, device)
-            imitation = dataset_imitation(model, sampler, config) if p.metric_episodes else {}
+            evaluation = evaluate_model(trainer.policy, config, dataset.scenario, target_return, device)
+            imitation = dataset_imitation(trainer.policy, sampler, config) if p.metric_episodes else {}
             metrics.append(_epoch_row(epoch, p, losses, trainer.scheduler.get_last_lr()[0], evaluation,
                                       imitation, time.perf_counter() - started))
             log.append(metrics[-1])
             checkpoint.save(trainer.state_dict(epoch), checkpoint_path)
             progress.update(epochs, advance=1, status=_epoch_status(evaluation, imitation))
-    return _finish(model, run_dir, config, dataset, target_return, metrics)
+    return _finish(trainer.policy, run_dir, config, dataset, target_return, metrics)
 
 
 def _finish(model: DecisionTransformer, run_dir: Path, config: Config, dataset: Dataset,

@@ -153,7 +153,7 @@ def test_sampler_marks_empty_queues_and_the_mask_changes_the_loss(power_data, ti
     sampler = WindowSampler(build_model(config, dataset), dataset, "cpu")
     N, T, K = dataset.shape
     assert torch.equal(sampler.queued, torch.from_numpy(queued).permute(0, 2, 1).reshape(N * K, T))
-    *_, sampled = sampler.sample(64, torch.Generator().manual_seed(0))
+    *_, sampled, _ = sampler.sample(64, torch.Generator().manual_seed(0))
     assert sampled.any() and (~sampled).any()
     losses = {}
     for mask in (False, True):
@@ -161,6 +161,35 @@ def test_sampler_marks_empty_queues_and_the_mask_changes_the_loss(power_data, ti
         trainer = Pretrainer(build_model(masked, dataset), masked)
         losses[mask] = trainer.step(WindowSampler(trainer.model, dataset, "cpu"))
     assert losses[True] != losses[False]
+
+
+def test_backlog_weighted_loss_by_hand():
+    logits = torch.tensor([[2.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 3.0]])
+    actions = torch.tensor([0, 2, 1])
+    backlog = torch.tensor([3e5, 0.0, 1e5])  # bits; the empty queue carries no loss
+    nll = [-(2 - math.log(math.exp(2) + 2)), None, -(0 - math.log(2 + math.exp(3)))]
+    by_hand = (3 * nll[0] + 1 * nll[2]) / 4
+    assert imitation_loss(logits, actions, backlog).item() == pytest.approx(by_hand, rel=1e-6)
+
+
+def test_backlog_weighting_weighs_each_sampled_slot_by_its_backlog(power_data, tiny_config):
+    config, dataset = power_data
+    weighted = tiny_config(**{"pretrain.loss_weighting": "backlog"})
+    trainer = Pretrainer(build_model(weighted, dataset), weighted)
+    sampler = WindowSampler(trainer.model, dataset, "cpu")
+    state = trainer.generator.get_state()
+    returns, x, actions, targets, slots, queued, backlog = sampler.sample(weighted.pretrain.batch_size,
+                                                                          trainer.generator)
+    trainer.generator.set_state(state)
+    assert torch.equal(backlog > 0, queued) and backlog.max() > backlog[queued].min()  # weights differ
+    with torch.no_grad():
+        logits = trainer.model(returns, x, actions, slots)
+    nll = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), targets.reshape(-1), reduction="none")
+    by_hand = float((nll * backlog.reshape(-1)).sum() / backlog.sum())
+    loss = trainer.step(sampler)
+    assert loss == pytest.approx(by_hand, rel=1e-5)
+    masked = float(imitation_loss(logits, targets, queued))
+    assert abs(by_hand - masked) > 10 * 1e-5 * by_hand  # the check tells the two weightings apart
 
 
 def test_a_perturbed_teachers_labels_are_imitated_with_the_played_actions_in_the_context(tiny_config):
@@ -172,7 +201,7 @@ def test_a_perturbed_teachers_labels_are_imitated_with_the_played_actions_in_the
     labels = torch.from_numpy(dataset.labels.astype("int64")).permute(0, 2, 1).reshape(N * K, T)
     assert torch.equal(sampler.targets, labels)
     state = trainer.generator.get_state()
-    returns, x, actions, targets, slots, _ = sampler.sample(config.pretrain.batch_size, trainer.generator)
+    returns, x, actions, targets, slots, *_ = sampler.sample(config.pretrain.batch_size, trainer.generator)
     trainer.generator.set_state(state)
     assert not torch.equal(actions, targets)
     with torch.no_grad():

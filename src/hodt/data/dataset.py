@@ -81,13 +81,19 @@ class Dataset:
         """(episodes, slots, agents)"""
         return self.actions.shape
 
+    def backlog(self) -> np.ndarray | None:
+        """(N, T, K): the agent's bits queued after the slot's arrivals (the own feature
+        ``backlog_bits``); None for a scenario without one."""
+        if "backlog_bits" not in self.own_features:
+            return None
+        return self.own[..., self.own_features.index("backlog_bits")]
+
     def queued(self) -> np.ndarray:
         """(N, T, K) bool: the agent had packets queued after the slot's arrivals, so its action
-        mattered (an empty queue is silent whatever the action). Read from the own feature
-        ``backlog_bits``; a scenario without one counts every slot as queued."""
-        if "backlog_bits" not in self.own_features:
-            return np.ones(self.shape, dtype=bool)
-        return self.own[..., self.own_features.index("backlog_bits")] > 0
+        mattered (an empty queue is silent whatever the action); a scenario without a backlog
+        counts every slot as queued."""
+        backlog = self.backlog()
+        return np.ones(self.shape, dtype=bool) if backlog is None else backlog > 0
 
     def top_quartile_return(self) -> float:
         """Mean of the top quartile of the dataset's episode returns: the DT's initial target.

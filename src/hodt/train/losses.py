@@ -10,15 +10,16 @@ import torch.nn.functional as F
 
 
 def imitation_loss(logits: torch.Tensor, actions: torch.Tensor,
-                   keep: torch.Tensor | None = None) -> torch.Tensor:
+                   weights: torch.Tensor | None = None) -> torch.Tensor:
     """Eq. (offline loss): the mean cross-entropy of the data's ``actions`` (...) under ``logits``
-    (..., A); with ``keep`` (...) bool, the mean over the kept slots only (0 when none is kept)."""
+    (..., A); with ``weights`` (...) bool or >= 0, the weighted mean (a bool mask: the mean over the
+    kept slots), 0 when every weight is 0."""
     flat, target = logits.reshape(-1, logits.shape[-1]), actions.reshape(-1)
-    if keep is None:
+    if weights is None:
         return F.cross_entropy(flat, target)
     nll = F.cross_entropy(flat, target, reduction="none")
-    kept = keep.reshape(-1).to(nll.dtype)
-    return (nll * kept).sum() / kept.sum().clamp(min=1.0)
+    weights = weights.reshape(-1).to(nll.dtype)
+    return (nll * weights).sum() / weights.sum().clamp(min=torch.finfo(nll.dtype).tiny)
 
 
 def hybrid_actor_loss(

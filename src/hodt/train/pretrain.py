@@ -35,6 +35,7 @@ from hodt import config as configuration
 from hodt.config import Config
 from hodt.data.dataset import Dataset
 from hodt.data.dataset import load as load_dataset
+from hodt.errors import UserError
 from hodt.evaluate.imitation import imitation_metrics
 from hodt.evaluate.scoring import evaluate_model
 from hodt.figures import learning_curve
@@ -72,6 +73,8 @@ class WindowSampler:
         labelled = dataset.labels is not None
         self.targets = _by_agent(dataset.targets.astype(np.int64), device) if labelled else self.actions
         self.queued = _by_agent(dataset.queued(), device)
+        backlog = dataset.backlog()
+        self.backlog = None if backlog is None else _by_agent(backlog.astype(np.float32), device)
         self.context = min(model.config.context, T)
         self.sequences, self.slots, self.agents = N * K, T, K
         self.device = device
@@ -81,8 +84,9 @@ class WindowSampler:
         start = torch.randint(self.slots - self.context + 1, (batch,), generator=generator)
         slots = (start[:, None] + torch.arange(self.context)).to(self.device)  # (B, L)
         rows = sequence[:, None].to(self.device)
+        backlog = None if self.backlog is None else self.backlog[rows, slots]
         return (self.returns[rows, slots], self.x[rows, slots], self.actions[rows, slots],
-                self.targets[rows, slots], slots, self.queued[rows, slots])
+                self.targets[rows, slots], slots, self.queued[rows, slots], backlog)
 
     def blocks(self, episodes: int):
         """Every slot of every agent of the first ``episodes`` episodes, one context block at a
@@ -184,9 +188,10 @@ class Pretrainer:
 
     def step(self, sampler: WindowSampler) -> float:
         """One cross-entropy step (Eq. offline loss) on a batch of windows."""
-        returns, x, actions, targets, slots, queued = sampler.sample(self.p.batch_size, self.generator)
+        batch = sampler.sample(self.p.batch_size, self.generator)
+        returns, x, actions, targets, slots, queued, backlog = batch
         logits = self.model(returns, x, actions, slots)
-        loss = imitation_loss(logits, targets, queued if self.p.mask_forced_silent else None)
+        loss = imitation_loss(logits, targets, self.slot_weights(queued, backlog))
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.p.grad_clip)
@@ -195,6 +200,12 @@ class Pretrainer:
         if self.average is not None:
             self.average.update_parameters(self.model)
         return loss.item()
+
+    def slot_weights(self, queued: torch.Tensor, backlog: torch.Tensor | None) -> torch.Tensor | None:
+        """Each slot's weight in the cross-entropy (None: all the same)."""
+        if self.p.loss_weighting == "backlog":
+            return backlog
+        return queued if self.p.mask_forced_silent else None
 
     def state_dict(self, epoch: int) -> dict:
         return {"model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
@@ -263,6 +274,8 @@ def pretrain(config: Config, dataset_path: Path, run_dir: Path, device, resume: 
     console = console or Console(stderr=True)
     dataset = load_dataset(dataset_path)
     config = scenario_config(dataset, config)
+    if config.pretrain.loss_weighting == "backlog" and dataset.backlog() is None:
+        raise UserError(f"pretrain.loss_weighting=backlog: dataset {dataset_path} records no backlog_bits")
     run_dir = Path(run_dir)
     checkpoint_path = _open_run(run_dir, _identity(config, dataset_path, dataset), dataset.scenario, resume,
                                 console)

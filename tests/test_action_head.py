@@ -3,6 +3,7 @@ decoding and the imitation measures, each against a hand computation on a toy in
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -190,6 +191,16 @@ def test_backlog_weighting_weighs_each_sampled_slot_by_its_backlog(power_data, t
     assert loss == pytest.approx(by_hand, rel=1e-5)
     masked = float(imitation_loss(logits, targets, queued))
     assert abs(by_hand - masked) > 10 * 1e-5 * by_hand  # the check tells the two weightings apart
+
+
+def test_backlog_weighting_without_a_backlog_exits_2(power_data, tiny_config, tmp_path, capsys):
+    _, dataset = power_data
+    features = tuple("queue" if name == "backlog_bits" else name for name in dataset.own_features)
+    save(dataclasses.replace(dataset, own_features=features), tmp_path / "no_backlog.h5")
+    code = main(["pretrain", "--dataset", str(tmp_path / "no_backlog.h5"), "--out", str(tmp_path / "run"),
+                 *tiny_config.sets(), "--set", "pretrain.loss_weighting=backlog"])
+    assert code == 2 and "records no backlog_bits" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()
 
 
 def test_a_perturbed_teachers_labels_are_imitated_with_the_played_actions_in_the_context(tiny_config):

@@ -2,8 +2,10 @@
 
 Cross-entropy of the dataset's actions (its teacher's labels where a perturbed teacher played,
 ``Dataset.targets``) on random windows of L slots drawn from every agent's
-trajectory (with ``pretrain.mask_forced_silent``, over the slots with packets queued only); AdamW
-with linear warmup and cosine decay, gradient clipping. Each epoch ends with a greedy evaluation on
+trajectory (with ``pretrain.mask_forced_silent``, over the slots with packets queued only; with
+``pretrain.loss_weighting=backlog``, each slot weighted by its agent's backlog); AdamW with linear
+warmup and cosine decay, gradient clipping, and with ``pretrain.weight_average_decay`` a moving
+average of the weights, which is what the run evaluates and saves. Each epoch ends with a greedy evaluation on
 the common evaluation episode, the target return set to the mean of the dataset's top-quartile
 episode returns and decremented by the realized reward, and with the imitation measures of
 ``hodt.evaluate.imitation`` on the dataset's first ``pretrain.metric_episodes`` episodes:
@@ -12,8 +14,8 @@ as ``model.decoding`` decodes. Those episodes are also trained on: the measures 
 model fits its teacher's decisions; the evaluation says how well it plays.
 
 Run folder: config.json (resolved config + dataset identity), metrics.jsonl (one line per
-epoch), checkpoint.pt (model, optimizer, scheduler, RNG states; the latest epoch), model.pt (the
-final policy), learning_curve.png, summary.json.
+epoch), checkpoint.pt (model, optimizer, scheduler, RNG states, the average; the latest epoch),
+model.pt (the final policy), learning_curve.png, summary.json.
 """
 
 from __future__ import annotations

@@ -97,33 +97,41 @@ def test_checkpoints_load_with_weights_only(finished_run):
 def test_evaluation_cached_equals_full_recompute(finished_run, tiny_config):
     run, summary = finished_run
     model, meta = load_policy(run / "model.pt")
-    config = pretrain_module.scenario_config(pretrain_module.load_dataset(json.loads(
-        (run / "config.json").read_text())["dataset"]), tiny_config())
+    config = played_config(run, tiny_config)
     cached = evaluate_model(model, config, "power", meta["target_return"], "cpu", use_cache=True)
     full = evaluate_model(model, config, "power", meta["target_return"], "cpu", use_cache=False)
     assert cached == full
     assert cached["return"] == pytest.approx(summary["final"]["eval_return"])
 
 
-def test_resume_after_interruption_is_exact(datasets, finished_run, tmp_path, monkeypatch, tiny_config):
-    run_a, _ = finished_run
-    run_b = tmp_path / "b"
-    real = pretrain_module.evaluate_model
-    calls = []
+def interrupted_in_epoch_2(config, dataset, run) -> None:
+    """A run of ``config`` that the user stops with ^C during epoch 2's evaluation."""
+    real, calls = pretrain_module.evaluate_model, []
 
     def crash_on_second_call(*args, **kwargs):
         calls.append(1)
         if len(calls) == 2:
-            raise KeyboardInterrupt  # the user pressed ^C during epoch 2's evaluation
+            raise KeyboardInterrupt
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(pretrain_module, "evaluate_model", crash_on_second_call)
-    with pytest.raises(KeyboardInterrupt):
-        pretrain(tiny_config(), datasets["power"], run_b, "cpu")
+    with pytest.MonkeyPatch.context() as patch, pytest.raises(KeyboardInterrupt):
+        patch.setattr(pretrain_module, "evaluate_model", crash_on_second_call)
+        pretrain(config, dataset, run, "cpu")
+
+
+def played_config(run, tiny_config):
+    """The config a run's model is played with: the tiny one, with the run dataset's scenario."""
+    dataset = pretrain_module.load_dataset(json.loads((run / "config.json").read_text())["dataset"])
+    return pretrain_module.scenario_config(dataset, tiny_config())
+
+
+def test_resume_after_interruption_is_exact(datasets, finished_run, tmp_path, tiny_config):
+    run_a, _ = finished_run
+    run_b = tmp_path / "b"
+    interrupted_in_epoch_2(tiny_config(), datasets["power"], run_b)
     assert [row["epoch"] for row in metrics_of(run_b)] == [1]
     assert torch.load(run_b / "checkpoint.pt", weights_only=True)["epoch"] == 1
     assert not (run_b / "model.pt").exists() and not (run_b / "summary.json").exists()
-    monkeypatch.setattr(pretrain_module, "evaluate_model", real)
 
     pretrain(tiny_config(), datasets["power"], run_b, "cpu", resume=True)
     a = torch.load(run_a / "model.pt", weights_only=True)["state_dict"]
@@ -195,29 +203,16 @@ def test_weight_average_is_the_moving_average_of_the_same_training(finished_run,
         assert torch.allclose(saved[name], value, atol=1e-6), name
     assert not torch.equal(saved["head.weight"], trained["head.weight"])
     model, meta = load_policy(run / "model.pt")
-    config = pretrain_module.scenario_config(pretrain_module.load_dataset(json.loads(
-        (run / "config.json").read_text())["dataset"]), tiny_config())
+    config = played_config(run, tiny_config)
     evaluation = evaluate_model(model, config, "power", meta["target_return"], "cpu")
     assert evaluation["return"] == pytest.approx(summary["final"]["eval_return"])  # the average is evaluated
 
 
-def test_weight_average_resumes_exactly(datasets, averaged_run, tmp_path, monkeypatch, tiny_config):
+def test_weight_average_resumes_exactly(datasets, averaged_run, tmp_path, tiny_config):
     run_a, _, _ = averaged_run
     config = tiny_config(**{"pretrain.weight_average_decay": DECAY})
     run_b = tmp_path / "b"
-    real = pretrain_module.evaluate_model
-    calls = []
-
-    def crash_on_second_call(*args, **kwargs):
-        calls.append(1)
-        if len(calls) == 2:
-            raise KeyboardInterrupt
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(pretrain_module, "evaluate_model", crash_on_second_call)
-    with pytest.raises(KeyboardInterrupt):
-        pretrain(config, datasets["power"], run_b, "cpu")
-    monkeypatch.setattr(pretrain_module, "evaluate_model", real)
+    interrupted_in_epoch_2(config, datasets["power"], run_b)
     pretrain(config, datasets["power"], run_b, "cpu", resume=True)
     a = torch.load(run_a / "model.pt", weights_only=True)["state_dict"]
     b = torch.load(run_b / "model.pt", weights_only=True)["state_dict"]

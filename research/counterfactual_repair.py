@@ -71,9 +71,7 @@ class Repaired(LocalPolicy):
 def play(model, state, config, make_env_and_teacher, repair: str) -> dict:
     """One DT play with ``repair``: its mean delay and the imitation measures of its proposals."""
     env, teacher = make_env_and_teacher()
-    m = config.model
-    dt = DecisionTransformerPolicy(model, state["target_return"], decoding=m.decoding,
-                                   silence_threshold=m.silence_threshold, cap_return=m.cap_return_to_go)
+    dt = DecisionTransformerPolicy.for_config(model, state["target_return"], config.model)
     policy = Repaired(dt, teacher, env, repair)
     with rollout_threads("cpu"):
         played = rollout(env, policy)

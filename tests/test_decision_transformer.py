@@ -190,12 +190,21 @@ def test_build_model_records_the_largest_return_to_go_of_its_dataset():
 
 
 class Conditioning(DecisionTransformerPolicy):
-    """Records the target each slot's tokens are conditioned on, before the decision."""
+    """Records the target each slot's tokens are conditioned on, before the decision, and the
+    rewards received."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.seen, self.rewards = [], []
 
     def _decide(self, observation):
         action = super()._decide(observation)
         self.seen.append(self.remaining.clone())
         return action
+
+    def record(self, reward):
+        self.rewards.append(reward.double().clone())
+        super().record(reward)
 
 
 @pytest.mark.parametrize("cap", [False, True])
@@ -206,7 +215,6 @@ def test_a_capped_target_never_rises_above_the_datas_largest_return_to_go(cap):
     # a target far above what any dataset episode collects, and rewards that are never positive:
     # the plain decrement asks for ever more than the data ever held
     policy = Conditioning(model, ceiling + 1e9, cap_return=cap)
-    policy.seen = []
     played = rollout(env, policy)
     seen = torch.stack(policy.seen)
     if cap:
@@ -222,11 +230,42 @@ def test_below_its_ceiling_a_capped_target_is_the_plain_decrement():
     seen = {}
     for cap in (False, True):
         policy = Conditioning(model, float(model.scaler.return_ceiling) - 1e12, cap_return=cap)
-        policy.seen = []
         seen[cap] = (rollout(env, policy).actions, torch.stack(policy.seen))
     assert torch.equal(seen[False][0], seen[True][0])
     assert torch.equal(seen[False][1], seen[True][1])
     assert len(torch.unique(seen[True][1])) > 2  # the target moved
+
+
+@pytest.mark.parametrize("cap", [False, True])
+def test_an_extrapolated_target_is_the_lower_of_the_target_and_the_pace_of_the_rewards_so_far(cap):
+    config, env = tiny_power_env()
+    model = model_for(config, "power", "itlinq")
+    slots, ceiling = model.config.max_slots, float(model.scaler.return_ceiling)
+    plain = rollout(env, DecisionTransformerPolicy(model, -1e6))
+    start = float(plain.returns.sum(0).mean()) / 2  # half a typical episode: both sides of the minimum
+    policy = Conditioning(model, start, cap_return=cap, extrapolate_return=True)
+    rollout(env, policy)
+    seen, rewards = torch.stack(policy.seen), torch.stack(policy.rewards)
+    clamp = (lambda v: v.clamp(max=ceiling)) if cap else (lambda v: v)
+    target, collected, paced = clamp(torch.full_like(seen[0], start)), torch.zeros_like(seen[0]), 0
+    for t in range(slots):
+        expected = target if t == 0 else clamp(torch.minimum(target, collected / t * (slots - t)))
+        torch.testing.assert_close(seen[t], expected, rtol=1e-12, atol=0.0)
+        paced += int((expected < target).sum())
+        target, collected = clamp(target - rewards[t]), collected + rewards[t]
+    assert 0 < paced < seen.numel()  # the pace and the target each decide some agent-slots
+
+
+def test_the_policy_of_a_model_config_decodes_and_conditions_as_it_says():
+    from hodt.config import ModelConfig
+
+    model = tiny_model()
+    model.scaler.return_ceiling.fill_(0.0)
+    config = ModelConfig(decoding="hierarchical", silence_threshold=0.3, cap_return_to_go=True,
+                         extrapolate_return_to_go=True)
+    policy = DecisionTransformerPolicy.for_config(model, -1e6, config, use_cache=False)
+    assert (policy.decoding, policy.silence_threshold) == ("hierarchical", 0.3)
+    assert policy.ceiling is not None and policy.extrapolate_return and not policy.use_cache
 
 
 def test_a_model_saved_without_a_return_ceiling_loads_uncapped_and_refuses_a_cap():

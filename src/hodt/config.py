@@ -137,6 +137,10 @@ class ModelConfig:
     # a target above every return-to-go of the data asks for what no episode did (docs/model.md)
     cap_return_to_go: bool = param(False, "cap the target still to collect at the training data's largest "
                                    "return-to-go (false: the paper's plain decrement)", neutral=False)
+    # an episode costlier than the data's best is met at its own pace (docs/model.md)
+    extrapolate_return_to_go: bool = param(False, "condition each agent on the lower of its target and its "
+                                           "return so far extrapolated to the episode's end (false: the "
+                                           "target, the paper's)", neutral=False)
 
 
 @dataclass(frozen=True)

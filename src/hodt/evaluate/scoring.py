@@ -43,9 +43,7 @@ def play_model(model: DecisionTransformer, target_return: float, scenario: Scena
     model's train/eval mode is kept."""
     env = scenario.make_env(config, purpose, seed, episodes, device)
     was_training = model.training
-    m = config.model
-    policy = DecisionTransformerPolicy(model, target_return, use_cache=use_cache, decoding=m.decoding,
-                                       silence_threshold=m.silence_threshold, cap_return=m.cap_return_to_go)
+    policy = DecisionTransformerPolicy.for_config(model, target_return, config.model, use_cache=use_cache)
     result = play_policy(env, policy, device, on_slot)
     model.train(was_training)
     del env, policy

@@ -11,6 +11,7 @@ from functools import cache
 import torch
 
 from hodt.baselines.policy import LocalPolicy
+from hodt.config import ModelConfig
 from hodt.envs.base import Observation
 from hodt.errors import UserError
 from hodt.files import check_memory
@@ -104,6 +105,10 @@ class DecisionTransformerPolicy(LocalPolicy):
     ``greedy`` picks actions by ``decide`` with ``decoding`` and ``silence_threshold``; False samples.
     ``cap_return`` keeps the target at or below the largest return-to-go of the model's training data
     (``FeatureScaler.return_ceiling``), where the paper's plain decrement would leave it.
+    ``extrapolate_return`` conditions each agent on the lower of that target and its return so far
+    extrapolated to the episode's end (its mean reward per slot times the slots left of the model's
+    ``max_slots``): in an episode costlier than the data's best, the agent is conditioned on the
+    cost it is meeting rather than on one the data reached only in lighter episodes.
 
     On a CPU the cached step splits the E K agents into ``agent_blocks`` over ``workers`` threads
     (None: ``rollout_workers``), each block with its own cache, and applies the action head to all
@@ -114,13 +119,14 @@ class DecisionTransformerPolicy(LocalPolicy):
     def __init__(self, model: DecisionTransformer, target_return: float, greedy: bool = True,
                  use_cache: bool = True, generator: torch.Generator | None = None,
                  decoding: str = "greedy", silence_threshold: float = 0.5, workers: int | None = None,
-                 cap_return: bool = False):
+                 cap_return: bool = False, extrapolate_return: bool = False):
         # read once: a per-slot read of a device buffer would synchronize with the device every slot
         self.ceiling = float(model.scaler.return_ceiling) if cap_return else None
         if self.ceiling == float("inf"):
             raise UserError("this model has no return ceiling (saved before hodt recorded one): pretrain it "
                             "again, or set model.cap_return_to_go=false")
         self.model = model.eval()
+        self.extrapolate_return = extrapolate_return
         self.workers = workers
         self.target_return = float(target_return)
         self.greedy = greedy
@@ -129,8 +135,19 @@ class DecisionTransformerPolicy(LocalPolicy):
         self.generator = generator
         self._reset()
 
+    @classmethod
+    def for_config(cls, model: DecisionTransformer, target_return: float, config: ModelConfig,
+                   **kwargs) -> DecisionTransformerPolicy:
+        """The policy decoding and conditioning as ``config`` (``Config.model``) says."""
+        return cls(model, target_return, decoding=config.decoding, silence_threshold=config.silence_threshold,
+                   cap_return=config.cap_return_to_go, extrapolate_return=config.extrapolate_return_to_go,
+                   **kwargs)
+
     def _reset(self):
-        self.remaining = None  # (E, K) return-to-go still to collect
+        self.target = None  # (E, K) the target still to collect: the start minus the rewards received
+        self.collected = None  # (E, K) the rewards received
+        self.recorded_slots = 0
+        self.remaining = None  # (E, K) the return-to-go the next decision is conditioned on
         self.cache = None  # one per block of agents
         self.blocks: list[slice] = [slice(None)]
         self.previous_action = None
@@ -150,8 +167,10 @@ class DecisionTransformerPolicy(LocalPolicy):
             self._reset()
             check_memory(rollout_bytes(self.model.config, E * K, self.use_cache),
                          f"the decision transformer's rollout of {E} x {K} agents", "use fewer episodes")
-            self.remaining = self._capped(torch.full((E, K), self.target_return, dtype=torch.float64,
-                                                     device=device))
+            self.target = self._capped(torch.full((E, K), self.target_return, dtype=torch.float64,
+                                                  device=device))
+            self.collected = torch.zeros_like(self.target)
+            self.remaining = self.target
             if device.type == "cpu":
                 self.blocks = agent_blocks(E * K, self.workers or rollout_workers())
         model = self.model
@@ -207,8 +226,17 @@ class DecisionTransformerPolicy(LocalPolicy):
             self.history["actions"][-1] = self.previous_action
 
     def record(self, reward: torch.Tensor) -> None:
-        """Decrement each agent's target by the reward it just received."""
-        self.remaining = self._capped(self.remaining - reward.to(self.remaining.dtype))
+        """Decrement each agent's target by the reward it just received (and, extrapolating, condition
+        the next decision on the lower of the target and the pace of the rewards so far)."""
+        reward = reward.to(self.target.dtype)
+        self.target = self._capped(self.target - reward)
+        self.remaining = self.target
+        if self.extrapolate_return:
+            self.collected = self.collected + reward
+            self.recorded_slots += 1
+            slots_left = max(self.model.config.max_slots - self.recorded_slots, 0)
+            pace = self.collected / self.recorded_slots * slots_left
+            self.remaining = self._capped(torch.minimum(self.target, pace))
 
     def _capped(self, remaining: torch.Tensor) -> torch.Tensor:
         return remaining if self.ceiling is None else remaining.clamp(max=self.ceiling)

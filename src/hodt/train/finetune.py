@@ -631,10 +631,7 @@ class OnlineRun:
                 explore_rng,
             )
 
-        m = self.config.model
-        actor = DecisionTransformerPolicy(self.model, self.state.target_return, decoding=m.decoding,
-                                          silence_threshold=m.silence_threshold,
-                                          cap_return=m.cap_return_to_go)
+        actor = DecisionTransformerPolicy.for_config(self.model, self.state.target_return, self.config.model)
         policy = ExploringPolicy(actor, 1, exploration)
         with rollout_threads(self.device):
             played = rollout(env, policy, record_rows=1, keep_rewards=True)

@@ -4,9 +4,11 @@ The paper's rollout starts every agent's target at the dataset's top-quartile ep
 subtracts each reward; where rewards are never positive (power allocation) an agent whose
 neighborhood costs more than that is soon conditioned on a target above every return-to-go of the
 training data. For each episode (evaluation purpose, ``--seed``, ``--episodes`` indices) this plays
-the DT plain and capped (``model.cap_return_to_go``) and prints its mean delay, the share of
-agent-slots conditioned above the data's largest return-to-go (``FeatureScaler.return_ceiling``)
-and the mean delay of its worst-served link; with ``--teacher`` the teacher's beside it.
+the DT plain, capped (``model.cap_return_to_go``) and capped with the extrapolated target
+(``model.extrapolate_return_to_go``), and prints its mean delay, the mean delay of its worst-served
+link, the share of agent-slots conditioned above the data's largest return-to-go
+(``FeatureScaler.return_ceiling``) and, extrapolating, the share conditioned on the pace of the
+rewards so far rather than on the target; with ``--teacher`` the teacher's beside it.
 
 Run:  uv run python research/return_conditioning.py --run RUN --seed 100 --episodes 17 5 1 \\
           --teacher delayed_wmmse --set model.decoding=hierarchical --set model.silence_threshold=0.6
@@ -36,6 +38,7 @@ class Recording(DecisionTransformerPolicy):
     def _decide(self, observation):
         action = super()._decide(observation)
         self.targets.append(self.remaining.clone())
+        self.paced.append(self.remaining < self.target)
         return action
 
 
@@ -51,16 +54,18 @@ def by_episode(delays: PacketDelays, episodes: int) -> list[dict]:
     return rows
 
 
-def play_dt(model, state, config: Config, seed: int, episodes: list[int], cap: bool) -> list[dict]:
+def play_dt(model, state, config: Config, seed: int, episodes: list[int], cap: bool,
+            extrapolate: bool = False) -> list[dict]:
     m = config.model
     env = SCENARIOS[state["scenario"]].make_env(config, "evaluation", seed, episodes, "cpu")
     policy = Recording(model, state["target_return"], decoding=m.decoding,
-                       silence_threshold=m.silence_threshold, cap_return=cap)
-    policy.targets = []
+                       silence_threshold=m.silence_threshold, cap_return=cap, extrapolate_return=extrapolate)
+    policy.targets, policy.paced = [], []
     played = play_policy(env, policy, "cpu")
     above = (torch.stack(policy.targets) > model.scaler.return_ceiling).double().mean(dim=(0, 2))
-    return [{**row, "conditioned_above_data": float(share)}
-            for row, share in zip(by_episode(played.delays, len(episodes)), above, strict=True)]
+    paced = torch.stack(policy.paced).double().mean(dim=(0, 2))
+    return [{**row, "conditioned_above_data": float(share), "conditioned_on_pace": float(pace)}
+            for row, share, pace in zip(by_episode(played.delays, len(episodes)), above, paced, strict=True)]
 
 
 def main() -> None:
@@ -77,19 +82,22 @@ def main() -> None:
     for path, value in configuration.parse_assignments(args.set).items():
         config = configuration.override(config, path, value)
     configuration.validate(config)
-    out = {"plain": play_dt(model, state, config, args.seed, args.episodes, cap=False),
-           "capped": play_dt(model, state, config, args.seed, args.episodes, cap=True)}
+    plays = {"plain": {"cap": False}, "capped": {"cap": True},
+             "extrapolated": {"cap": True, "extrapolate": True}}
+    out = {name: play_dt(model, state, config, args.seed, args.episodes, **how)
+           for name, how in plays.items()}
     if args.teacher:
         played, _ = play_baseline(config, SCENARIOS[state["scenario"]], args.teacher, args.seed,
                                   args.episodes, "cpu")
         out[args.teacher] = by_episode(played.delays, len(args.episodes))
     print("| episode | " + " | ".join(f"{name}: mean / worst link (ms)" for name in out)
-          + " | conditioned above the data, plain / capped |")
-    print("|---" * (len(out) + 2) + "|")
+          + " | conditioned above the data, plain / capped | conditioned on the pace, extrapolated |")
+    print("|---" * (len(out) + 3) + "|")
     for i, e in enumerate(args.episodes):
         cells = [f"{rows[i]['mean_ms']:.1f} / {rows[i]['worst_link_ms']:.0f}" for rows in out.values()]
         shares = " / ".join(f"{out[name][i]['conditioned_above_data']:.0%}" for name in ("plain", "capped"))
-        print(f"| {e} | " + " | ".join(cells) + f" | {shares} |")
+        paced = out["extrapolated"][i]["conditioned_on_pace"]
+        print(f"| {e} | " + " | ".join(cells) + f" | {shares} | {paced:.0%} |")
     print(json.dumps({"run": str(args.run), "seed": args.seed, "episodes": args.episodes, **out}))
 
 

@@ -3,23 +3,25 @@
 Meant for a pretraining run that differs from the reproduction's in its head, loss or dataset (e.g.
 ``--set model.action_head=factorized --set pretrain.mask_forced_silent=true``): the run is scored
 greedy and with hierarchical decoding at each tau on the development episodes (the reproduction's
-held-out set, or the first ``--development-episodes`` of its seed), the best decoding on
-development is kept, and that one is scored once on the sealed test set (not with
-``--development-only``), episode by episode against the reproduction's DT and against the chain's
-teacher (their episodes come from the reproduction's results.json; with ``--score-teacher`` the
-teacher is scored under the run's own baselines config, e.g. a polished WMMSE). The run's
-last-epoch imitation measures are printed beside it.
+held-out set, or the first ``--development-episodes`` of its seed), episode by episode against
+the reproduction's DT and against the chain's teacher (their episodes come from the reproduction's
+results.json; with ``--score-teacher`` the teacher is scored under the run's own baselines config,
+e.g. a polished WMMSE), and the best decoding is named. The sealed test episodes are not touched:
+a change worth testing is scored there by a reproduction that carries it, after its ledger line.
+The run's last-epoch imitation measures are printed beside it.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
 from hodt import config as configuration
 from hodt.config import Config
+from hodt.errors import run_script
 from hodt.evaluate.scoring import score_baseline, score_run
 from hodt.report.claims import paired_interval
 from hodt.reproduce.pipeline import dataset_policy
@@ -60,9 +62,6 @@ def main() -> None:
                         help="a config field the run is played with, e.g. model.cap_return_to_go=true")
     parser.add_argument("--hierarchical-only", action="store_true",
                         help="leave greedy decoding out of the development grid")
-    parser.add_argument("--development-only", action="store_true",
-                        help="score the development episodes only (to decide whether a change is worth "
-                             "its test-set score)")
     args = parser.parse_args()
     config = load_config(args.preset, {}, args.scenario)
     r = config.reproduce
@@ -74,15 +73,11 @@ def main() -> None:
         if not args.score_teacher:
             parser.error("--development-episodes other than the reproduction's needs --score-teacher")
         development = {}
-    test = reference["test"]["methods"]
     if args.score_teacher:
         own = configuration.from_dict(Config, json.loads((args.run / "config.json").read_text())["config"])
         scenario = SCENARIOS[args.scenario]
         development = {**development, teacher: score_baseline(own, scenario, teacher, r.held_out_seed,
                                                               episodes, "cpu")}
-        if not args.development_only:
-            test = {**test, teacher: score_baseline(own, scenario, teacher, r.test_seed, r.test_episodes,
-                                                    "cpu", purpose="test")}
     model = args.run / "model.pt"
     grid = []
     for tau in ([] if args.hierarchical_only else [None]) + args.thresholds:
@@ -96,30 +91,16 @@ def main() -> None:
                      "vs_teacher": paired_interval(s["episodes"], development[teacher]["episodes"]),
                      "seconds": time.perf_counter() - started})
         print(json.dumps({"set": "development", **grid[-1]}), flush=True)
-    if args.development_only:
-        return
     best = min(grid, key=lambda row: row["mean_ms"])
-    kept = decoded(args, best["tau"])
-    on_test = score_run(model, kept, r.test_seed, r.test_episodes, "cpu", purpose="test")
     summary = {
-        "run": str(args.run), "dt": args.dt, "teacher": teacher, "kept": best["decoding"],
+        "run": str(args.run), "dt": args.dt, "teacher": teacher, "best": best["decoding"],
         "imitation": last_imitation(args.run),
         "development": {"episodes": episodes,
                         "reference_ms": development[args.dt]["mean_ms"] if args.dt in development else None,
                         "teacher_ms": development[teacher]["mean_ms"], "grid": grid},
-        "test": {
-            "ms": on_test["mean_ms"], "reference_ms": test[args.dt]["mean_ms"],
-            "teacher_ms": test[teacher]["mean_ms"],
-            "transmit_fraction": on_test["transmit_fraction"],
-            "reference_transmit_fraction": test[args.dt]["transmit_fraction"],
-            "vs_reference": paired_interval(on_test["episodes"], test[args.dt]["episodes"]),
-            "vs_teacher": paired_interval(on_test["episodes"], test[teacher]["episodes"]),
-            "reference_vs_teacher": paired_interval(test[args.dt]["episodes"], test[teacher]["episodes"]),
-            "episodes": on_test["episodes"],
-        },
     }
     print(json.dumps(summary), flush=True)
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_script(main))

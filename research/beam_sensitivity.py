@@ -22,6 +22,7 @@ import torch
 from hodt.baselines.beam import make_beam_policy
 from hodt.config import load
 from hodt.envs.beam import BeamEnv
+from hodt.errors import run_script
 from hodt.evaluate.delays import delay_stats
 from hodt.rollout import rollout
 
@@ -116,4 +117,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_script(main))

@@ -27,12 +27,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 import torch
 
 from hodt import config as configuration
 from hodt.baselines.policy import LocalPolicy, act
+from hodt.errors import run_script
 from hodt.evaluate.delays import delay_stats
 from hodt.evaluate.imitation import imitation_metrics
 from hodt.models.dt_policy import DecisionTransformerPolicy, rollout_threads
@@ -127,4 +129,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_script(main))

@@ -24,12 +24,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 import torch
 
 from hodt import checkpoint
 from hodt import config as configuration
+from hodt.errors import run_script
 from hodt.models.critic import TwinCritics
 from hodt.models.dt_policy import DecisionTransformerPolicy, rollout_threads
 from hodt.models.io import load_policy
@@ -121,4 +123,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_script(main))

@@ -11,10 +11,12 @@ from __future__ import annotations
 
 import argparse
 import statistics
+import sys
 
 from hodt.baselines.power import POWER_METHODS, make_power_policy
 from hodt.config import load
 from hodt.envs.power import PowerEnv
+from hodt.errors import run_script
 from hodt.rollout import rollout
 
 
@@ -46,4 +48,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_script(main))

@@ -3,8 +3,8 @@
 The reproduction scores every method on one common evaluation episode, as the paper does. One
 episode is one draw of layout, fading and traffic; this script asks whether a difference seen
 there holds on others. Every method plays the same E episodes (evaluation purpose, ``--seed``,
-indices 0..E-1; disjoint from every training, exploration and validation episode by
-construction), and the table gives each episode's mean packet delay, the delay pooled over all
+indices 0..E-1, or ``--purpose test`` for the retired test seed 0; disjoint from every training,
+exploration and validation episode by construction), and the table gives each episode's mean packet delay, the delay pooled over all
 packets (what ``hodt evaluate --episodes E`` reports), and the median over episodes of each
 method's change against the reference (the first ``--run``).
 
@@ -19,9 +19,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 from hodt import config as configuration
+from hodt.envs.seeding import check_not_sealed
+from hodt.errors import run_script
 from hodt.evaluate.scoring import compare, score_baseline, score_run
 from hodt.models.io import load_policy
 from hodt.report.claims import percent
@@ -35,7 +38,11 @@ def main() -> None:
     parser.add_argument("--baselines", default="", help="baseline methods, comma-separated")
     parser.add_argument("--seed", type=int, default=100, help="evaluation seed of the held-out episodes")
     parser.add_argument("--episodes", type=int, default=8)
+    parser.add_argument("--purpose", default="evaluation", choices=["evaluation", "test"],
+                        help="seed purpose: evaluation, or test for the retired test seed 0 (sealed test "
+                             "seeds are refused)")
     args = parser.parse_args()
+    check_not_sealed(args.purpose, args.seed)
 
     runs = {}
     for entry in args.run:  # every folder checked before the first minute of scoring
@@ -49,9 +56,11 @@ def main() -> None:
 
     table: dict[str, dict] = {}
     for name, folder in runs.items():
-        table[name] = score_run(Path(folder) / "model.pt", config, args.seed, args.episodes, "cpu")
+        table[name] = score_run(Path(folder) / "model.pt", config, args.seed, args.episodes, "cpu",
+                                purpose=args.purpose)
     for name in filter(None, args.baselines.split(",")):
-        table[name] = score_baseline(config, scenario, name, args.seed, args.episodes, "cpu")
+        table[name] = score_baseline(config, scenario, name, args.seed, args.episodes, "cpu",
+                                     purpose=args.purpose)
 
     reference = table[next(iter(runs))]
     for row in table.values():
@@ -69,4 +78,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_script(main))

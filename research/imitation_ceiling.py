@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 
 import torch
@@ -39,6 +40,7 @@ import torch.nn.functional as F
 
 from hodt.baselines.policy import act
 from hodt.config import parse_assignments
+from hodt.errors import run_script
 from hodt.evaluate.delays import delay_stats
 from hodt.evaluate.imitation import imitation_metrics
 from hodt.models.decision_transformer import FeatureScaler
@@ -202,4 +204,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_script(main))

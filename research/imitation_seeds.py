@@ -17,8 +17,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
+from hodt.errors import run_script
 from hodt.report.claims import paired_interval
 from hodt.reproduce.sweep import interval
 
@@ -89,4 +91,4 @@ def over_seeds(rows: list[dict], label: str) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_script(main))

@@ -22,11 +22,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 import torch
 
 from hodt import config as configuration
+from hodt.errors import run_script
 from hodt.models.dt_policy import DecisionTransformerPolicy, rollout_threads
 from hodt.models.io import load_policy
 from hodt.scenarios import SCENARIOS
@@ -107,4 +109,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_script(main))

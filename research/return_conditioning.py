@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 import torch
@@ -26,6 +27,7 @@ import torch
 from hodt import config as configuration
 from hodt.config import Config
 from hodt.envs.traffic import PacketDelays
+from hodt.errors import run_script
 from hodt.evaluate.scoring import play_baseline, play_policy
 from hodt.models.dt_policy import DecisionTransformerPolicy
 from hodt.models.io import load_policy
@@ -102,4 +104,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_script(main))

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 
 import torch
@@ -22,6 +23,7 @@ import torch
 from hodt.baselines.policy import GlobalPolicy
 from hodt.baselines.power import IdealWMMSE
 from hodt.baselines.wmmse import polish_levels, quantize_power, wmmse
+from hodt.errors import run_script
 from hodt.evaluate.scoring import play_policy, score_baseline
 from hodt.scenarios import SCENARIOS, load_config
 
@@ -98,4 +100,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_script(main))

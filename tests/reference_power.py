@@ -86,6 +86,7 @@ class ReferenceRun:
     slots: list[SlotRecord] = field(default_factory=list)
     delivered: list = field(default_factory=list)  # [e][k] list of Delivered, in departure order
     undelivered: list = field(default_factory=list)  # [e][k] packets (fully or partly) still queued
+    pending_arrivals: list = field(default_factory=list)  # [e][k] arrival slots of those packets
     arrived_packets: list = field(default_factory=list)  # [e][k] total packets that arrived
     rate_bps: list = field(default_factory=list)  # [t][e][k] service rate C_t W
 
@@ -216,4 +217,34 @@ def simulate(
         previous_power, previous_interference, previous_se = power, interference, se
 
     run.undelivered = [[len(fifo[e][k]) for k in range(K)] for e in range(E)]
+    run.pending_arrivals = [[[p.arrival_slot for p in fifo[e][k]] for k in range(K)] for e in range(E)]
     return run
+
+
+def itlinq_reference(gain, backlog, power_w: float, noise_w: float, m_db: float, eta: float,
+                     own_snr: bool) -> list[bool]:
+    """ITLinQ's schedule of one slot, link by link: ``gain[j][k]`` transmitter j -> receiver k.
+
+    Links in decreasing backlog (ties: the lower index first); link i is on iff its queue is
+    non-empty and, for every link j already on, INR_{j->i} <= M SNR_i^eta and
+    INR_{i->j} <= M SNR_x^eta, with x = i (``own_snr``, the original paper's test) or x = j.
+    """
+    K = len(backlog)
+    m = 10.0 ** (m_db / 10.0)
+    snr = [gain[k][k] * power_w / noise_w for k in range(K)]
+    order = sorted(range(K), key=lambda k: (-backlog[k], k))
+    on = [False] * K
+    for i in order:
+        if backlog[i] <= 0:
+            continue
+        fits = True
+        for j in range(K):
+            if not on[j]:
+                continue
+            inr_ji = gain[j][i] * power_w / noise_w
+            inr_ij = gain[i][j] * power_w / noise_w
+            receiver_snr = snr[i] if own_snr else snr[j]
+            if not (inr_ji <= m * snr[i] ** eta and inr_ij <= m * receiver_snr ** eta):
+                fits = False
+        on[i] = fits
+    return on

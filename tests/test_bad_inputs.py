@@ -124,6 +124,13 @@ BAD_INPUTS = [
     (["pretrain", "--dataset", "{w}/d.h5", "--out", "{w}/r", "--set", "model.bogus=1"], "model.bogus"),
     (["evaluate", "--run", "{w}/run", "--eval-seed", "-1"], "evaluation.seed"),
     (["evaluate", "--run", "{w}/uncapped", "--set", "model.cap_return_to_go=true"], "no return ceiling"),
+    # the sealed test episodes: every way of asking `hodt evaluate` for them
+    (["evaluate", "--run", "{w}/run", "--purpose", "test"], "sealed"),
+    (["evaluate", "--run", "{w}/run", "--purpose", "test", "--eval-seed", "1"], "sealed"),
+    (["evaluate", "--run", "{w}/run", "--purpose", "test", "--set", "evaluation.seed=7"], "sealed"),
+    (["evaluate", "--run", "{w}/run", "--purpose", "dataset"], "--purpose"),
+    (["rescore", "{w}/folder"], "no results.json"),
+    (["rescore", "{w}/file"], "no such report folder"),
     (["reproduce", "power", "--train-seed", "-1", "--out", "{w}/x"], "--train-seed"),
     (["reproduce", "power", "--seed", "0", "--out", "{w}/x"], "--seed"),
     (["reproduce", "radar", "--out", "{w}/x"], "radar"),

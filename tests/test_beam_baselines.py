@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from hodt.baselines.beam import (
+    BEAM_INFORMATION,
     BEAM_METHODS,
     MaxGain,
     coordinate_descent,
@@ -19,7 +20,7 @@ from hodt.baselines.beam import (
     queue_weights,
     weighted_sum_rate,
 )
-from hodt.baselines.policy import act
+from hodt.baselines.policy import GlobalPolicy, LocalPolicy, act
 from hodt.cli import main
 from hodt.config import load
 from hodt.envs.beam import BeamEnv, BeamState
@@ -250,6 +251,25 @@ def test_empty_queue_aps_are_silent_under_every_method(method):
         busy_seen += int((~idle).sum())
         observation, done = step.observation, step.done
     assert idle_seen > 0 and busy_seen > 0
+
+
+def test_beam_information_labels_every_method_truthfully():
+    from hodt.scenarios import DT_INFORMATION, SCENARIOS
+
+    assert BEAM_INFORMATION == {"random": "local", "max_gain": "local", "coordinate_descent": "genie",
+                                "exhaustive": "genie"}
+    scenario = SCENARIOS["beam"]
+    assert tuple(scenario.information) == scenario.methods == BEAM_METHODS
+    assert scenario.information == BEAM_INFORMATION and DT_INFORMATION == "local"
+    config = beam()
+    env = BeamEnv(config.beam, "evaluation", 0, [0])
+    for name in BEAM_METHODS:
+        policy = make_beam_policy(name, env, config.baselines)
+        label = BEAM_INFORMATION[name]
+        assert type(policy).information == label, name
+        # a local policy is handed X_k only; a genie the current global state
+        assert isinstance(policy, LocalPolicy) == (label == "local"), name
+        assert isinstance(policy, GlobalPolicy) == (label == "genie"), name  # no beam method is delayed
 
 
 def test_random_beam_covers_every_action():

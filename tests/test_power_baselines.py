@@ -2,23 +2,30 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import pytest
 import torch
 
 from hodt.baselines.policy import GlobalPolicy, LocalPolicy, UniformRandom, act
 from hodt.baselines.power import (
+    POWER_INFORMATION,
     POWER_METHODS,
+    DelayedITLinQ,
     DelayedWMMSE,
     FullPower,
     IdealWMMSE,
     ITLinQ,
+    ITLinQOwnSNR,
     make_power_policy,
 )
 from hodt.baselines.wmmse import quantize_power, wmmse
-from hodt.config import load
+from hodt.config import key_dict, load
 from hodt.envs.power import PowerEnv, PowerState
 from hodt.evaluate.delays import delay_stats
 from hodt.rollout import rollout
+from hodt.scenarios import DT_INFORMATION, SCENARIOS
+from reference_power import itlinq_reference
 
 
 def tiny(**overrides):
@@ -191,6 +198,156 @@ def test_itlinq_condition_pairwise_and_greedy(seed, m_db):
     assert scheduled_total > 0
     if m_db < 10:  # with the default M = 25 dB few links ever clash on this layout
         assert skipped_total > 0
+
+
+# --- ITLinQ's three forms against a per-link loop ------------------------------------------------------
+
+
+def random_slots(seed: int, slots: int = 4, episodes: int = 3):
+    """``slots`` consecutive global states of a 2-ring layout, with random backlogs (some empty)
+    in place of the simulator's, and each slot's (gain, previous gain) as the simulator had them."""
+    config = load(overrides={"power.rings": 2, "power.traffic.slots": slots + 1})
+    env = PowerEnv(config.power, "evaluation", seed, range(episodes))
+    env.reset()
+    g = torch.Generator().manual_seed(seed)
+    states = []
+    for _ in range(slots):
+        s = env.global_state()
+        backlog = torch.randint(0, 5, s.backlog.shape, generator=g).double() * 5e5
+        backlog += torch.rand(s.backlog.shape, generator=g, dtype=torch.float64)  # no ties
+        backlog[backlog < 5e5] = 0.0
+        states.append(replace(s, gain=s.gain.clone(), previous_gain=s.previous_gain.clone(), backlog=backlog))
+        env.step(torch.randint(0, env.num_actions, s.backlog.shape, generator=g))
+    return config, env, states
+
+
+def reference_actions(gain, backlog, state, m_db, eta, own_snr, full):
+    """(E, K) actions of the per-link reference on each episode's ``gain`` [e][j][k]."""
+    p, noise = float(state.power_levels_w[-1]), state.noise_w
+    rows = [itlinq_reference(gain[e].tolist(), backlog[e].tolist(), p, noise, m_db, eta, own_snr)
+            for e in range(len(backlog))]
+    return torch.tensor([[full if on else 0 for on in row] for row in rows])
+
+
+@pytest.mark.parametrize("seed,m_db,eta", [(0, 7.5, 0.5), (1, 0.0, 0.75), (2, 5.0, 0.5), (3, 10.0, 0.25)])
+def test_itlinq_forms_equal_the_per_link_reference(seed, m_db, eta):
+    overrides = {"power.rings": 2, "baselines.itlinq_m_db": m_db, "baselines.itlinq_eta": eta,
+                 "baselines.itlinq_own_snr_m_db": m_db, "baselines.itlinq_own_snr_eta": eta}
+    config = load(overrides=overrides)
+    _, env, states = random_slots(seed)
+    own, victim = ITLinQOwnSNR(env, config.baselines), ITLinQ(env, config.baselines)
+    full = config.power.power_levels - 1
+    forms_differ = clashes = 0
+    for s in states:
+        expected_own = reference_actions(s.gain, s.backlog, s, m_db, eta, True, full)
+        expected_victim = reference_actions(s.gain, s.backlog, s, m_db, eta, False, full)
+        assert torch.equal(own.act(s), expected_own)
+        assert torch.equal(victim.act(s), expected_victim)
+        forms_differ += int((expected_own != expected_victim).sum())
+        clashes += int(((s.backlog > 0) & (expected_own == 0)).sum())
+    assert clashes > 0  # the test exercises silencing, not only "everyone on"
+    if seed in (0, 1):  # and, on these, slots where the two tests decide differently
+        assert forms_differ > 0
+
+
+def test_itlinq_own_snr_by_hand():
+    # noise 1, full power 1, M = 1 (0 dB), eta = 1/2: limit_i = sqrt(SNR_i)
+    config = tiny(**{"baselines.itlinq_own_snr_m_db": 0.0, "baselines.itlinq_own_snr_eta": 0.5,
+                     "baselines.itlinq_m_db": 0.0, "baselines.itlinq_eta": 0.5})
+    own, victim = ITLinQOwnSNR(make_env(config), config.baselines), ITLinQ(make_env(config), config.baselines)
+    own.full = victim.full = 3
+    # link 0 first (SNR 1e4, limit 100); candidate link 1 has SNR 1e2 (limit 10); INR_{1->0} = 50:
+    # the victim's test passes (50 <= 100), the candidate's own fails (50 > 10)
+    g = [[1e4, 1.0], [50.0, 1e2]]
+    assert victim.act(state([g], [[10.0, 5.0]])).tolist() == [[3, 3]]
+    assert own.act(state([g], [[10.0, 5.0]])).tolist() == [[3, 0]]
+    # with the order reversed the candidate is link 0 (limit 100): INR_{1->0} = 50 and INR_{0->1} = 1
+    # pass its own tests
+    assert own.act(state([g], [[5.0, 10.0]])).tolist() == [[3, 3]]
+
+
+def test_delayed_itlinq_decides_on_the_previous_slots_gains():
+    """At slot t: the ITLinQ rule on slot t-1's gains (slot 0: the channel of slot -1, as delayed
+    WMMSE) with slot t's backlogs, along the simulator's own play."""
+    m_db, eta = 2.5, 0.75
+    config = load(overrides={"power.rings": 2, "power.traffic.slots": 12,
+                             "power.traffic.arrival_rate_pps": 40.0,
+                             "baselines.delayed_itlinq_m_db": m_db, "baselines.delayed_itlinq_eta": eta})
+    env = PowerEnv(config.power, "evaluation", 5, range(3))
+    policy = make_power_policy("delayed_itlinq", env, config.baselines)
+    assert isinstance(policy, DelayedITLinQ) and isinstance(policy, GlobalPolicy)
+    full = config.power.power_levels - 1
+    observation = env.reset()
+    previous = env.previous_gain.clone()  # slot -1's channel
+    done, changed, silenced = False, 0, 0
+    while not done:
+        s = env.global_state()
+        assert torch.equal(s.previous_gain, previous) and not torch.equal(s.gain, previous)
+        actions = act(policy, env, observation)
+        expected = reference_actions(previous, s.backlog, s, m_db, eta, False, full)
+        assert torch.equal(actions, expected)
+        # what the rule would decide on the current gains differs on some slots
+        changed += int((reference_actions(s.gain, s.backlog, s, m_db, eta, False, full) != expected).sum())
+        silenced += int(((s.backlog > 0) & (actions == 0)).sum())
+        previous = s.gain.clone()
+        step = env.step(actions)
+        observation, done = step.observation, step.done
+    assert changed > 0 and silenced > 0
+
+
+def test_itlinq_forms_read_their_own_constants():
+    base = tiny()
+    moved = tiny(**{"baselines.itlinq_own_snr_m_db": -3.0, "baselines.itlinq_own_snr_eta": 0.25,
+                    "baselines.delayed_itlinq_m_db": 12.0, "baselines.delayed_itlinq_eta": 0.9})
+    env = make_env(base)
+    for cls in (ITLinQ, ITLinQOwnSNR, DelayedITLinQ):
+        a, b = cls(env, base.baselines), cls(env, moved.baselines)
+        m_db, eta = getattr(base.baselines, cls.m_field), getattr(base.baselines, cls.eta_field)
+        assert (a.m, a.eta) == (10 ** (m_db / 10), eta)
+        if cls is ITLinQ:
+            assert (a.m, a.eta) == (b.m, b.eta)
+        else:
+            assert (a.m, a.eta) != (b.m, b.eta)
+
+
+def test_new_itlinq_constants_leave_stage_keys_unchanged_at_their_defaults():
+    baselines = tiny().baselines
+    new = ("itlinq_own_snr_m_db", "itlinq_own_snr_eta", "delayed_itlinq_m_db", "delayed_itlinq_eta")
+    assert not set(new) & set(key_dict(baselines))
+    assert set(key_dict(baselines)) >= {"itlinq_m_db", "itlinq_eta", "wmmse_max_iters"}
+    for name in new:
+        moved = tiny(**{f"baselines.{name}": getattr(baselines, name) / 2}).baselines
+        assert set(key_dict(moved)) - set(key_dict(baselines)) == {name}
+
+
+# --- information labels -------------------------------------------------------------------------------
+
+
+def test_power_information_labels_every_method_truthfully():
+    assert POWER_METHODS == ("full_power", "random_power", "itlinq", "itlinq_own_snr", "delayed_itlinq",
+                             "wmmse", "delayed_wmmse")
+    assert POWER_INFORMATION == {"full_power": "local", "random_power": "local", "itlinq": "genie",
+                                 "itlinq_own_snr": "genie", "delayed_itlinq": "delayed", "wmmse": "genie",
+                                 "delayed_wmmse": "delayed"}
+    scenario = SCENARIOS["power"]
+    assert tuple(scenario.information) == scenario.methods == POWER_METHODS
+    assert scenario.information == POWER_INFORMATION and DT_INFORMATION == "local"
+    config = tiny(**{"baselines.itlinq_m_db": 0.0})
+    env = make_env(config)
+    env.reset()
+    for _ in range(2):
+        env.step(torch.zeros(2, 7, dtype=torch.long))
+    s = env.global_state()
+    noise = replace(s, gain=s.gain.flip(0), previous_gain=s.previous_gain.flip(0))  # the episodes' swapped
+    for name in POWER_METHODS:
+        policy = make_power_policy(name, env, config.baselines)
+        label = POWER_INFORMATION[name]
+        assert type(policy).information == label, name
+        assert isinstance(policy, LocalPolicy) == (label == "local"), name
+        if label == "genie":  # blind to the previous slot's channel
+            assert torch.equal(policy.act(s), policy.act(replace(s, previous_gain=noise.previous_gain)))
+        if label == "delayed":  # blind to the current slot's channel
+            assert torch.equal(policy.act(s), policy.act(replace(s, gain=noise.gain)))
 
 
 # --- WMMSE, ideal and delayed -------------------------------------------------------------------------

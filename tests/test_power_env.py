@@ -136,6 +136,12 @@ def test_env_matches_reference_step_for_step(arrival_rate):
             delivered += len(expected)
     assert delivered > 10
     assert delays.undelivered.tolist() == [sum(row) for row in ref.undelivered]
+    # every undelivered packet at its age when the episode ends, as the reference's queues hold them
+    expected_ages = sorted((e, (slots - a) * config.traffic.slot_s) for e in range(E) for k in range(K)
+                           for a in ref.pending_arrivals[e][k])
+    got_ages = sorted(zip(delays.pending_episode.tolist(), delays.pending_age_s.tolist(), strict=True))
+    assert [e for e, _ in got_ages] == [e for e, _ in expected_ages]
+    close([a for _, a in got_ages], [a for _, a in expected_ages])
 
 
 def test_reference_is_self_consistent():
@@ -253,6 +259,29 @@ def test_undelivered_counts_partly_served_packets():
     assert d.link.tolist() == [0]
     torch.testing.assert_close(d.delay_s, torch.tensor([500e3 / 30e6], dtype=torch.float64))
     assert d.undelivered.tolist() == [3.0]  # 2 on link 0 (one partly served) + 1 on link 1
+    # each undelivered packet counts at its age when the episode ends (2 slots after arriving)
+    torch.testing.assert_close(d.pending_age_s, torch.full((3,), 0.04, dtype=torch.float64))
+    assert d.pending_episode.tolist() == [0, 0, 0]
+    every, episode = d.all_s()
+    assert every.numel() == 4 and episode.tolist() == [0, 0, 0, 0]
+
+
+def test_pending_ages_by_arrival_slot_and_episode():
+    """Two episodes, one link: ages of the packets still queued at the end follow their arrival slots."""
+    traffic = load(overrides={"power.traffic.slots": 3}).power.traffic
+    q = BitQueues(traffic, 2, 1, torch.device("cpu"))
+    for packets, se in (([1.0, 0.0], [0.0, 0.0]), ([0.0, 2.0], [5.0, 0.0]), ([1.0, 0.0], [0.0, 0.0])):
+        q.arrive(torch.tensor(packets, dtype=torch.float64).reshape(2, 1))
+        q.serve(torch.tensor(se, dtype=torch.float64).reshape(2, 1))
+    d = q.delays()
+    # episode 0: packet of slot 0 leaves in slot 1; the packet of slot 2 is left (age 1 slot)
+    # episode 1: both packets of slot 1 are left (age 2 slots each)
+    assert d.episode.tolist() == [0] and d.undelivered.tolist() == [1.0, 2.0]
+    assert d.pending_episode.tolist() == [0, 1, 1]
+    torch.testing.assert_close(d.pending_age_s, torch.tensor([0.02, 0.04, 0.04], dtype=torch.float64))
+    picked = d.episodes([1])
+    assert picked.delay_s.numel() == 0 and picked.pending_episode.tolist() == [0, 0]
+    assert picked.undelivered.tolist() == [2.0]
 
 
 def test_delays_list_links_in_fifo_order_across_episodes():

@@ -9,10 +9,14 @@ import pytest
 import torch
 
 import hodt.reproduce.pipeline as pipeline
+from hodt import config as configuration
+from hodt.evaluate import ledger
+from hodt.files import file_sha256
 from hodt.cli import main
 from hodt.errors import UserError
 from hodt.report.claims import CLAIMS, PAPER_TABLES, check_claims
 from hodt.reproduce.pipeline import reproduce
+from hodt.reproduce.rescore import rescore
 from hodt.reproduce.sweep import aggregate, interval
 
 # what the reproduction adds to the shared tiny config: a few episodes per dataset, short baselines
@@ -48,6 +52,35 @@ def power_run(tmp_path_factory, tiny):
 
 
 @pytest.mark.slow
+def test_the_test_stage_is_a_ledger_line_and_the_report_ships_its_policies(power_run, tmp_path):
+    out, results = power_run
+    lines = ledger.read(out / "test-ledger.jsonl")
+    assert len(lines) == 1  # one scoring of the test set, recorded before it ran
+    line = lines[0]
+    test_stage = pipeline.plan(results_config(results), "power", 0, out)["test"]
+    assert line["key"] == test_stage.key and line["purpose"] == "test" and line["seed"] == 1
+    assert set(line["methods"]) == set(results["test"]["methods"])
+    assert results["test"]["ledger"] == line
+    for name, entry in results["policies"].items():
+        stage = out / "stages" / entry["stage"]
+        assert file_sha256(out / entry["folder"] / "model.pt") == file_sha256(stage / "model.pt") \
+            == entry["model_sha256"], name
+    # rescoring from the shipped policies alone gives every number again, bit for bit
+    report = tmp_path / "report"
+    shutil.copytree(out, report, ignore=shutil.ignore_patterns("stages", "chains"))
+    rescored = rescore(report, report, "cpu", report / "ledger.jsonl", "hodt rescore (test)")
+    assert rescored["agreement"]["test"]["bit_identical"] == rescored["agreement"]["test"]["compared"] > 0
+    assert rescored["agreement"]["held_out"]["bit_identical"] == rescored["agreement"]["held_out"]["compared"]
+    assert rescored["agreement"]["common"]["bit_identical"] == rescored["agreement"]["common"]["compared"]
+    assert [c["test"] for c in rescored["claims"]] == [c["test"] for c in results["claims"]]
+    assert len(ledger.read(report / "ledger.jsonl")) == 1
+
+
+def results_config(results):
+    return configuration.from_dict(configuration.Config, results["config"])
+
+
+@pytest.mark.slow
 def test_every_artifact_and_the_results_shape(power_run):
     out, results = power_run
     for name in (
@@ -62,7 +95,7 @@ def test_every_artifact_and_the_results_shape(power_run):
         assert (out / name).is_file(), name
     saved = json.loads((out / "results.json").read_text())
     assert saved["algorithm"] == "hodt"
-    assert saved["protocol"]["test"] == {"purpose": "test", "seed": 0, "episodes": 4}
+    assert saved["protocol"]["test"] == {"purpose": "test", "seed": 1, "episodes": 4}
     assert saved["protocol"]["development"]["episodes"] == 3
     assert set(saved["online_episodes"]) == {"expert", "medium"} and saved["online_episodes"]["medium"] > 0
     # the test set: its own episodes (not the held-out ones), every claim judged on them
@@ -71,7 +104,8 @@ def test_every_artifact_and_the_results_shape(power_run):
     assert test["full_power"]["episodes"][:3] != held_out["full_power"]["episodes"]
     for claim in saved["claims"]:
         assert claim["common"] == {"value": claim["ours"], "holds": claim["holds"]}
-        assert set(claim["test"]) == {"value", "ci95", "median", "holds", "robust", "episodes"}
+        assert set(claim["test"]) == {"geometric", "ci95", "mean_ratio", "median", "holds", "robust",
+                                      "primary", "episodes"}
     assert "Claims on the sealed test set" in (out / "report.md").read_text()
     assert saved == json.loads(json.dumps(results))
     assert list(saved["methods"]) == [
@@ -351,5 +385,5 @@ def test_sweep_on_a_local_ray(tmp_path, tiny):
         sum(s["test"]["methods"]["dt_finetuned_medium"]["mean_ms"] for s in seeds) / 2)
     judged = [c for c in summary["claims"] if "test" in c]
     assert judged and all(len(c["test"]["per_seed"]) == 2 for c in judged)
-    first = judged[0]["test"]["per_seed"][0]["value"]
+    first = judged[0]["test"]["per_seed"][0]["geometric"]
     assert f"{100 * first:+.1f}%" in report

@@ -74,10 +74,11 @@ def test_a_moved_condition_equals_scoring_there_independently(scale, reproductio
     assert moved["methods"]["delayed_wmmse"] == wmmse
     versus = moved["versus_teacher"]["dt_finetuned_medium"]
     assert versus["reference"] == "delayed_wmmse"
-    by_hand = np.mean(np.array(alone["episodes"]) / np.array(wmmse["episodes"]) - 1)
-    assert versus["value"] == pytest.approx(by_hand, rel=1e-12)
+    ratio = np.array(alone["episodes"]) / np.array(wmmse["episodes"])
+    assert versus["mean_ratio"] == pytest.approx(np.mean(ratio - 1), rel=1e-12)
+    assert versus["geometric"] == pytest.approx(np.exp(np.mean(np.log(ratio))) - 1, rel=1e-12)
     low, high = versus["ci95"]
-    assert low <= versus["value"] <= high
+    assert low <= versus["geometric"] <= high
 
 
 @pytest.mark.slow
@@ -184,8 +185,8 @@ def test_a_dt_fine_tuned_where_the_network_moved_is_scored_there(scale, reproduc
     assert isinstance(row["online_episodes"], int)
     by_hand = np.mean(np.array(alone["episodes"])
                       / np.array(moved["methods"]["dt_finetuned_medium"]["episodes"]) - 1)
-    assert row["versus_finetuned"]["value"] == pytest.approx(by_hand, rel=1e-12)
-    assert row["teacher"] == "delayed_wmmse" and row["versus_pretrained"]["value"] is not None
+    assert row["versus_finetuned"]["mean_ratio"] == pytest.approx(by_hand, rel=1e-12)
+    assert row["teacher"] == "delayed_wmmse" and row["versus_pretrained"]["geometric"] is not None
     report = (tmp_path / "study.md").read_text()
     assert "## Fine-tuned where the network moved" in report and "DT fine-tuned here (Medium)" in report
 

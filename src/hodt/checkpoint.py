@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import torch
@@ -63,6 +65,29 @@ def torch_threads() -> int:
     return torch.get_num_threads()
 
 
+@contextmanager
+def training_threads(count: int) -> Iterator[None]:
+    """A training run computes with exactly ``count`` intra-op threads (``pretrain.threads``,
+    ``finetune.threads``), whatever the process's default; the previous count comes back after."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(count)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
+
+
+def refuse_thread_change(run_dir: Path, saved: dict, allow: bool = False) -> None:
+    """A resume continues with the thread count the run recorded, unless ``allow``
+    (``--allow-thread-change``): another count gives other weights than an uninterrupted run."""
+    recorded = saved.get("torch_threads")
+    if allow or recorded is None or recorded == torch_threads():
+        return
+    raise UserError(f"--resume: {run_dir}: the run computed with {recorded} threads; resuming with "
+                    f"{torch_threads()} gives other weights than an uninterrupted run: pass "
+                    "--allow-thread-change to resume anyway")
+
+
 def cpu_capability() -> str:
     """The vector instruction set torch's CPU kernels use here (e.g. AVX2, AVX512); it is recorded
     beside the thread count because other kernels sum in another order too (docs/reproducibility.md)."""
@@ -70,13 +95,14 @@ def cpu_capability() -> str:
 
 
 def warn_compute_change(run_dir: Path, saved: dict, console) -> None:
-    """Warn when a resumed run computes differently from how it started: another thread count or
-    other CPU kernels (either changes the order of floating-point sums)."""
+    """Warn when a resumed run computes differently from how it started: another thread count (let
+    through by ``--allow-thread-change``) or other CPU kernels (either changes the order of
+    floating-point sums)."""
     recorded = saved.get("torch_threads")
     if recorded is not None and recorded != torch_threads():
-        console.print(f"warning: {run_dir} ran with {recorded} torch thread(s), this process has "
+        console.print(f"warning: {run_dir} ran with {recorded} torch thread(s), this run has "
                       f"{torch_threads()}: the resumed weights will drift from an uninterrupted run "
-                      f"(set OMP_NUM_THREADS={recorded} to continue exactly)", markup=False, soft_wrap=True)
+                      f"(resume with {recorded} threads to continue exactly)", markup=False, soft_wrap=True)
     kernels = saved.get("cpu_capability")
     if kernels is not None and kernels != cpu_capability():
         console.print(f"warning: {run_dir} ran on {kernels} CPU kernels, this machine's are "

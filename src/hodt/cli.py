@@ -22,6 +22,7 @@ from rich.console import Console
 from hodt import config as configuration
 from hodt import files
 from hodt.errors import UserError
+from hodt.evaluate.ledger import current_command, default_ledger
 from hodt.progress import new_progress
 from hodt.scenarios import SCENARIOS, config_layers, load_config
 from hodt.scenarios import get as get_scenario
@@ -77,6 +78,12 @@ Preset = Annotated[str, typer.Option(help="configuration preset: quick (minutes)
 Sets = Annotated[list[str] | None, typer.Option("--set", help="override a config field, FIELD=VALUE")]
 Device = Annotated[str, typer.Option(help="cpu, cuda or cuda:N")]
 Force = Annotated[bool, typer.Option(help="replace the results already in --out")]
+Ledger = Annotated[Path | None, typer.Option(
+    help="the test ledger every scoring of sealed test episodes appends its line to first (default: "
+    "docs/results/test-ledger.jsonl for an --out inside docs/results, else OUT/test-ledger.jsonl)")]
+AllowThreadChange = Annotated[bool, typer.Option(
+    help="let --resume continue a training run on another thread count (pretrain.threads, finetune.threads) "
+    "than it computed with: its weights then differ from an uninterrupted run's")]
 
 
 @app.callback()
@@ -265,6 +272,7 @@ def pretrain(
     dataset: Annotated[Path, typer.Option(help="HDF5 dataset from `hodt collect`")],
     out: Annotated[Path, typer.Option(help="run folder")],
     resume: Annotated[bool, typer.Option(help="continue the run in --out")] = False,
+    allow_thread_change: AllowThreadChange = False,
     tensorboard: TensorBoard = False,
     device: Device = "cpu",
     preset: Preset = "quick",
@@ -277,7 +285,8 @@ def pretrain(
     torch_device = resolve_device(device)
     _check_dataset(dataset)
     files.check_output_folder(out)
-    summary = run_pretrain(config, dataset, out, torch_device, resume=resume, tensorboard=tensorboard)
+    summary = run_pretrain(config, dataset, out, torch_device, resume=resume, tensorboard=tensorboard,
+                           allow_thread_change=allow_thread_change)
     final = summary["final"]
     delay = final["eval_mean_delay_ms"]
     delay_text = "no packet delivered" if delay is None else f"{delay:.1f} ms"
@@ -328,6 +337,7 @@ def finetune(
         Path | None, typer.Option(help="offline dataset for the anchors (default: the pretrained run's)")
     ] = None,
     resume: Annotated[bool, typer.Option(help="continue the run in --out")] = False,
+    allow_thread_change: AllowThreadChange = False,
     tensorboard: TensorBoard = False,
     device: Device = "cpu",
     preset: Preset = "quick",
@@ -360,6 +370,7 @@ def finetune(
         resume=resume,
         tensorboard=tensorboard,
         moved=condition_overrides(overrides, scenario_name) if from_ else None,
+        allow_thread_change=allow_thread_change,
     )
     final = summary["final"]
     delay = final["mean_ms"]
@@ -403,11 +414,15 @@ def evaluate(
     out: Annotated[Path | None, typer.Option(help="output folder (default: the run folder)")] = None,
     eval_seed: Annotated[int | None, typer.Option(help="evaluation seed (default: the run's)")] = None,
     episodes: Annotated[int | None, typer.Option(help="evaluation episodes")] = None,
+    purpose: Annotated[str, typer.Option(
+        help="seed purpose of the episodes: evaluation, or test for the retired test seed 0 (development "
+        "episodes now); sealed test episodes are refused")] = "evaluation",
     set_: Sets = None,
     device: Device = "cpu",
 ) -> None:
     """Score a trained policy on the common evaluation episode, like `hodt baselines`; `--set`
     changes the run's config (e.g. model.decoding=hierarchical)."""
+    from hodt.envs.seeding import check_not_sealed
     from hodt.evaluate.baselines import print_table
     from hodt.evaluate.scoring import evaluate_model
 
@@ -425,17 +440,21 @@ def evaluate(
     for path, value in configuration.parse_assignments(set_ or []).items():
         config = configuration.override(config, path, value)
     configuration.validate(config)
+    if purpose not in ("evaluation", "test"):
+        raise UserError(f"--purpose must be evaluation or test, got {purpose!r}")
+    check_not_sealed(purpose, config.evaluation.seed)
     torch_device = resolve_device(device)
     out = out or run
     files.check_output_folder(out)
-    result = evaluate_model(
-        model.to(torch_device), config, state["scenario"], state["target_return"], torch_device
-    )
+    result = evaluate_model(model.to(torch_device), config, state["scenario"], state["target_return"],
+                            torch_device, purpose=purpose)
     spec = SCENARIOS[state["scenario"]]
     name = f"dt_{state.get('stage', 'pretrained')}_{state['dataset_policy']}"
-    stats = {key: result[key] for key in ("mean_ms", "p90_ms", "p99_ms", "delivered", "undelivered")}
+    stats = {key: result[key] for key in ("mean_ms", "p90_ms", "p99_ms", "delivered_mean_ms", "delivered",
+                                          "undelivered")}
     summary = {
         "scenario": spec.name,
+        "purpose": purpose,
         "seed": config.evaluation.seed,
         "episodes": config.evaluation.episodes,
         "slots": getattr(config, spec.section).traffic.slots,
@@ -461,7 +480,7 @@ def _print_claims(claims: list[dict]) -> None:
             verdict = ("holds, robust" if test["robust"] else "holds") if test["holds"] else "fails"
             low, high = test["ci95"] or (None, None)
             interval = "" if low is None else f" [{percent(low)}, {percent(high)}]"
-            held_out += f"; test set {percent(test['value'])}{interval}, {verdict}"
+            held_out += f"; test set {percent(test['geometric'])}{interval}, {verdict}"
         Console().print(
             f"[{mark}] {claim['text']}: {percent(claim['ours'])} (paper {percent(claim['paper'])}){held_out}",
             markup=False,
@@ -488,6 +507,8 @@ def reproduce(
         bool, typer.Option(help="run the expert and medium chains in two processes, one thread each "
                                 "(on a machine with 2 or more cores)")
     ] = True,
+    allow_thread_change: AllowThreadChange = False,
+    ledger: Ledger = None,
     set_: Sets = None,
 ) -> None:
     """The whole pipeline: baselines, datasets, pretraining, fine-tuning, evaluation, report."""
@@ -503,7 +524,9 @@ def reproduce(
     files.check_output_folder(out)
     results = run_reproduce(scenario, config, train_seed, out, torch_device, preset=preset, only=only,
                             tensorboard=tensorboard, algorithm=algorithm,
-                            parallel=parallel and (os.cpu_count() or 1) > 1)
+                            parallel=parallel and (os.cpu_count() or 1) > 1,
+                            allow_thread_change=allow_thread_change,
+                            ledger=ledger or default_ledger(out), command=current_command())
     if only is not None:
         Console(stderr=True).print(f"{only} chain done in {out}: {results['wall_seconds']}", markup=False)
         return
@@ -525,6 +548,35 @@ def reproduce(
 
 
 @_command()
+def rescore(
+    report: Annotated[Path, typer.Argument(help="a report folder: `hodt reproduce --out`, or one under "
+                                                "docs/results")],
+    out: Annotated[Path | None, typer.Option(help="output folder (default: the report folder)")] = None,
+    device: Device = "cpu",
+    ledger: Ledger = None,
+) -> None:
+    """Score a report's shipped policies and the baselines again on the current protocol's episodes,
+    without training; compare every number with the report's."""
+    from hodt.reproduce.rescore import rescore as run_rescore
+
+    if not report.is_dir():
+        raise UserError(f"{report}: no such report folder")
+    out = out or report
+    files.check_output_folder(out)
+    torch_device = resolve_device(device)
+    results = run_rescore(report, out, torch_device, ledger or default_ledger(out), current_command(),
+                          Console(stderr=True))
+    for name, row in results["agreement"].items():
+        if row["compared"]:
+            print(f"{name}: {row['bit_identical']} of {row['compared']} methods bit-identical to the report; "
+                  f"largest relative difference {100 * row['largest_relative_difference']:.3g}%")
+        else:
+            print(f"{name}: {row['note']}")
+    _print_claims(results["claims"])
+    Console(stderr=True).print(f"wrote {out / 'rescored.md'} and {out / 'rescored.json'}")
+
+
+@_command()
 def sweep(
     scenario: ScenarioArg,
     seeds: Annotated[int, typer.Option(help="independent reproductions (training seeds 0..N-1)")] = 3,
@@ -535,9 +587,10 @@ def sweep(
     out: Annotated[Path | None, typer.Option(help="output folder (default results/sweep-...)")] = None,
     device: Device = "cpu",
     algorithm: Algorithm = "hodt",
+    ledger: Ledger = None,
     set_: Sets = None,
 ) -> None:
-    """Many reproductions as Ray tasks; every number as mean ± 95% interval over seeds."""
+    """Many reproductions as Ray tasks; every claim with a two-stage interval over seeds and episodes."""
     from hodt.reproduce.sweep import sweep as run_sweep
 
     get_scenario(scenario)
@@ -557,6 +610,8 @@ def sweep(
         address,
         on_result=lambda seed, done, total: console.print(f"seed {seed} finished ({done}/{total})"),
         algorithm=algorithm,
+        ledger=ledger or default_ledger(out),
+        command=current_command(),
     )
     Console().print((out / "sweep.md").read_text())
     console.print(f"wrote {out / 'sweep.md'} and {out / 'sweep.json'} ({summary['seeds']} seeds)")
@@ -569,7 +624,7 @@ app.add_typer(study_app, name="study")
 
 def _study(name: str, scenario: str, reproduction: Path, at: list[float] | None, preset: str, train_seed: int,
            algorithm: str, out: Path | None, device: str, set_: list[str] | None,
-           adapted: list[Path] | None) -> None:
+           adapted: list[Path] | None, ledger: Path | None) -> None:
     from hodt.reproduce.study import run_study
 
     get_scenario(scenario)
@@ -581,7 +636,8 @@ def _study(name: str, scenario: str, reproduction: Path, at: list[float] | None,
     files.check_output_folder(out)
     command = shlex.join(["hodt", *sys.argv[1:]]) if sys.argv[1:2] == ["study"] else f"hodt study {name}"
     summary = run_study(name, scenario, config, train_seed, reproduction, list(at or []), out, torch_device,
-                        command, Console(stderr=True), adapted=list(adapted or []))
+                        command, Console(stderr=True), adapted=list(adapted or []),
+                        ledger=ledger or default_ledger(out))
     Console().print((out / "study.md").read_text(), markup=False)
     Console(stderr=True).print(f"wrote {out / 'study.md'} ({len(summary['conditions'])} conditions)")
 
@@ -608,9 +664,11 @@ def study_scale(
     device: Device = "cpu",
     set_: Sets = None,
     adapted: AdaptedRuns = None,
+    ledger: Ledger = None,
 ) -> None:
     """The DTs on larger networks (power.rings), beside the baselines, on test episodes."""
-    _study("scale", scenario, reproduction, at, preset, train_seed, algorithm, out, device, set_, adapted)
+    _study("scale", scenario, reproduction, at, preset, train_seed, algorithm, out, device, set_, adapted,
+           ledger)
 
 
 @_command(study_app, name="load")
@@ -625,9 +683,11 @@ def study_load(
     device: Device = "cpu",
     set_: Sets = None,
     adapted: AdaptedRuns = None,
+    ledger: Ledger = None,
 ) -> None:
     """The DTs at other packet arrival rates, beside the baselines, on test episodes."""
-    _study("load", scenario, reproduction, at, preset, train_seed, algorithm, out, device, set_, adapted)
+    _study("load", scenario, reproduction, at, preset, train_seed, algorithm, out, device, set_, adapted,
+           ledger)
 
 
 def _shown(value) -> str:

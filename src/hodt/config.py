@@ -112,6 +112,16 @@ class BaselineConfig:
     # and is full power (docs/model.md)
     itlinq_m_db: float = param(5.0, "ITLinQ constant M (dB): INR <= M * SNR^eta")
     itlinq_eta: float = param(0.5, "ITLinQ exponent eta", low=0.0, high=1.0)
+    # each form's own constants, chosen the same way (docs/model.md); neutral at the default, so
+    # the cache keys of stages from before these forms stay as they were
+    itlinq_own_snr_m_db: float = param(7.5, "ITLinQ with the candidate's own SNR on both tests (the "
+                                       "original paper's form): constant M (dB)", neutral=7.5)
+    itlinq_own_snr_eta: float = param(0.5, "ITLinQ with the candidate's own SNR on both tests: exponent "
+                                      "eta", low=0.0, high=1.0, neutral=0.5)
+    delayed_itlinq_m_db: float = param(2.5, "delayed ITLinQ (on the previous slot's gains): constant M (dB)",
+                                       neutral=2.5)
+    delayed_itlinq_eta: float = param(0.75, "delayed ITLinQ (on the previous slot's gains): exponent eta",
+                                      low=0.0, high=1.0, neutral=0.75)
     descent_max_sweeps: int = param(50, "coordinate descent: Gauss-Seidel sweeps at most", low=1)
 
 
@@ -169,6 +179,8 @@ class PretrainConfig:
     metric_episodes: int = param(1, "dataset episodes (the first ones, also trained on) on which each "
                                  "epoch measures imitation: accuracy on queued slots, transmit/silent "
                                  "and level errors (0: none)", low=0)
+    threads: int = param(1, "torch intra-op threads of the run: the result depends on it; one thread is "
+                         "what every reproduction runs", low=1, neutral=1)
 
 
 @dataclass(frozen=True)
@@ -246,6 +258,8 @@ class FinetuneConfig:
                                       choices=("mean", "relative"))
     checkpoint_every: int = param(10, "iterations between checkpoints (replay is saved every iteration)",
                                   low=1)
+    threads: int = param(1, "torch intra-op threads of the run: the result depends on it; one thread is "
+                         "what every reproduction runs", low=1, neutral=1)
 
 
 @dataclass(frozen=True)
@@ -270,9 +284,10 @@ class ReproduceConfig:
     held_out_seed: int = param(100, "evaluation seed of the report's further held-out episodes", low=0)
     held_out_episodes: int = param(8, "further held-out episodes every method plays (0: none)", low=0)
     # The sealed test set: its own seed purpose ("test"), disjoint from every other episode by
-    # construction, scored once at the end of a reproduction; no default was chosen on it.
-    test_seed: int = param(0, "seed of the sealed test episodes (seed purpose test)", low=0)
-    test_episodes: int = param(16, "sealed test episodes every method plays at the end (0: none)", low=0)
+    # construction, scored once at the end of a reproduction after a line in the test ledger; no
+    # default was chosen on it. Seed 0's episodes are retired to development (docs/model.md).
+    test_seed: int = param(1, "seed of the sealed test episodes (seed purpose test)", low=0)
+    test_episodes: int = param(48, "sealed test episodes every method plays at the end (0: none)", low=0)
 
 
 @dataclass(frozen=True)

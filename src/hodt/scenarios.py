@@ -8,13 +8,16 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from hodt import config as configuration
-from hodt.baselines.beam import BEAM_METHODS, make_beam_policy
-from hodt.baselines.power import POWER_METHODS, make_power_policy
+from hodt.baselines.beam import BEAM_INFORMATION, BEAM_METHODS, make_beam_policy
+from hodt.baselines.power import POWER_INFORMATION, POWER_METHODS, make_power_policy
 from hodt.config import Config
 from hodt.envs.beam import SHARED_FEATURES, BeamEnv, own_feature_names
 from hodt.envs.power import OWN_FEATURES, PowerEnv, simulator_bytes
 from hodt.errors import UserError
 from hodt.figures import beam_deployment
+
+# what a decision transformer reads: its own and its neighbors' observations X_k
+DT_INFORMATION = "local"
 
 
 @dataclass(frozen=True)
@@ -28,6 +31,10 @@ class Scenario:
     own_features: Callable  # (section config) -> names of O_k's entries
     shared_features: Callable  # (section config) -> names of what a neighbor shares
     defaults: dict[str, Any] = field(default_factory=dict)  # dotted config overrides of this scenario
+    # what each method reads: "genie" (the current slot's global state), "delayed" (the previous
+    # slot's global state) or "local" (its own and its neighbors' measurements only); a decision
+    # transformer reads DT_INFORMATION
+    information: dict[str, str] = field(default_factory=dict)
     # overrides of this scenario under one preset only (preset -> dotted overrides)
     preset_defaults: dict[str, dict[str, Any]] = field(default_factory=dict)
     # figures of the scenario's own beside the delay plot of `hodt baselines`: file name ->
@@ -70,6 +77,7 @@ SCENARIOS = {
         name="power",
         make_env=_power_env,
         methods=POWER_METHODS,
+        information=POWER_INFORMATION,
         make_policy=lambda name, env, config, seed: make_power_policy(name, env, config.baselines, seed),
         complementary_delay_plot=True,
         section="power",
@@ -91,6 +99,7 @@ SCENARIOS = {
         name="beam",
         make_env=_beam_env,
         methods=BEAM_METHODS,
+        information=BEAM_INFORMATION,
         make_policy=lambda name, env, config, seed: make_beam_policy(name, env, config.baselines, seed),
         complementary_delay_plot=False,
         section="beam",

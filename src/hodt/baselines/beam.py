@@ -21,7 +21,10 @@ def queue_weights(state: BeamState) -> torch.Tensor:
 
 
 class MaxGain(LocalPolicy):
-    """The beam of largest gain toward one's own user; silent with an empty queue."""
+    """The beam of largest gain toward one's own user; silent with an empty queue. Local: it reads
+    only its own beam gains and backlog."""
+
+    information = "local"
 
     def __init__(self, env: BeamEnv):
         self.beams = env.config.beams
@@ -74,7 +77,10 @@ def coordinate_descent(state: BeamState, max_sweeps: int, start: torch.Tensor | 
 
 
 class CoordinateDescent(GlobalPolicy):
-    """The queue-weighted coordinate-descent expert (genie: global information)."""
+    """The queue-weighted coordinate-descent expert (genie: the current slot's received powers of
+    every AP-user pair and every backlog)."""
+
+    information = "genie"
 
     def __init__(self, env: BeamEnv, config: BaselineConfig):
         self.max_sweeps = config.descent_max_sweeps
@@ -131,8 +137,10 @@ class Exhaustive(GlobalPolicy):
 
     On every slot it also runs coordinate descent on the same state and counts how often that
     reaches the optimum (``optimal_slots`` of ``slots``; ``contested_*`` counts slots where at least
-    two APs have traffic, the only ones where coordination matters).
+    two APs have traffic, the only ones where coordination matters). A genie, as coordinate descent.
     """
+
+    information = "genie"
 
     def __init__(self, env: BeamEnv, config: BaselineConfig):
         self.max_sweeps = config.descent_max_sweeps
@@ -152,7 +160,17 @@ class Exhaustive(GlobalPolicy):
         return actions
 
 
-BEAM_METHODS = ("random", "max_gain", "coordinate_descent", "exhaustive")
+# method -> policy class; make_beam_policy builds each
+BEAM_POLICIES = {
+    "random": UniformRandom,
+    "max_gain": MaxGain,
+    "coordinate_descent": CoordinateDescent,
+    "exhaustive": Exhaustive,
+}
+BEAM_METHODS = tuple(BEAM_POLICIES)
+# what each method reads: genie (the current slot's global state), delayed (the previous slot's
+# global state), local (its own and its neighbors' measurements only)
+BEAM_INFORMATION = {name: cls.information for name, cls in BEAM_POLICIES.items()}
 
 
 def make_beam_policy(name: str, env: BeamEnv, config: BaselineConfig, seed: int = 0):

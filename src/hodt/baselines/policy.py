@@ -33,6 +33,8 @@ class UniformRandom(LocalPolicy):
     """Every agent picks any action (0 included) uniformly at random each slot: random power,
     random beam. Seeded per episode from the ``policy`` purpose, independent of the channel."""
 
+    information = "local"
+
     def __init__(self, env, seed: int = 0):
         shape = (ACTION_CHUNK, env.num_agents)
 

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import torch
 
 from hodt.config import TrafficConfig
+from hodt.envs.seeding import check_not_sealed
 from hodt.envs.traffic import BitQueues, PacketDelays, poisson_arrivals
 
 
@@ -69,6 +70,8 @@ class BatchedEnv:
         episodes: list[int],
         device: torch.device | str = "cpu",
     ):
+        for key in episodes:  # sealed test episodes fail here, before any work
+            check_not_sealed(*(tuple(key)[:2] if isinstance(key, (tuple, list)) else (purpose, seed)))
         self.traffic = traffic
         self.num_agents = num_agents
         self.purpose = purpose

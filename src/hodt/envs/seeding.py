@@ -9,7 +9,9 @@ whatever integer seeds the user picks: disjointness holds by construction, not b
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 
 import numpy as np
 import torch
@@ -18,6 +20,40 @@ from hodt.errors import UserError
 
 # appended, never reordered: a purpose's index is part of every derived seed
 PURPOSES = ("evaluation", "dataset", "exploration", "policy", "validation", "test")
+
+# Test seeds whose episodes have been scored for many candidates: development episodes now, open
+# to every command (docs/model.md, "Seed roles"). Every other test seed is sealed.
+RETIRED_TEST_SEEDS = frozenset({0})
+
+_sealed_scoring = 0  # >0 inside ``sealed_test_scoring``
+
+
+def is_sealed(purpose: str, seed: int) -> bool:
+    """Whether (purpose, seed) names sealed test episodes."""
+    return purpose == "test" and seed not in RETIRED_TEST_SEEDS
+
+
+@contextmanager
+def sealed_test_scoring() -> Iterator[None]:
+    """Opens the sealed test episodes to the code inside: only the commands that write a line in
+    the test ledger first (``hodt.evaluate.ledger.scoring_test``) enter it."""
+    global _sealed_scoring
+    _sealed_scoring += 1
+    try:
+        yield
+    finally:
+        _sealed_scoring -= 1
+
+
+def check_not_sealed(purpose: str, seed: int) -> None:
+    """A one-line ``UserError`` for sealed test episodes asked for outside ``sealed_test_scoring``."""
+    if is_sealed(purpose, seed) and not _sealed_scoring:
+        retired = ", ".join(map(str, sorted(RETIRED_TEST_SEEDS)))
+        raise UserError(
+            f"the test episodes of seed {seed} are sealed: only hodt reproduce, sweep, study and rescore "
+            f"score them, each after a line in the test ledger; look at development episodes instead "
+            f"(the evaluation purpose, or the retired test seed {retired})"
+        )
 STREAMS = ("layout", "fading", "arrivals", "mobility", "actions", "action-noise")
 
 
@@ -46,6 +82,7 @@ def generators(purpose: str, seed: int, episodes, stream: str) -> list:
     out = []
     for episode in episodes:
         key = tuple(episode) if isinstance(episode, (tuple, list)) else (purpose, seed, episode)
+        check_not_sealed(*key[:2])
         generator = torch.Generator(device="cpu")
         generator.manual_seed(stream_seed(*key, stream))
         out.append(generator)

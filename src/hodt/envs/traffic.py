@@ -14,6 +14,10 @@ counts of arrived and of completed packets, with no loop over packets:
     arrival slot    a_n = min{t : N_t >= n}
     departure slot  c_n = min{t : S_t >= n M}
     delay           (c_n - a_n) T + (n M - S_{c_n - 1}) / (C_{c_n} W)
+
+A packet still queued (fully or partly) when the episode ends has no delay yet; it is listed with
+its age at the end, ``(slots - a_n) T``, a lower bound on its delay, so that a statistic can count
+every packet (``PacketDelays.all_ms``) instead of leaving the slowest ones out.
 """
 
 from __future__ import annotations
@@ -46,13 +50,48 @@ def poisson_arrivals(
 
 @dataclass
 class PacketDelays:
-    """Delays of delivered packets, flattened over episodes and links."""
+    """Delays of delivered packets and ages of undelivered ones, flattened over episodes and links."""
 
     delay_s: torch.Tensor  # (P,) seconds
     episode: torch.Tensor  # (P,) episode index within the batch
     link: torch.Tensor  # (P,) link index
     arrival_slot: torch.Tensor  # (P,)
     undelivered: torch.Tensor  # (E,) packets still queued (fully or partly) at the end
+    pending_age_s: torch.Tensor  # (U,) seconds from arrival to the episode's end, undelivered packets
+    pending_episode: torch.Tensor  # (U,) episode index within the batch
+
+    def all_s(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Every packet: delivered ones at their delay, undelivered ones at their age at the end
+        (a lower bound), with the episode of each: ``(seconds, episode)``."""
+        return (torch.cat([self.delay_s, self.pending_age_s]),
+                torch.cat([self.episode, self.pending_episode]))
+
+    def episodes(self, rows) -> PacketDelays:
+        """The packets of the batch's episodes ``rows``, renumbered 0..len(rows)-1 in that order."""
+        rows = torch.as_tensor(list(rows), dtype=torch.long, device=self.episode.device)
+        new_index = torch.full((int(self.undelivered.numel()),), -1, dtype=torch.long, device=rows.device)
+        new_index[rows] = torch.arange(rows.numel(), device=rows.device)
+        keep, pending = torch.isin(self.episode, rows), torch.isin(self.pending_episode, rows)
+        return PacketDelays(self.delay_s[keep], new_index[self.episode[keep]], self.link[keep],
+                            self.arrival_slot[keep], self.undelivered[rows], self.pending_age_s[pending],
+                            new_index[self.pending_episode[pending]])
+
+    @staticmethod
+    def joined(parts: list[PacketDelays]) -> PacketDelays:
+        """Consecutive batches' packets as one record, episode indices running on."""
+        offsets, total = [], 0
+        for part in parts:
+            offsets.append(total)
+            total += int(part.undelivered.numel())
+        return PacketDelays(
+            delay_s=torch.cat([p.delay_s for p in parts]),
+            episode=torch.cat([p.episode + o for p, o in zip(parts, offsets, strict=True)]),
+            link=torch.cat([p.link for p in parts]),
+            arrival_slot=torch.cat([p.arrival_slot for p in parts]),
+            undelivered=torch.cat([p.undelivered for p in parts]),
+            pending_age_s=torch.cat([p.pending_age_s for p in parts]),
+            pending_episode=torch.cat([p.pending_episode + o for p, o in zip(parts, offsets, strict=True)]),
+        )
 
 
 class BitQueues:
@@ -114,7 +153,8 @@ class BitQueues:
         if slots == 0:
             empty = torch.zeros(0, dtype=torch.float64, device=device)
             none = torch.zeros(0, dtype=torch.long, device=device)
-            return PacketDelays(empty, none, none, none, torch.zeros(E, dtype=torch.float64, device=device))
+            return PacketDelays(empty, none, none, none, torch.zeros(E, dtype=torch.float64, device=device),
+                                empty, none)
         rows = E * K
         cum_packets = self._cum_packets[:slots].permute(1, 2, 0).reshape(rows, slots)
         cum_served = self._cum_served[:slots].permute(1, 2, 0).reshape(rows, slots)
@@ -149,4 +189,8 @@ class BitQueues:
         departure_rate = se.take(departure_cell) * self.traffic.bandwidth_hz
         within = (target_bits - served_before) / departure_rate.clamp(min=1e-300)
         delay = (departure - arrival).to(torch.float64) * self.traffic.slot_s + within
-        return PacketDelays(delay, row // K, row % K, arrival, undelivered)
+        # the packets beyond each row's delivered total, by arrival slot: their ages at the end
+        pending_cell = cells_of_packets((cum_packets - delivered).clamp(min=0))
+        pending_row = torch.div(pending_cell, slots, rounding_mode="floor")
+        pending_age = (slots - (pending_cell - pending_row * slots)).to(torch.float64) * self.traffic.slot_s
+        return PacketDelays(delay, row // K, row % K, arrival, undelivered, pending_age, pending_row // K)

@@ -9,7 +9,7 @@ from rich.progress import Progress
 from rich.table import Table
 
 from hodt.config import Config
-from hodt.evaluate.delays import delay_stats, save_delays
+from hodt.evaluate.delays import delay_stats, packet_ms, save_delays
 from hodt.evaluate.scoring import episode_batches, joined, play_baseline
 from hodt.figures import delay_distribution
 from hodt.files import write_json
@@ -48,7 +48,7 @@ def run_baselines(config: Config, scenario: Scenario, methods: list[str], device
                 policies.append(policy)
             result = joined(played)
             summary["methods"][name] = delay_stats(result.delays)
-            delays_ms[name] = (result.delays.delay_s * 1e3).cpu().numpy()
+            delays_ms[name] = packet_ms(result.delays)
             if hasattr(policies[0], "optimal_slots"):
                 summary["coordinate_descent_optimality"] = _optimality(policies)
     write_json(summary, out / "baselines.json")
@@ -65,11 +65,14 @@ def run_baselines(config: Config, scenario: Scenario, methods: list[str], device
 def print_table(summary: dict, console: Console) -> None:
     table = Table(title=f"{summary['scenario']}: packet delay (ms), evaluation seed {summary['seed']}, "
                         f"{summary['episodes']} episode(s) x {summary['slots']} slots")
-    for column in ("method", "mean", "90th pct.", "99th pct.", "delivered", "undelivered"):
+    for column in ("method", "mean", "90th pct.", "99th pct.", "delivered only", "delivered", "undelivered"):
         table.add_column(column, justify="left" if column == "method" else "right")
     for name, row in summary["methods"].items():
-        cells = ["-" if row[key] is None else f"{row[key]:.1f}" for key in ("mean_ms", "p90_ms", "p99_ms")]
+        keys = ("mean_ms", "p90_ms", "p99_ms", "delivered_mean_ms")
+        cells = ["-" if row.get(key) is None else f"{row[key]:.1f}" for key in keys]
         table.add_row(name, *cells, str(row["delivered"]), str(row.get("undelivered", "-")))
+    console.print("mean and percentiles count every packet (an undelivered one at its age when the "
+                  "episode ends); 'delivered only' is the paper's mean", soft_wrap=True)
     console.print(table)
     optimality = summary.get("coordinate_descent_optimality")
     if optimality:

@@ -17,7 +17,7 @@ import torch
 
 from hodt.config import Config
 from hodt.envs.traffic import PacketDelays
-from hodt.evaluate.delays import delay_stats
+from hodt.evaluate.delays import delay_stats, per_episode_ms
 from hodt.models.decision_transformer import DecisionTransformer
 from hodt.models.dt_policy import DecisionTransformerPolicy, rollout_bytes, rollout_threads
 from hodt.models.io import load_policy
@@ -52,10 +52,11 @@ def play_model(model: DecisionTransformer, target_return: float, scenario: Scena
 
 
 def evaluate_model(model: DecisionTransformer, config: Config, scenario_name: str, target_return: float,
-                   device, use_cache: bool = True) -> dict:
-    """Greedy rollout on the common evaluation episode(s): mean per-agent return and delays."""
+                   device, use_cache: bool = True, purpose: str = "evaluation") -> dict:
+    """Greedy rollout on the common evaluation episode(s) (``evaluation.seed`` under ``purpose``):
+    mean per-agent return and delays."""
     evaluation, scenario = config.evaluation, SCENARIOS[scenario_name]
-    result = joined([play_model(model, target_return, scenario, config, "evaluation", evaluation.seed, batch,
+    result = joined([play_model(model, target_return, scenario, config, purpose, evaluation.seed, batch,
                                 device, use_cache=use_cache)
                      for batch in dt_batches(model, scenario, config, evaluation.episodes)])
     return {"return": float(result.returns.mean()), **delay_stats(result.delays)}
@@ -84,14 +85,7 @@ def joined(results: list[EpisodeResult]) -> EpisodeResult:
     the transmit counts), episode indices running on."""
     if len(results) == 1:
         return results[0]
-    offsets = np.cumsum([0] + [r.returns.shape[0] for r in results[:-1]])
-    delays = PacketDelays(
-        delay_s=torch.cat([r.delays.delay_s for r in results]),
-        episode=torch.cat([r.delays.episode + int(o) for r, o in zip(results, offsets, strict=True)]),
-        link=torch.cat([r.delays.link for r in results]),
-        arrival_slot=torch.cat([r.delays.arrival_slot for r in results]),
-        undelivered=torch.cat([r.delays.undelivered for r in results]),
-    )
+    delays = PacketDelays.joined([r.delays for r in results])
     return EpisodeResult(delays, torch.cat([r.returns for r in results]),
                          torch.cat([r.actions for r in results], dim=1),
                          queued_slots=torch.cat([r.queued_slots for r in results]),
@@ -99,13 +93,10 @@ def joined(results: list[EpisodeResult]) -> EpisodeResult:
 
 
 def episode_scores(played: EpisodeResult, episodes: int) -> dict:
-    """Pooled mean/p90/p99 (ms) and deliveries, ``episodes``: each episode's mean delay (ms; None
-    where it delivered nothing), and ``transmit_fraction``: the share of queued agent-slots the
-    policy transmitted on."""
-    delays = played.delays
-    ms = delays.delay_s.double() * 1e3
-    per_episode = [ms[delays.episode == e] for e in range(episodes)]
-    return {**delay_stats(delays), "episodes": [float(m.mean()) if m.numel() else None for m in per_episode],
+    """Pooled mean/p90/p99 (ms) over every packet and deliveries (``delay_stats``), ``episodes``:
+    each episode's mean delay (ms, every packet), and ``transmit_fraction``: the share of queued
+    agent-slots the policy transmitted on."""
+    return {**delay_stats(played.delays), "episodes": per_episode_ms(played.delays, episodes),
             "transmit_fraction": played.transmit_fraction}
 
 

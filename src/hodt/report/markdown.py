@@ -53,21 +53,26 @@ def _yes(holds) -> str:
     return "yes" if holds else "no"
 
 
+def _primary(claim: dict) -> str:
+    """The claim-table cell that marks the paper's headline claims."""
+    return "**primary**" if claim.get("primary") else "secondary"
+
+
 def _claims(claims: list[dict]) -> list[str]:
     if claims and "held_out" in claims[0]:
-        lines = ["| claim | ours | holds | ours, held-out episodes | holds there | paper |",
-                 "|---|---:|:---:|---:|:---:|---:|"]
+        lines = ["| claim | primary | ours | holds | ours, held-out episodes | holds there | paper |",
+                 "|---|:---:|---:|:---:|---:|:---:|---:|"]
         for claim in claims:
             lines.append(
-                f"| {claim['text']} | {percent(claim['ours'])} | {_yes(claim['holds'])} | "
-                f"{percent(claim['held_out'])} | {_yes(claim['held_out_holds'])} | "
+                f"| {claim['text']} | {_primary(claim)} | {percent(claim['ours'])} | "
+                f"{_yes(claim['holds'])} | {percent(claim['held_out'])} | {_yes(claim['held_out_holds'])} | "
                 f"{percent(claim['paper'])} |"
             )
         return lines
-    lines = ["| claim | ours | paper | holds |", "|---|---:|---:|:---:|"]
+    lines = ["| claim | primary | ours | paper | holds |", "|---|:---:|---:|---:|:---:|"]
     for claim in claims:
         lines.append(
-            f"| {claim['text']} | {percent(claim['ours'])} | {percent(claim['paper'])} | "
+            f"| {claim['text']} | {_primary(claim)} | {percent(claim['ours'])} | {percent(claim['paper'])} | "
             f"{_yes(claim['holds'])} |"
         )
     return lines
@@ -87,22 +92,23 @@ def _test_claims(results: dict) -> list[str]:
         "",
         f"{test['episodes']} episodes of their own seed purpose (`test`, seed {test['seed']}, "
         f"{test['slots']} slots each), played by every method once every policy was final; no default "
-        "and no model was chosen on them. Each claim is judged episode by episode: the mean over "
-        "episodes of the relative change of mean delay against the reference on the same episode, with "
-        "a 95% bootstrap interval over episodes, and the median of those changes. It holds on the "
-        "point estimate (the mean) and is robust when the whole interval agrees. Episodes played "
+        "and no model was chosen on them. Each claim is judged episode by episode on the log-ratio of "
+        "its two sides' mean delays on the same episode: the geometric-mean change exp(mean log-ratio) "
+        "− 1, with a 95% bootstrap interval over episodes; the mean of the ratios − 1 and their "
+        "median − 1 beside it. It holds on the geometric change and is robust when the whole "
+        "interval agrees. Primary claims are the paper's headline ones. Episodes played "
         "online by each fine-tuning run (exploration and validation): "
         + ", ".join(f"{q} {n}" for q, n in results.get("online_episodes", {}).items()) + ".",
         "",
-        "| claim | mean change per episode | 95% interval | median change per episode | holds | robust "
-        "| common episode |",
-        "|---|---:|---:|---:|:---:|:---:|---:|",
+        "| claim | primary | geometric change | 95% interval | mean of ratios | median ratio | holds "
+        "| robust | common episode |",
+        "|---|:---:|---:|---:|---:|---:|:---:|:---:|---:|",
     ]
     for claim in results["claims"]:
         t = claim["test"]
-        lines.append(f"| {claim['text']} | {percent(t['value'])} | {_ci95(t['ci95'])} | "
-                     f"{percent(t.get('median'))} | {_yes(t['holds'])} | {_yes(t['robust'])} | "
-                     f"{percent(claim['ours'])} |")
+        lines.append(f"| {claim['text']} | {_primary(t)} | {percent(t['geometric'])} | {_ci95(t['ci95'])} | "
+                     f"{percent(t['mean_ratio'])} | {percent(t['median'])} | {_yes(t['holds'])} | "
+                     f"{_yes(t['robust'])} | {percent(claim['ours'])} |")
     return lines + [""]
 
 
@@ -308,7 +314,8 @@ def write_sweep_report(summary: dict, out: Path) -> None:
         f"# hodt sweep: {scenario}",
         "",
         f"{summary['seeds']} independent reproductions (training seeds {summary['seed_list']}), preset "
-        f"`{summary['preset']}`; mean ± 95% confidence interval (Student t) over seeds.",
+        f"`{summary['preset']}`; mean ± 95% confidence interval (Student t) over seeds, but for the "
+        "claims on the sealed test set (a two-stage bootstrap, below).",
         *_sweep_budget(summary),
         "",
         "## The common evaluation episode (the paper's table)",
@@ -325,8 +332,8 @@ def write_sweep_report(summary: dict, out: Path) -> None:
         "",
         "## Claims on the common episode (judged on the mean; 'robust' when the whole interval agrees)",
         "",
-        "| claim | ours | paper | holds | robust |",
-        "|---|---:|---:|:---:|:---:|",
+        "| claim | primary | ours | paper | holds | robust |",
+        "|---|:---:|---:|---:|:---:|:---:|",
     ]
     for claim in summary["claims"]:
         ours = claim["ours"]
@@ -336,7 +343,7 @@ def write_sweep_report(summary: dict, out: Path) -> None:
             else (f"{100 * ours['mean']:+.1f}% ± {100 * ours['half_width']:.1f}%")
         )
         lines.append(
-            f"| {claim['text']} | {text} | {percent(claim['paper'])} | "
+            f"| {claim['text']} | {_primary(claim)} | {text} | {percent(claim['paper'])} | "
             f"{'yes' if claim['holds'] else 'no'} | {'yes' if claim['robust'] else 'no'} |"
         )
     lines += _sweep_test_claims(summary)
@@ -345,31 +352,37 @@ def write_sweep_report(summary: dict, out: Path) -> None:
 
 
 def _sweep_test_claims(summary: dict) -> list[str]:
-    """Each claim on the sealed test set: every seed's paired mean change, mean ± Student t."""
+    """Each claim on the sealed test set: every seed's geometric change, then the log-ratio statistic
+    over every seed and episode with its two-stage bootstrap interval."""
     claims = [c for c in summary["claims"] if "test" in c]
     if not claims:
         return []
     seeds = summary["seed_list"]
-    lines = ["", "## Claims on the sealed test set (each seed judged episode by episode)", "",
-             "Per seed: the paired mean change over the test episodes and its 95% bootstrap interval. "
-             "Over seeds: their mean ± the Student t half-width; robust when that whole interval "
-             "agrees with the claim.", "",
-             f"| claim | {' | '.join(f'seed {s}' for s in seeds)} | over seeds | holds | robust |",
-             f"|---|{'---:|' * len(seeds)}---:|:---:|:---:|"]
+    lines = ["", "## Claims on the sealed test set (every seed on the same episodes)", "",
+             "Per seed: the geometric-mean change over the test episodes (exp of the mean per-episode "
+             "log-ratio of mean delays, minus 1) and its 95% bootstrap interval over episodes. Over "
+             "seeds: the geometric change over every seed and episode, its 95% interval from a "
+             "two-stage bootstrap (seeds resampled, and episodes resampled once per draw for every "
+             "seed, since all seeds play the same episodes), the mean of the ratios − 1 and their "
+             "median − 1. A claim holds on the geometric change and is robust when that whole "
+             "interval agrees with it. Primary claims are the paper's headline ones.", "",
+             f"| claim | primary | {' | '.join(f'seed {s}' for s in seeds)} | geometric change | "
+             "95% interval | mean of ratios | median ratio | holds | robust |",
+             f"|---|:---:|{'---:|' * len(seeds)}---:|---:|---:|---:|:---:|:---:|"]
     for claim in claims:
         t = claim["test"]
-        width = "" if t["half_width"] is None else f" ± {100 * t['half_width']:.1f}%"
         per_seed = [_seed_change(one) for one in t.get("per_seed", [{}] * len(seeds))]
-        lines.append(f"| {claim['text']} | {' | '.join(per_seed)} | {100 * t['mean']:+.1f}%{width} | "
-                     f"{_yes(t['holds'])} | {_yes(t['robust'])} |")
+        lines.append(f"| {claim['text']} | {_primary(t)} | {' | '.join(per_seed)} | "
+                     f"{percent(t['geometric'])} | {_ci95(t['ci95'])} | {percent(t['mean_ratio'])} | "
+                     f"{percent(t['median'])} | {_yes(t['holds'])} | {_yes(t['robust'])} |")
     return lines
 
 
 def _seed_change(one: dict) -> str:
-    if one.get("value") is None:
+    if one.get("geometric") is None:
         return "n/a"
     ci = one.get("ci95")
-    return f"{100 * one['value']:+.1f}%" + (f" ({100 * ci[0]:+.1f}, {100 * ci[1]:+.1f})" if ci else "")
+    return f"{100 * one['geometric']:+.1f}%" + (f" ({100 * ci[0]:+.1f}, {100 * ci[1]:+.1f})" if ci else "")
 
 
 def _sweep_budget(summary: dict) -> list[str]:

@@ -44,10 +44,11 @@ def _delays(summary: dict) -> list[str]:
 
 
 def _interval(paired: dict) -> str:
-    if paired["value"] is None:
+    """The geometric-mean change with its 95% interval (``hodt.report.claims.paired_interval``)."""
+    if paired.get("geometric") is None:
         return "n/a"
     low, high = paired["ci95"]
-    return f"{percent(paired['value'])} [{percent(low)}, {percent(high)}]"
+    return f"{percent(paired['geometric'])} [{percent(low)}, {percent(high)}]"
 
 
 def _adapted(summary: dict) -> list[str]:
@@ -58,7 +59,8 @@ def _adapted(summary: dict) -> list[str]:
              "A pretrained DT of the reproduction fine-tuned online at the moved condition "
              "(`hodt finetune --from PRETRAINED --set FIELD=VALUE`), against its teacher, against the DT "
              "fine-tuned at the trained condition and against its pretrained start, on the same test "
-             "episodes of that condition (paired change of the mean delay, 95% bootstrap interval).", "",
+             "episodes of that condition (geometric-mean change of the per-episode mean delay, "
+             "95% bootstrap interval over episodes).", "",
              f"| DT | {summary['axis']} | online episodes | mean delay (ms) | vs its teacher | "
              "vs fine-tuned at the trained condition | vs its pretrained start |",
              "|---|---:|---:|---:|---:|---:|---:|"]
@@ -127,9 +129,9 @@ def write_study_report(summary: dict, out: Path) -> None:
         "",
         "## Each DT against its teacher",
         "",
-        "Mean over episodes of the relative change of the DT's mean delay against the baseline that "
-        "generated its dataset on the same episode, with its 95% bootstrap interval over episodes "
-        "(negative: the DT is faster).",
+        "Geometric-mean change of the DT's mean delay against the baseline that generated its "
+        "dataset on the same episode (exp of the mean over episodes of the log-ratio, minus 1), with "
+        "its 95% bootstrap interval over episodes (negative: the DT is faster).",
         "",
         *_versus(summary),
         *_adapted(summary),

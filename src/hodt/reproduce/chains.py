@@ -1,10 +1,11 @@
-"""The expert and the medium chains of a reproduction in parallel processes, one thread each.
+"""The expert and the medium chains of a reproduction in parallel processes.
 
 Each chain (collect, pretrain, fine-tune) is independent of the other, so ``hodt reproduce`` runs
-the unfinished ones side by side: one process per chain, one intra-op thread each (a run then
-reproduces exactly whatever else shares the machine), each writing its stage folders as
-``--only`` does and its progress to ``OUT/chains/<chain>.log``. The parent reports their last
-lines while it waits, then finds their stages finished and goes on.
+the unfinished ones side by side: one process per chain (one intra-op thread by default, so the two
+share a 2-core machine), each writing its stage folders as ``--only`` does and its progress to
+``OUT/chains/<chain>.log``. Its training stages compute with their config's thread count
+(``pretrain.threads``, ``finetune.threads``), as in one process, so they are the same stages. The
+parent reports their last lines while it waits, then finds their stages finished and goes on.
 """
 
 from __future__ import annotations
@@ -30,7 +31,8 @@ def _last_line(log: Path) -> str:
 
 
 def run_in_parallel(scenario_name: str, config: Config, seed: int, out: Path, device, qualities: list[str],
-                    console: Console, tensorboard: bool = False, poll_seconds: float = 30.0) -> None:
+                    console: Console, tensorboard: bool = False, poll_seconds: float = 30.0,
+                    allow_thread_change: bool = False) -> None:
     """Run the chains ``qualities`` in one process each and wait for all of them."""
     folder = Path(out) / "chains"
     write_json(configuration.to_dict(config), folder / "config.json")
@@ -38,11 +40,12 @@ def run_in_parallel(scenario_name: str, config: Config, seed: int, out: Path, de
     for quality in qualities:
         log = folder / f"{quality}.log"
         command = [sys.executable, "-m", "hodt.reproduce.chains", str(folder / "config.json"), scenario_name,
-                   str(seed), str(out), quality, str(device), *(["--tensorboard"] if tensorboard else [])]
+                   str(seed), str(out), quality, str(device), *(["--tensorboard"] if tensorboard else []),
+                   *(["--allow-thread-change"] if allow_thread_change else [])]
         with log.open("w") as handle:
             running[quality] = (subprocess.Popen(command, stdout=handle, stderr=subprocess.STDOUT,
                                                  env={**os.environ, "OMP_NUM_THREADS": "1"}), log)
-    console.print(f"chains {', '.join(qualities)} run in parallel, one thread each; logs in {folder}",
+    console.print(f"chains {', '.join(qualities)} run in parallel; logs in {folder}",
                   markup=False, soft_wrap=True)
     _wait(running, console, poll_seconds)
 
@@ -68,16 +71,17 @@ def _wait(running: dict, console: Console, poll_seconds: float) -> None:
 
 
 def main(argv: list[str]) -> int:
-    """``python -m hodt.reproduce.chains CONFIG.json SCENARIO SEED OUT QUALITY DEVICE [--tensorboard]``"""
+    """``python -m hodt.reproduce.chains CONFIG.json SCENARIO SEED OUT QUALITY DEVICE [--tensorboard]
+    [--allow-thread-change]``"""
     import torch
 
     from hodt.reproduce.pipeline import reproduce
 
     config_path, scenario_name, seed, out, quality, device = argv[:6]
-    torch.set_num_threads(1)
     config = configuration.from_dict(Config, json.loads(Path(config_path).read_text()))
     reproduce(scenario_name, config, int(seed), Path(out), torch.device(device), only=quality,
-              tensorboard="--tensorboard" in argv[6:])
+              tensorboard="--tensorboard" in argv[6:],
+              allow_thread_change="--allow-thread-change" in argv[6:])
     return 0
 
 

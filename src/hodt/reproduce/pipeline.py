@@ -14,6 +14,7 @@ evaluation episode is the same for every seed, as the comparison requires.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
@@ -26,18 +27,20 @@ from rich.console import Console
 from rich.progress import Progress
 
 from hodt import config as configuration
+from hodt.checkpoint import cpu_capability
 from hodt.config import Config
 from hodt.data.dataset import collect, save
 from hodt.errors import UserError
 from hodt.evaluate.baselines import run_baselines
-from hodt.evaluate.delays import delay_stats, load_delays, save_delays
+from hodt.evaluate.delays import delay_stats, load_delays, packet_ms, save_delays
+from hodt.evaluate.ledger import current_command, default_ledger, scoring_test
 from hodt.evaluate.scoring import compare, play_run, score_baseline, score_run
-from hodt.files import write_json
+from hodt.files import atomic_path, file_sha256, write_json
 from hodt.progress import new_progress, stage_progress
 from hodt.report.claims import check_claims, check_claims_paired
 from hodt.report.markdown import write_report
 from hodt.reproduce.chains import run_in_parallel
-from hodt.scenarios import SCENARIOS
+from hodt.scenarios import DT_INFORMATION, SCENARIOS
 from hodt.train.finetune import finetune
 from hodt.train.pretrain import pretrain
 
@@ -128,6 +131,7 @@ def plan(config: Config, scenario_name: str, seed: int, root: Path) -> dict[str,
                 "section": section,
                 "baselines": baselines_cfg,
                 "evaluation": evaluation,
+                "methods": list(scenario.methods),
             },
         )
     }
@@ -182,6 +186,7 @@ def plan(config: Config, scenario_name: str, seed: int, root: Path) -> dict[str,
             "baselines": baselines_cfg,
             "seed": r.held_out_seed,
             "episodes": r.held_out_episodes,
+            "methods": list(scenario.methods),
             "runs": {name: stages[name].key for name in dt_stages(chains(config)).values()},
         },
     ).place(root)
@@ -195,6 +200,7 @@ def plan(config: Config, scenario_name: str, seed: int, root: Path) -> dict[str,
             "purpose": "test",
             "seed": r.test_seed,
             "episodes": r.test_episodes,
+            "methods": list(scenario.methods),
             "runs": {name: stages[name].key for name in dt_stages(chains(config)).values()},
         },
     ).place(root)
@@ -205,7 +211,7 @@ def evaluate_run(run_dir: Path, config: Config, device) -> tuple[dict, list]:
     """A trained DT on the common evaluation episode: delay statistics, per-packet delays (ms)."""
     evaluation = config.evaluation
     delays = play_run(run_dir / "model.pt", config, evaluation.seed, evaluation.episodes, device).delays
-    return delay_stats(delays), (delays.delay_s.double() * 1e3).cpu().numpy()
+    return delay_stats(delays), packet_ms(delays)
 
 
 def _check_request(scenario_name: str, config: Config, only: str | None) -> None:
@@ -240,10 +246,13 @@ class _Runner:
     console: Console
     progress: object
     tensorboard: bool = False
+    allow_thread_change: bool = False  # a training stage resumes on another thread count
     wall: dict[str, float] = field(default_factory=dict)
     cached: list[str] = field(default_factory=list)
     resumed: list[str] = field(default_factory=list)
     ran_elsewhere: set[str] = field(default_factory=set)  # stages the parallel chains ran in this call
+    ledger: Path | None = None  # the test ledger a test-set scoring appends to first
+    command: str | None = None  # the command the ledger records
 
     def run(self, name: str) -> None:
         stage = self.stages[name]
@@ -268,12 +277,12 @@ class _Runner:
         delays = load_delays(baselines / "delays.npz")
         for name, stage_name in dt_stages(chains(self.config)).items():
             folder = self.stages[stage_name].folder
-            if not (folder / "evaluation_delays.npz").is_file():
+            if not (folder / "common_delays.npz").is_file():
                 stats, ms = evaluate_run(folder, self.config, self.device)
-                write_json(stats, folder / "evaluation_stats.json")
-                save_delays({name: ms}, folder / "evaluation_delays.npz")
-            methods[name] = json.loads((folder / "evaluation_stats.json").read_text())
-            delays[name] = load_delays(folder / "evaluation_delays.npz")[name]
+                write_json(stats, folder / "common_stats.json")
+                save_delays({name: ms}, folder / "common_delays.npz")
+            methods[name] = json.loads((folder / "common_stats.json").read_text())
+            delays[name] = load_delays(folder / "common_delays.npz")[name]
         self.wall["evaluate"] = time.perf_counter() - started
         return methods, delays
 
@@ -291,6 +300,9 @@ def reproduce(
     tensorboard: bool = False,
     algorithm: str = "hodt",
     parallel: bool = False,
+    allow_thread_change: bool = False,
+    ledger: Path | None = None,
+    command: str | None = None,
 ) -> dict:
     """Run (or resume) every stage and write OUT/report.md and OUT/results.json.
 
@@ -298,7 +310,10 @@ def reproduce(
     stages and writes no report: two such processes fill one OUT in parallel (they touch disjoint
     stage folders), and a final call without ``only`` finds them cached and writes the report.
     ``parallel`` does exactly that itself: the unfinished chains run in one process each
-    (``hodt.reproduce.chains``), one thread each, before the remaining stages.
+    (``hodt.reproduce.chains``) before the remaining stages. Each training stage computes with its
+    config's thread count (``pretrain.threads``, ``finetune.threads``) wherever it runs;
+    ``allow_thread_change`` lets one resume on another count. The test stage appends its line
+    (``command``) to ``ledger`` (default ``hodt.evaluate.ledger.default_ledger``) before it scores.
     """
     _check_request(scenario_name, config, only)
     held_out = config.reproduce.held_out_episodes > 0 and only is None
@@ -309,11 +324,13 @@ def reproduce(
     stages = plan(config, scenario_name, seed, out)
     order = _stage_order(chains(config), only, held_out, test)
     progress = new_progress(console) if show_progress else Progress(disable=True)  # silent: a sweep task
-    runner = _Runner(stages, config, SCENARIOS[scenario_name], seed, device, console, progress, tensorboard)
+    runner = _Runner(stages, config, SCENARIOS[scenario_name], seed, device, console, progress, tensorboard,
+                     allow_thread_change, ledger=ledger, command=command)
     unfinished = [q for q in chains(config)
                   if not all(stages[f"{s}-{q}"].done for s in ("collect", "pretrain", "finetune"))]
     if parallel and only is None and len(unfinished) > 1:
-        run_in_parallel(scenario_name, config, seed, out, device, unfinished, console, tensorboard)
+        run_in_parallel(scenario_name, config, seed, out, device, unfinished, console, tensorboard,
+                        allow_thread_change=allow_thread_change)
         runner.ran_elsewhere = {f"{s}-{q}" for q in unfinished for s in ("collect", "pretrain", "finetune")}
     with progress:
         total = len(order) + (0 if only else 1)  # the evaluation is a step of its own
@@ -331,7 +348,9 @@ def reproduce(
     results = _results(scenario_name, preset, seed, config, stages, methods, runner, held_out)
     if test:
         _add_test(results, stages["test"].folder, config, scenario_name)
-    results = {"algorithm": algorithm, **results}
+    results = {"algorithm": algorithm, **results, "command": command or current_command(),
+               "config": configuration.to_dict(config), "cpu_capability": cpu_capability(),
+               "policies": ship_policies(stages, chains(config), out)}
     write_report(results, config, stages, delays, out)
     return results
 
@@ -345,14 +364,15 @@ def _results(scenario_name: str, preset: str, seed: int, config: Config, stages:
         "scenario": scenario_name,
         "preset": preset,
         "seed": seed,
-        "methods": {name: _row(methods[name]) for name in [*scenario.methods, *dt_stages(qualities)]},
+        "methods": {name: _row(methods[name], information(scenario, name))
+                    for name in [*scenario.methods, *dt_stages(qualities)]},
         "claims": check_claims(scenario_name, methods),
         "chains": list(qualities),
         "finetuned_policies": {q: kept_policy(stages[f"finetune-{q}"].folder) for q in qualities},
         "wall_seconds": runner.wall,
         "cached_stages": runner.cached,
         "resumed_stages": runner.resumed,
-        "protocol": _protocol(config),
+        "protocol": protocol_record(config),
         "online_episodes": {q: _online_episodes(stages[f"finetune-{q}"].folder) for q in qualities},
         "imitation": {q: _imitation(stages[f"pretrain-{q}"].folder, dataset_policy(config, scenario, q))
                       for q in qualities},
@@ -388,8 +408,15 @@ def reference_method(name: str, config: Config, scenario_name: str) -> str | Non
 
 def held_out_results(folder: Path, config: Config, scenario_name: str, name: str = "held_out.json") -> dict:
     """A scoring stage's scores, each method with its episode-by-episode comparison."""
-    saved = json.loads((folder / name).read_text())
+    return with_references(json.loads((folder / name).read_text()), config, scenario_name)
+
+
+def with_references(saved: dict, config: Config, scenario_name: str) -> dict:
+    """Scores of a set of episodes (``saved["methods"]``), each method with its information label
+    and its episode-by-episode comparison with its reference (``reference_method``)."""
+    scenario = SCENARIOS[scenario_name]
     for name, row in saved["methods"].items():
+        row["information"] = information(scenario, name)
         reference = reference_method(name, config, scenario_name)
         row["reference"] = reference
         if reference is not None:
@@ -397,7 +424,22 @@ def held_out_results(folder: Path, config: Config, scenario_name: str, name: str
     return saved
 
 
-def _protocol(config: Config) -> dict:
+def ship_policies(stages: dict[str, Stage], qualities, out: Path) -> dict[str, dict]:
+    """Copy every scored DT (model.pt, config.json) to ``OUT/policies/<name>/``, so that the report
+    ships what it scored: ``hodt rescore`` and ``hodt evaluate --run`` take these folders."""
+    shipped = {}
+    for name, stage_name in dt_stages(qualities).items():
+        target = out / "policies" / name
+        target.mkdir(parents=True, exist_ok=True)
+        for file in ("model.pt", "config.json"):
+            with atomic_path(target / file) as tmp:
+                shutil.copyfile(stages[stage_name].folder / file, tmp)
+        shipped[name] = {"folder": f"policies/{name}", "model_sha256": file_sha256(target / "model.pt"),
+                         "stage": stages[stage_name].folder.name}
+    return shipped
+
+
+def protocol_record(config: Config) -> dict:
     """The episodes of each seed role besides training: development (the common episode and the
     held-out episodes: where defaults are chosen and curves looked at) and the sealed test set."""
     r, e = config.reproduce, config.evaluation
@@ -435,10 +477,18 @@ def kept_policy(run_dir: Path) -> dict:
     }
 
 
-def _row(stats: dict) -> dict:
-    """A method's line of Table II; ``undelivered`` keeps a method from looking fast by never
-    delivering."""
-    return {key: stats.get(key) for key in ("mean_ms", "p90_ms", "p99_ms", "delivered", "undelivered")}
+ROW_KEYS = ("mean_ms", "p90_ms", "p99_ms", "delivered_mean_ms", "delivered", "undelivered")
+
+
+def _row(stats: dict, information: str) -> dict:
+    """A method's line of Table II (every packet counted; ``delivered_mean_ms`` is the paper's
+    delivered-only mean) and the information it decides on (genie, delayed or local)."""
+    return {**{key: stats.get(key) for key in ROW_KEYS}, "information": information}
+
+
+def information(scenario, name: str) -> str:
+    """What ``name`` decides on: a baseline's label from the registry; a DT is local."""
+    return scenario.information.get(name, DT_INFORMATION)
 
 
 def _baselines(stage: Stage, c: _Runner) -> None:
@@ -471,7 +521,7 @@ def _pretrain(stage: Stage, c: _Runner) -> None:
     dataset = c.stages[f"collect-{stage.name.partition('-')[2]}"].folder / "dataset.h5"
     resume = _fresh_or_resumed(stage.folder)
     pretrain(c.config, dataset, stage.folder, c.device, resume=resume, console=c.console, progress=c.progress,
-             tensorboard=c.tensorboard)
+             tensorboard=c.tensorboard, allow_thread_change=c.allow_thread_change)
 
 
 def _finetune(stage: Stage, c: _Runner) -> None:
@@ -479,7 +529,8 @@ def _finetune(stage: Stage, c: _Runner) -> None:
     resume = _fresh_or_resumed(stage.folder)
     finetune(c.config, stage.folder, c.device, pretrained=c.stages[f"pretrain-{quality}"].folder,
              dataset_path=c.stages[f"collect-{quality}"].folder / "dataset.h5", resume=resume,
-             console=c.console, progress=c.progress, tensorboard=c.tensorboard)
+             console=c.console, progress=c.progress, tensorboard=c.tensorboard,
+             allow_thread_change=c.allow_thread_change)
 
 
 def score_methods(config: Config, scenario, baselines: list[str], models: dict[str, Path], seed: int,
@@ -503,16 +554,23 @@ def score_methods(config: Config, scenario, baselines: list[str], models: dict[s
 
 
 def _score_held_out(stage: Stage, c: _Runner) -> None:
-    """Every method on a set of further episodes: the held-out (development) or the test set."""
+    """Every method on a set of further episodes: the held-out (development) or the test set; a
+    test-set scoring is a line in the test ledger before it starts."""
     seed, episodes = stage.inputs["seed"], stage.inputs["episodes"]
     purpose = stage.inputs.get("purpose", "evaluation")
     models = {name: c.stages[stage_name].folder / "model.pt"
               for name, stage_name in dt_stages(chains(c.config)).items()}
-    with stage_progress(c.console, c.progress) as progress:
+    methods = [*c.scenario.methods, *models]
+    sealed = contextlib.nullcontext({}) if purpose != "test" else scoring_test(
+        c.ledger or default_ledger(stage.folder.parents[1]), scenario=c.scenario.name, key=stage.key,
+        seed=seed, episodes=episodes, methods=methods, what="hodt reproduce: the test stage",
+        command=c.command)
+    with sealed as line, stage_progress(c.console, c.progress) as progress:
         scored = score_methods(c.config, c.scenario, list(c.scenario.methods), models, seed, episodes,
                                purpose, c.device, progress, stage.name)
     slots = getattr(c.config, c.scenario.section).traffic.slots
-    summary = {"purpose": purpose, "seed": seed, "episodes": episodes, "slots": slots, "methods": scored}
+    summary = {"purpose": purpose, "seed": seed, "episodes": episodes, "slots": slots, "methods": scored,
+               **({"ledger": line} if line else {})}
     write_json(summary, stage.folder / ("test.json" if stage.name == "test" else "held_out.json"))
 
 

@@ -14,6 +14,7 @@ DT's model file, so an interrupted study resumes where it stopped, a changed con
 
 from __future__ import annotations
 
+import hashlib
 import json
 import time
 from dataclasses import dataclass
@@ -24,6 +25,7 @@ from rich.console import Console
 from hodt import config as configuration
 from hodt.config import Config
 from hodt.errors import UserError
+from hodt.evaluate.ledger import default_ledger, scoring_test
 from hodt.files import file_sha256, write_json
 from hodt.progress import stage_progress
 from hodt.report.claims import paired_interval
@@ -57,7 +59,7 @@ STUDIES = {
 }
 
 # the baselines a study scores beside the DTs (the exhaustive and random ones add nothing here)
-STUDY_BASELINES = {"power": ("full_power", "itlinq", "wmmse", "delayed_wmmse"),
+STUDY_BASELINES = {"power": ("full_power", "itlinq", "delayed_itlinq", "wmmse", "delayed_wmmse"),
                    "beam": ("max_gain", "coordinate_descent")}
 
 
@@ -158,7 +160,7 @@ def _scored_under(saved: dict | None, condition: Config) -> bool:
 
 
 def _adapted_scores(condition: Config, scenario: str, run: Adapted, out: Path, device,
-                    console: Console | None) -> dict:
+                    console: Console | None, ledger: Path) -> dict:
     """The adapted DT on the condition's test episodes, cached by its model and the config."""
     path = out / "conditions" / f"{run.name}.json"
     key = {"model_sha256": file_sha256(run.model), "config": configuration.to_dict(condition)}
@@ -166,7 +168,7 @@ def _adapted_scores(condition: Config, scenario: str, run: Adapted, out: Path, d
     if saved.get("model_sha256") == key["model_sha256"] and _scored_under(saved.get("config"), condition):
         return saved["scores"]
     scores = _score_condition(condition, scenario, {run.name: run.model}, run.name, device, console,
-                              baselines=())[run.name]
+                              ledger, baselines=())[run.name]
     write_json({**key, "scores": scores}, path)
     return scores
 
@@ -183,17 +185,22 @@ def _adaptation(config: Config, scenario: str, run: Adapted, methods: dict) -> d
 
 
 def _score_condition(condition: Config, scenario: str, models: dict[str, Path], label: str, device,
-                     console: Console | None, baselines=None) -> dict[str, dict]:
+                     console: Console | None, ledger: Path, baselines=None) -> dict[str, dict]:
+    """The methods on the condition's test episodes, after a line in the test ledger."""
     r = condition.reproduce
     baselines = STUDY_BASELINES[scenario] if baselines is None else baselines
-    with stage_progress(console) as progress:
+    resolved = json.dumps(configuration.key_dict(condition), sort_keys=True)
+    key = hashlib.sha256(resolved.encode()).hexdigest()[:12]
+    with scoring_test(ledger, scenario=scenario, key=key, seed=r.test_seed, episodes=r.test_episodes,
+                      methods=[*baselines, *models], what=f"hodt study: condition {label}"), \
+            stage_progress(console) as progress:
         return score_methods(condition, SCENARIOS[scenario], list(baselines), models,
                              r.test_seed, r.test_episodes, "test", device, progress, label)
 
 
 def _update_condition(path: Path, value, condition: Config, scenario: str, models: dict[str, Path],
                       digests: dict[str, str], own: dict | None, device, console: Console | None,
-                      label: str) -> None:
+                      label: str, ledger: Path) -> None:
     """Score what ``path`` lacks for this condition: everything when its config changed, else the DTs
     whose model file is not the one it was scored with. ``own``: the reproduction's own test-set
     scores (the trained condition), taken instead of scoring when there."""
@@ -209,9 +216,9 @@ def _update_condition(path: Path, value, condition: Config, scenario: str, model
         scored = own
     elif saved:
         scored = {**saved["methods"], **_score_condition(condition, scenario, {n: models[n] for n in stale},
-                                                         label, device, console, baselines=())}
+                                                         label, device, console, ledger, baselines=())}
     else:
-        scored = _score_condition(condition, scenario, models, label, device, console)
+        scored = _score_condition(condition, scenario, models, label, device, console, ledger)
     wall = saved.get("wall_seconds", 0.0) + time.perf_counter() - started
     write_json({"value": value, "config": resolved, "models": digests, "methods": scored,
                 "wall_seconds": wall}, path)
@@ -219,9 +226,11 @@ def _update_condition(path: Path, value, condition: Config, scenario: str, model
 
 def run_study(study_name: str, scenario: str, config: Config, train_seed: int, reproduction: Path,
               values: list, out: Path, device, command: str, console: Console | None = None,
-              adapted: list[Path] = ()) -> dict:
+              adapted: list[Path] = (), ledger: Path | None = None) -> dict:
     """Score every condition (cached per condition), then write OUT/study.md and OUT/study.json.
-    ``adapted``: fine-tuning runs where the network moved, each scored at its own condition."""
+    ``adapted``: fine-tuning runs where the network moved, each scored at its own condition. Every
+    scoring of test episodes is first a line in ``ledger`` (default: ``default_ledger(out)``)."""
+    ledger = ledger or default_ledger(out)
     study = STUDIES[study_name]
     if study.field not in SCENARIOS[scenario].condition_fields:
         supported = [name for name, s in SCENARIOS.items() if study.field in s.condition_fields]
@@ -240,12 +249,12 @@ def run_study(study_name: str, scenario: str, config: Config, train_seed: int, r
         own = _trained_condition_scores(config, scenario, train_seed, reproduction) if value == trained \
             else None
         _update_condition(path, value, condition, scenario, models, digests, own, device, console,
-                          f"{study.field}={value}")
+                          f"{study.field}={value}", ledger)
         saved = json.loads(path.read_text())
         here = [run for run in runs if run.value == value]
         methods = dict(saved["methods"])
         for run in here:
-            methods[run.name] = _adapted_scores(condition, scenario, run, out, device, console)
+            methods[run.name] = _adapted_scores(condition, scenario, run, out, device, console, ledger)
         rows.append({"value": value, "axis": study.axis_value(value, getattr(condition, section_name)),
                      "trained": value == trained, "wall_seconds": saved["wall_seconds"],
                      "methods": methods,

@@ -4,8 +4,11 @@ Each seed is one ``reproduce`` in ``OUT/seed_<s>/`` (cached and resumable like a
 run as a Ray task on a local Ray (started here) or an existing cluster (``address``; every node
 needs hodt installed and OUT on a shared file system). The driver aggregates the returned
 results: every table entry as mean ± the 95% Student-t half-width over seeds, and every claim's
-relative change likewise; a claim holds when its mean satisfies it and is robust when the whole
-interval does.
+relative change on the common episode likewise. On the sealed test set every seed's policies play
+the same episodes, so the seeds are not independent there: each claim is judged on the per-episode
+log-ratio over every seed and episode (geometric-mean change), with a two-stage bootstrap interval
+that resamples seeds and, shared by the seeds, episodes (``hodt.report.claims.paired_change_seeds``).
+A claim holds when its estimate satisfies it and is robust when the whole interval does.
 """
 
 from __future__ import annotations
@@ -18,7 +21,8 @@ import numpy as np
 from scipy import stats as scipy_stats
 
 from hodt.errors import UserError
-from hodt.report.claims import check_claims, claims_for
+from hodt.evaluate.ledger import default_ledger
+from hodt.report.claims import check_claims, claims_for, paired_change, paired_change_seeds
 from hodt.report.markdown import write_sweep_report
 from hodt.scenarios import load_config
 
@@ -34,16 +38,26 @@ def interval(values: list[float | None]) -> dict:
     return {"mean": float(present.mean()), "half_width": float(half), "n": int(present.size)}
 
 
-def _on_test(claim, per_seed: list[dict | None]) -> dict:
-    """A claim on the sealed test set over training seeds: each seed's paired mean change, then
-    their mean with a Student-t 95% interval; robust when the interval agrees with the claim."""
-    if any(t is None or t["value"] is None for t in per_seed):
+def _same_test_episodes(results: list[dict]) -> None:
+    """Every seed's test set must be the same episodes: the two-stage interval pairs them."""
+    played = {(r["test"].get("seed"), r["test"].get("episodes"), r["test"].get("slots")) for r in results}
+    if len(played) > 1:
+        raise ValueError(f"the seeds' test sets differ (seed, episodes, slots): {sorted(played)}")
+
+
+def _on_test(claim, results: list[dict]) -> dict:
+    """A claim on the sealed test set over training seeds, every seed's policies scored on the same
+    episodes: the log-ratio statistic over every seed and episode with its two-stage (seeds ×
+    episodes) bootstrap interval; each seed's own paired change beside it."""
+    if any("test" not in r for r in results):
         return {}
-    test = interval([t["value"] for t in per_seed])
-    robust = math.isfinite(test["half_width"]) and all(
-        claim.holds(test["mean"] + sign * test["half_width"]) for sign in (-1, 1))
-    seeds = [{"value": t["value"], "ci95": t.get("ci95"), "robust": t.get("robust")} for t in per_seed]
-    return {"test": {**test, "holds": claim.holds(test["mean"]), "robust": robust, "per_seed": seeds}}
+    per_seed = [{name: row["episodes"] for name, row in r["test"]["methods"].items()} for r in results]
+    if not all(claim.applies(episodes) for episodes in per_seed):
+        return {}
+    _same_test_episodes(results)
+    seeds = [paired_change(claim, episodes) for episodes in per_seed]
+    per_seed_summary = [{key: one[key] for key in ("geometric", "ci95", "robust")} for one in seeds]
+    return {"test": {**paired_change_seeds(claim, per_seed), "per_seed": per_seed_summary}}
 
 
 def _test_methods(results: list[dict]) -> dict:
@@ -77,7 +91,8 @@ def aggregate(scenario: str, preset: str, seeds: list[int], results: list[dict])
                 "paper": on_means[index]["paper"],
                 "holds": claim.holds(ours["mean"]),
                 "robust": robust,
-                **_on_test(claim, [r["claims"][index].get("test") for r in results]),
+                "primary": claim.primary,
+                **_on_test(claim, results),
             }
         )
     json_safe = _finite(methods), [_finite(c) for c in claims]
@@ -104,15 +119,17 @@ def _finite(node):
 
 
 def _task(scenario: str, preset: str, overrides: dict, seed: int, out: str, device: str,
-          algorithm: str = "hodt") -> dict:
+          algorithm: str = "hodt", ledger: str | None = None, command: str | None = None) -> dict:
     import torch
 
     from hodt.reproduce.pipeline import reproduce
 
-    torch.set_num_threads(1)  # one core per task; Ray schedules one task per CPU
+    # one core per task (Ray schedules one task per CPU) for the baselines and the scoring; the
+    # training stages compute with pretrain.threads and finetune.threads
+    torch.set_num_threads(1)
     config = load_config(preset, overrides, scenario, algorithm)
     return reproduce(scenario, config, seed, Path(out), device, preset=preset, show_progress=False,
-                     algorithm=algorithm)
+                     algorithm=algorithm, ledger=Path(ledger) if ledger else None, command=command)
 
 
 def task_options(device: str) -> dict:
@@ -154,7 +171,11 @@ def sweep(
     address: str | None = None,
     on_result=None,
     algorithm: str = "hodt",
+    ledger: Path | None = None,
+    command: str | None = None,
 ) -> dict:
+    """``seeds`` reproductions as Ray tasks, each scoring the test set after a line in ``ledger``
+    (default: the sweep folder's, ``hodt.evaluate.ledger.default_ledger``)."""
     import ray
 
     if seeds < 1:
@@ -169,7 +190,8 @@ def sweep(
         task = ray.remote(**task_options(device))(_task)
         seed_list = list(range(seeds))
         pending = {
-            task.remote(scenario, preset, overrides, s, str(out / f"seed_{s}"), device, algorithm): s
+            task.remote(scenario, preset, overrides, s, str(out / f"seed_{s}"), device, algorithm,
+                        str(ledger or default_ledger(out)), command): s
             for s in seed_list
         }
         results = {}

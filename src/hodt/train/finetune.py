@@ -189,17 +189,6 @@ def episode_arrays(played: EpisodeResult, exploring: list[torch.Tensor] | None, 
     }
 
 
-def _select(delays: PacketDelays, rows: list[int]) -> PacketDelays:
-    keep = torch.isin(delays.episode, torch.tensor(rows, device=delays.episode.device))
-    return PacketDelays(
-        delays.delay_s[keep],
-        delays.episode[keep],
-        delays.link[keep],
-        delays.arrival_slot[keep],
-        delays.undelivered[rows],
-    )
-
-
 class FineTuner:
     """Actor, target actor, twin critics and their optimizers; one update of each."""
 
@@ -448,18 +437,23 @@ def _anchors(dataset: Dataset, model, count: int, critic_view) -> list[Episode]:
 def _resumable(identity: dict) -> dict:
     """What a resumed run must share with the run it continues. The reproduction's dataset list is
     not an input of fine-tuning, and a run may be extended: resumed with more iterations, it
-    continues exactly as a run started with that many."""
+    continues exactly as a run started with that many. The thread count has its own check
+    (``checkpoint.refuse_thread_change``); the pretrained run's is part of its weights."""
     kept = json.loads(json.dumps(identity))
     kept.pop("torch_threads", None)
     kept.pop("cpu_capability", None)
     kept["config"].pop("reproduce", None)
     kept["config"]["finetune"].pop("iterations", None)
+    kept["config"]["finetune"].pop("threads", None)
+    kept["config"].get("pretrain", {}).pop("threads", None)
     return kept
 
 
-def _open_run(run_dir: Path, source: Source, resume: bool, console: Console) -> dict | None:
+def _open_run(run_dir: Path, source: Source, resume: bool, console: Console,
+              allow_thread_change: bool = False) -> dict | None:
     """The checkpoint to resume from (None for a new run), after refusing a start over a run, a
-    resume of a different run and one that would shorten it; config.json holds the run's identity."""
+    resume of a different run, one that would shorten it and, but with ``allow_thread_change``, one
+    on another thread count; config.json holds the run's identity."""
     checkpoint_path = checkpoint.check_run_folder(run_dir, resume)
     saved_state = None
     identity = {
@@ -472,6 +466,7 @@ def _open_run(run_dir: Path, source: Source, resume: bool, console: Console) -> 
     if resume:
         saved = json.loads((run_dir / "config.json").read_text())
         checkpoint.refuse_changed_resume(run_dir, _resumable(saved), _resumable(identity), "config or source")
+        checkpoint.refuse_thread_change(run_dir, saved, allow_thread_change)
         saved_state = checkpoint.load(checkpoint_path)
         done, wanted = saved_state["iteration"], source.config.finetune.iterations
         if wanted < done:
@@ -672,7 +667,7 @@ class OnlineRun:
         better = score is not None and (state.selected is None or score > state.selected["validation_score"])
         if not better:
             return
-        evaluation = delay_stats(_select(played.delays, self.eval_rows))
+        evaluation = delay_stats(played.delays.episodes(self.eval_rows))
         eval_return = float(played.returns[self.eval_rows].double().mean())
         state.selected = {
             "policy_iteration": iteration - 1,
@@ -706,7 +701,7 @@ class OnlineRun:
         def mean(key):
             return float(np.mean([info[key] for info in actor_infos])) if actor_infos else None
 
-        evaluation = delay_stats(_select(played.delays, self.eval_rows))
+        evaluation = delay_stats(played.delays.episodes(self.eval_rows))
         return {
             "iteration": iteration,
             "policy_iteration": iteration - 1,
@@ -864,10 +859,21 @@ def finetune(
     progress: Progress | None = None,
     tensorboard: bool = False,
     moved: dict | None = None,
+    allow_thread_change: bool = False,
 ) -> dict:
     """Fine-tune the policy of ``pretrained`` (a ``hodt pretrain`` run folder), or train from
-    scratch on ``scratch_scenario`` when ``pretrained`` is None. ``moved``: network conditions
-    (``Scenario.condition_fields``, dotted) the pretrained policy is fine-tuned at instead of its own."""
+    scratch on ``scratch_scenario`` when ``pretrained`` is None, with ``finetune.threads`` intra-op
+    threads. ``moved``: network conditions (``Scenario.condition_fields``, dotted) the pretrained
+    policy is fine-tuned at instead of its own; ``allow_thread_change`` lets a resume on another
+    thread count through."""
+    with checkpoint.training_threads(config.finetune.threads):
+        return _finetune(config, run_dir, device, pretrained, scratch_scenario, dataset_path, resume, console,
+                         progress, tensorboard, moved, allow_thread_change)
+
+
+def _finetune(config: Config, run_dir: Path, device, pretrained: Path | None, scratch_scenario: str | None,
+              dataset_path: Path | None, resume: bool, console: Console | None, progress: Progress | None,
+              tensorboard: bool, moved: dict | None, allow_thread_change: bool) -> dict:
     console = console or Console(stderr=True)
     run_dir = Path(run_dir)
     if (pretrained is None) == (scratch_scenario is None):
@@ -877,7 +883,7 @@ def finetune(
         if pretrained is not None
         else _from_scratch(config, scratch_scenario)
     )
-    saved_state = _open_run(run_dir, source, resume, console)
+    saved_state = _open_run(run_dir, source, resume, console, allow_thread_change)
     run = OnlineRun(source, run_dir, device)
     if saved_state is not None:
         run.load_state_dict(saved_state)

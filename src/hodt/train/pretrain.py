@@ -160,11 +160,13 @@ def _identity(config: Config, dataset_path: Path, dataset: Dataset) -> dict:
 
 def _resumable_part(identity: dict, scenario_name: str) -> dict:
     """What a resumed run must share with the run it continues: the dataset and the config sections
-    pretraining reads (a later stage's settings may change)."""
+    pretraining reads (a later stage's settings may change); the thread count has its own check
+    (``checkpoint.refuse_thread_change``)."""
     sections = (SCENARIOS[scenario_name].section, "model", "pretrain", "evaluation")
+    config = json.loads(json.dumps({name: identity["config"].get(name) for name in sections}))
+    (config["pretrain"] or {}).pop("threads", None)
     return {"dataset_shape": identity.get("dataset_shape"),
-            "dataset_checksum": identity.get("dataset_checksum"),
-            "config": {name: identity["config"].get(name) for name in sections}}
+            "dataset_checksum": identity.get("dataset_checksum"), "config": config}
 
 
 class Pretrainer:
@@ -227,13 +229,16 @@ class Pretrainer:
         return state["epoch"]
 
 
-def _open_run(run_dir: Path, identity: dict, scenario_name: str, resume: bool, console: Console) -> Path:
-    """The checkpoint path, after refusing a start over a run or a resume of a different one."""
+def _open_run(run_dir: Path, identity: dict, scenario_name: str, resume: bool, console: Console,
+              allow_thread_change: bool = False) -> Path:
+    """The checkpoint path, after refusing a start over a run or a resume of a different one (or,
+    but with ``allow_thread_change``, on another thread count)."""
     checkpoint_path = checkpoint.check_run_folder(run_dir, resume)
     if resume:
         saved = json.loads((run_dir / "config.json").read_text())
         checkpoint.refuse_changed_resume(run_dir, _resumable_part(saved, scenario_name),
                                          _resumable_part(identity, scenario_name), "config or dataset")
+        checkpoint.refuse_thread_change(run_dir, saved, allow_thread_change)
         checkpoint.warn_compute_change(run_dir, saved, console)
     else:
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -271,8 +276,17 @@ def _epoch_status(evaluation: dict, imitation: dict) -> str:
 
 def pretrain(config: Config, dataset_path: Path, run_dir: Path, device, resume: bool = False,
              console: Console | None = None, progress: Progress | None = None,
-             tensorboard: bool = False) -> dict:
-    """Pretrain a DT on ``dataset_path`` in ``run_dir`` (or continue it there with ``resume``)."""
+             tensorboard: bool = False, allow_thread_change: bool = False) -> dict:
+    """Pretrain a DT on ``dataset_path`` in ``run_dir`` (or continue it there with ``resume``), with
+    ``pretrain.threads`` intra-op threads; ``allow_thread_change`` lets a resume on another count through."""
+    with checkpoint.training_threads(config.pretrain.threads):
+        return _pretrain(config, dataset_path, run_dir, device, resume, console, progress, tensorboard,
+                         allow_thread_change)
+
+
+def _pretrain(config: Config, dataset_path: Path, run_dir: Path, device, resume: bool,
+              console: Console | None, progress: Progress | None, tensorboard: bool,
+              allow_thread_change: bool) -> dict:
     console = console or Console(stderr=True)
     dataset = load_dataset(dataset_path)
     config = scenario_config(dataset, config)
@@ -280,7 +294,7 @@ def pretrain(config: Config, dataset_path: Path, run_dir: Path, device, resume: 
         raise UserError(f"pretrain.loss_weighting=backlog: dataset {dataset_path} records no backlog_bits")
     run_dir = Path(run_dir)
     checkpoint_path = _open_run(run_dir, _identity(config, dataset_path, dataset), dataset.scenario, resume,
-                                console)
+                                console, allow_thread_change)
     model = build_model(config, dataset).to(device)
     trainer = Pretrainer(model, config)
     first_epoch = trainer.load_state_dict(checkpoint.load(checkpoint_path)) + 1 if resume else 1

@@ -4,8 +4,9 @@ The reproduction scores every method on one common evaluation episode, as the pa
 episode is one draw of layout, fading and traffic; this script asks whether a difference seen
 there holds on others. Every method plays the same E episodes (evaluation purpose, ``--seed``,
 indices 0..E-1, or ``--purpose test`` for the retired test seed 0; disjoint from every training,
-exploration and validation episode by construction), and the table gives each episode's mean packet delay, the delay pooled over all
-packets (what ``hodt evaluate --episodes E`` reports), and the median over episodes of each
+exploration and validation episode by construction), and the table gives each episode's mean
+packet delay, the delay pooled over all packets (what ``hodt evaluate --episodes E`` reports), and
+the median over episodes of each
 method's change against the reference (the first ``--run``).
 
 Run:  uv run python research/held_out_episodes.py --seed 100 --episodes 8 \\

@@ -78,13 +78,13 @@ def against_rows(runs: list[Path], others: list[Path]) -> dict:
 
 
 def changes(row: dict) -> str:
-    return (f"pooled {pct(row['pooled'])}, per episode mean {pct(row['value'])} ({pct(row['ci95'][0])} "
-            f"to {pct(row['ci95'][1])}), median {pct(row['median'])}")
+    return (f"pooled {pct(row['pooled'])}, geometric mean per episode {pct(row['geometric'])} "
+            f"({pct(row['ci95'][0])} to {pct(row['ci95'][1])}), median {pct(row['median'])}")
 
 
 def over_seeds(rows: list[dict], label: str) -> dict:
     """Mean and Student-t 95% half-width over seeds of the pooled, mean and median changes."""
-    over = {key: interval([r[key] for r in rows]) for key in ("pooled", "value", "median")}
+    over = {key: interval([r[key] for r in rows]) for key in ("pooled", "geometric", "median")}
     print(f"{label}: " + ", ".join(f"{key} {pct(v['mean'])} ± {100 * v['half_width']:.1f}%"
                                    for key, v in over.items()))
     return over

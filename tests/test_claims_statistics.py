@@ -235,7 +235,9 @@ def test_the_coverage_study_runs_and_the_two_stage_interval_covers_best(capsys, 
     script = Path(__file__).parents[1] / "research" / "sweep_interval_coverage.py"
     monkeypatch.setattr(sys, "argv", [str(script), "--designs", "4x24", "--replications", "150",
                                       "--resamples", "500"])
-    runpy.run_path(str(script), run_name="__main__")
+    with pytest.raises(SystemExit) as exit_code:
+        runpy.run_path(str(script), run_name="__main__")
+    assert exit_code.value.code == 0
     (design,) = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["designs"]
     coverage = {m: design[m]["coverage"] for m in ("t_over_seeds", "bootstrap_seeds", "two_stage")}
     assert coverage["two_stage"] > coverage["t_over_seeds"] > coverage["bootstrap_seeds"]

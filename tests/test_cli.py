@@ -71,7 +71,7 @@ def test_tiny_baselines_run(capsys, tmp_path):
     assert summary["scenario"] == "power"
     assert summary["seed"] == 4 and summary["episodes"] == 1 and summary["slots"] == 5
     assert list(summary["methods"]) == list(POWER_METHODS)
-    assert len(POWER_METHODS) == 5
+    assert len(POWER_METHODS) == 7
     totals = set()
     for name, row in summary["methods"].items():
         for key in ("mean_ms", "p90_ms", "p99_ms", "delivered", "undelivered"):

@@ -476,15 +476,31 @@ def test_delay_stats_by_hand():
 
     delays = torch.arange(1, 101, dtype=torch.float64) / 1e3  # 1..100 ms
     zeros = torch.zeros(100, dtype=torch.long)
-    stats = delay_stats(PacketDelays(delays, zeros, zeros, zeros, torch.tensor([3.0])))
-    assert stats["mean_ms"] == pytest.approx(50.5)
+    empty = torch.zeros(0, dtype=torch.float64)
+    stats = delay_stats(PacketDelays(delays, zeros, zeros, zeros, torch.tensor([0.0]), empty, empty.long()))
+    assert stats["mean_ms"] == pytest.approx(50.5) and stats["delivered_mean_ms"] == pytest.approx(50.5)
     assert stats["p90_ms"] == pytest.approx(90.1)  # linear interpolation, as torch.quantile
     assert stats["p99_ms"] == pytest.approx(99.01)
+    assert stats["delivered"] == 100 and stats["undelivered"] == 0
+    # three packets left queued, 1 s old at the end: they count, at their age, in all but the
+    # paper's delivered-only mean
+    ages = torch.ones(3, dtype=torch.float64)
+    stats = delay_stats(PacketDelays(delays, zeros, zeros, zeros, torch.tensor([3.0]), ages,
+                                     torch.zeros(3, dtype=torch.long)))
+    assert stats["mean_ms"] == pytest.approx((5050 + 3000) / 103)
+    assert stats["delivered_mean_ms"] == pytest.approx(50.5)
+    assert stats["p99_ms"] == pytest.approx(1000.0)
     assert stats["delivered"] == 100 and stats["undelivered"] == 3
-    empty = torch.zeros(0, dtype=torch.float64)
-    stats = delay_stats(PacketDelays(empty, empty.long(), empty.long(), empty.long(), torch.tensor([2.0])))
-    assert stats["mean_ms"] is None and stats["p99_ms"] is None
+    # nothing delivered: the episode still has a delay, its packets' ages
+    ages = torch.tensor([0.5, 0.25], dtype=torch.float64)
+    stats = delay_stats(PacketDelays(empty, empty.long(), empty.long(), empty.long(), torch.tensor([2.0]),
+                                     ages, torch.zeros(2, dtype=torch.long)))
+    assert stats["mean_ms"] == pytest.approx(375.0) and stats["delivered_mean_ms"] is None
     assert stats["delivered"] == 0 and stats["undelivered"] == 2
+    nothing = PacketDelays(empty, empty.long(), empty.long(), empty.long(), torch.tensor([0.0]), empty,
+                           empty.long())
+    stats = delay_stats(nothing)
+    assert stats["mean_ms"] is None and stats["p99_ms"] is None  # no packet arrived at all
 
 
 def test_transmit_fraction_counts_queued_slots_by_hand():

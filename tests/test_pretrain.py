@@ -318,8 +318,10 @@ def test_cli_pretrain_when_nothing_is_delivered(tmp_path, capsys, tiny_config):
     code = main(["pretrain", "--dataset", str(path), "--out", str(run), "--preset", "quick",
                  *tiny_config.sets(), "--set", "pretrain.epochs=1"])
     capsys.readouterr()
-    assert json.loads((run / "summary.json").read_text())["final"]["eval_mean_delay_ms"] is None
     assert code == 0
+    # nothing is delivered, yet every packet counts: at its age when the episode ends
+    delay = json.loads((run / "summary.json").read_text())["final"]["eval_mean_delay_ms"]
+    assert 0 < delay <= 8 * 20.0
 
 
 def test_resume_with_another_dataset_is_refused(datasets, tmp_path, tiny_config):

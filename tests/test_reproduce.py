@@ -10,14 +10,15 @@ import torch
 
 import hodt.reproduce.pipeline as pipeline
 from hodt import config as configuration
-from hodt.evaluate import ledger
-from hodt.files import file_sha256
 from hodt.cli import main
 from hodt.errors import UserError
+from hodt.evaluate import ledger
+from hodt.files import file_sha256
 from hodt.report.claims import CLAIMS, PAPER_TABLES, check_claims
 from hodt.reproduce.pipeline import reproduce
 from hodt.reproduce.rescore import rescore
 from hodt.reproduce.sweep import aggregate, interval
+from hodt.scenarios import SCENARIOS
 
 # what the reproduction adds to the shared tiny config: a few episodes per dataset, short baselines
 REPRODUCE = {
@@ -112,6 +113,8 @@ def test_every_artifact_and_the_results_shape(power_run):
         "full_power",
         "random_power",
         "itlinq",
+        "itlinq_own_snr",
+        "delayed_itlinq",
         "wmmse",
         "delayed_wmmse",
         "dt_pretrained_expert",
@@ -119,9 +122,13 @@ def test_every_artifact_and_the_results_shape(power_run):
         "dt_pretrained_medium",
         "dt_finetuned_medium",
     ]
-    for stats in saved["methods"].values():
-        assert set(stats) == {"mean_ms", "p90_ms", "p99_ms", "delivered", "undelivered"}
+    for name, stats in saved["methods"].items():
+        assert set(stats) == {"mean_ms", "p90_ms", "p99_ms", "delivered_mean_ms", "delivered", "undelivered",
+                              "information"}
         assert isinstance(stats["undelivered"], int)
+        assert stats["information"] == SCENARIOS["power"].information.get(name, "local")
+    assert saved["methods"]["delayed_itlinq"]["information"] == "delayed"
+    assert saved["methods"]["itlinq"]["information"] == "genie"
     assert [c["text"] for c in saved["claims"]] == [c.text for c in CLAIMS["power"]]
     assert set(saved["wall_seconds"]) == {*STAGES, "evaluate"} and saved["cached_stages"] == []
     report = (out / "report.md").read_text()
@@ -207,18 +214,18 @@ def test_a_medium_only_reproduction_reuses_the_medium_chain_and_judges_only_its_
                        show_progress=False)
     assert medium["chains"] == ["medium"]
     assert medium["cached_stages"] == ["baselines", "collect-medium", "pretrain-medium", "finetune-medium"]
-    baselines = list(full["methods"])[:5]
+    baselines = list(full["methods"])[:7]
     assert list(medium["methods"]) == [*baselines, "dt_pretrained_medium", "dt_finetuned_medium"]
     for name, row in medium["methods"].items():
         assert row == full["methods"][name], name
     texts = [c["text"] for c in medium["claims"]]
     assert texts == [c.text for c in CLAIMS["power"] if "xpert" not in c.text]
-    worst = medium["claims"][-1]  # every DT variant: the medium ones here
+    worst, = [c for c in medium["claims"] if "delayed ITLinQ" in c["text"]]  # every DT: the medium ones here
     means = {name: row["mean_ms"] for name, row in medium["methods"].items()}
-    best_baseline = min(means["full_power"], means["itlinq"], means["random_power"])
+    best_baseline = min(means["full_power"], means["delayed_itlinq"], means["random_power"])
     assert worst["ours"] == pytest.approx(max(means["dt_pretrained_medium"], means["dt_finetuned_medium"])
                                           / best_baseline - 1)
-    assert set(medium["online_episodes"]) == {"medium"} and len(medium["test"]["methods"]) == 7
+    assert set(medium["online_episodes"]) == {"medium"} and len(medium["test"]["methods"]) == 9
     report = (tmp_path / "report.md").read_text()
     assert "Expert)" not in report.replace("ideal WMMSE (Expert)", "")
     assert not (tmp_path / "figures" / "online_expert.png").exists()

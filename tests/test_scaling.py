@@ -231,16 +231,16 @@ def test_scoring_batches_episodes_by_memory_with_the_same_scores(tmp_path):
     assert episode_batches(apart, scenario, 5) == [range(0, 1), range(1, 3), range(3, 5)]
     assert [len(b) for b in episode_batches(apart, scenario, 16)] == [2] * 8
     for name in ("full_power", "wmmse"):
-        alone = score_baseline(apart, scenario, name, 3, 5, "cpu", purpose="test")
-        assert alone == score_baseline(together, scenario, name, 3, 5, "cpu", purpose="test"), name
-    env = PowerEnv(together.power, "test", 3, [0])
+        alone = score_baseline(apart, scenario, name, 3, 5, "cpu", purpose="validation")
+        assert alone == score_baseline(together, scenario, name, 3, 5, "cpu", purpose="validation"), name
+    env = PowerEnv(together.power, "validation", 3, [0])
     model = tiny_dt(env, context=3)
     save_policy(model, tmp_path / "model.pt", -1e3, "power", "wmmse", together)
     decisions = rollout_bytes(model.config, 19, use_cache=True)
     dt_apart = load(overrides={**network, "evaluation.batch_gib": 2.5 * (per_episode + decisions) / 2**30})
     assert len(episode_batches(dt_apart, scenario, 5, decisions)) == 3
-    ours = score_run(tmp_path / "model.pt", dt_apart, 3, 5, "cpu", purpose="test")
-    assert ours == score_run(tmp_path / "model.pt", together, 3, 5, "cpu", purpose="test")
+    ours = score_run(tmp_path / "model.pt", dt_apart, 3, 5, "cpu", purpose="validation")
+    assert ours == score_run(tmp_path / "model.pt", together, 3, 5, "cpu", purpose="validation")
     # the common evaluation episodes, as `hodt evaluate` and training score them
     five_apart = configuration.override(dt_apart, "evaluation.episodes", 5)
     five = configuration.override(together, "evaluation.episodes", 5)

@@ -9,6 +9,7 @@ import pytest
 
 import hodt.reproduce.study as study
 from hodt.cli import main
+from hodt.envs.seeding import sealed_test_scoring
 from hodt.evaluate.scoring import score_baseline, score_run
 from hodt.reproduce.pipeline import reproduce
 from hodt.scenarios import SCENARIOS, load_config
@@ -67,10 +68,11 @@ def test_a_moved_condition_equals_scoring_there_independently(scale, reproductio
     config = power_config(tiny, **{"power.rings": 2})
     r = config.reproduce
     (model,) = reproduction.glob("stages/finetune-medium-*/model.pt")
-    alone = score_run(model, config, r.test_seed, r.test_episodes, "cpu", purpose="test")
+    with sealed_test_scoring():  # the test plays the study's sealed episodes again, as the study does
+        alone = score_run(model, config, r.test_seed, r.test_episodes, "cpu", purpose="test")
+        wmmse = score_baseline(config, SCENARIOS["power"], "delayed_wmmse", r.test_seed, r.test_episodes,
+                               "cpu", purpose="test")
     assert moved["methods"]["dt_finetuned_medium"] == alone
-    wmmse = score_baseline(config, SCENARIOS["power"], "delayed_wmmse", r.test_seed, r.test_episodes, "cpu",
-                           purpose="test")
     assert moved["methods"]["delayed_wmmse"] == wmmse
     versus = moved["versus_teacher"]["dt_finetuned_medium"]
     assert versus["reference"] == "delayed_wmmse"
@@ -175,7 +177,8 @@ def test_a_dt_fine_tuned_where_the_network_moved_is_scored_there(scale, reproduc
     assert "dt_adapted_medium" not in trained["methods"] and trained["adapted"] == []
     config = power_config(tiny, **{"power.rings": 2})
     r = config.reproduce
-    alone = score_run(adapted / "model.pt", config, r.test_seed, r.test_episodes, "cpu", purpose="test")
+    with sealed_test_scoring():
+        alone = score_run(adapted / "model.pt", config, r.test_seed, r.test_episodes, "cpu", purpose="test")
     assert moved["methods"]["dt_adapted_medium"] == alone
     assert {k: v for k, v in moved["methods"].items() if k != "dt_adapted_medium"} == \
         plain["conditions"][1]["methods"]

@@ -65,8 +65,10 @@ def run_baselines(config: Config, scenario: Scenario, methods: list[str], device
 def print_table(summary: dict, console: Console) -> None:
     table = Table(title=f"{summary['scenario']}: packet delay (ms), evaluation seed {summary['seed']}, "
                         f"{summary['episodes']} episode(s) x {summary['slots']} slots")
-    for column in ("method", "mean", "90th pct.", "99th pct.", "delivered only", "delivered", "undelivered"):
-        table.add_column(column, justify="left" if column == "method" else "right")
+    names = max(map(len, summary["methods"]), default=6)
+    table.add_column("method", justify="left", no_wrap=True, min_width=names)
+    for column in ("mean", "p90", "p99", "delivered-only mean", "delivered", "undelivered"):
+        table.add_column(column, justify="right")
     for name, row in summary["methods"].items():
         keys = ("mean_ms", "p90_ms", "p99_ms", "delivered_mean_ms")
         cells = ["-" if row.get(key) is None else f"{row[key]:.1f}" for key in keys]

@@ -19,20 +19,30 @@ def _ms(value) -> str:
     return "n/a" if value is None else f"{value:.1f}"
 
 
+INFORMATION_NOTE = (
+    "Information: what a method decides on — *genie*, the current slot's global state; *delayed*, "
+    "the previous slot's global state; *local*, its own and its neighbors' measurements. Mean, p90 "
+    "and p99 count every packet, an undelivered one at its age when the episode ends (a lower "
+    "bound on its delay); the delivered-only mean is the paper's statistic, for comparison with "
+    "its tables.")
+
+
 def _table(results: dict) -> list[str]:
     paper = PAPER_TABLES[results["scenario"]]
     lines = [
-        "| method | mean (ms) | p90 (ms) | p99 (ms) | delivered | paper mean | paper p90 | paper p99 |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|",
+        "| method | information | mean (ms) | p90 (ms) | p99 (ms) | delivered-only mean | undelivered "
+        "| paper mean | paper p90 | paper p99 |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for name, stats in results["methods"].items():
         row = paper.get(name)
         theirs = [f"{v:.1f}" for v in row] if row else ["—"] * 3
         lines.append(
-            f"| {LABELS.get(name, name)} | {_ms(stats['mean_ms'])} | {_ms(stats['p90_ms'])} | "
-            f"{_ms(stats['p99_ms'])} | {stats['delivered']} | " + " | ".join(theirs) + " |"
+            f"| {LABELS.get(name, name)} | {stats.get('information', '—')} | {_ms(stats['mean_ms'])} | "
+            f"{_ms(stats['p90_ms'])} | {_ms(stats['p99_ms'])} | {_ms(stats.get('delivered_mean_ms'))} | "
+            f"{stats.get('undelivered', '—')} | " + " | ".join(theirs) + " |"
         )
-    return lines
+    return lines + ["", INFORMATION_NOTE]
 
 
 def _kept(policies: dict) -> list[str]:
@@ -121,14 +131,15 @@ def _held_out(held_out: dict | None) -> list[str]:
         "",
         f"Every method again, on {n} further episodes (evaluation seed {held_out['seed']}, "
         f"{held_out['slots']} slots each; none of them the common episode). Mean, p90 and p99 pool "
-        "every delivered packet of the episodes. The last two columns compare each episode's mean "
+        "every packet of the episodes (an undelivered one at its age when its episode ends). The "
+        "last two columns compare each episode's mean "
         "delay with the reference's on the same episode: a fine-tuned DT with its pretrained start, "
         "a pretrained DT with the baseline that generated its dataset. \"Transmits\" is the share "
         "of the agent-slots with packets queued on which the method did not stay silent.",
         "",
-        "| method | mean (ms) | p90 (ms) | p99 (ms) | delivered | transmits | reference "
-        "| median change per episode | episodes lower |",
-        "|---|---:|---:|---:|---:|---:|---|---:|---:|",
+        "| method | information | mean (ms) | p90 (ms) | p99 (ms) | delivered-only mean | undelivered "
+        "| transmits | reference | median change per episode | episodes lower |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---|---:|---:|",
     ]
     for name, row in held_out["methods"].items():
         reference = row.get("reference")
@@ -139,10 +150,36 @@ def _held_out(held_out: dict | None) -> list[str]:
                       f"{row['episodes_better']}/{row['episodes_compared']}"]
         transmits = row.get("transmit_fraction")
         lines.append(
-            f"| {LABELS.get(name, name)} | {_ms(row['mean_ms'])} | {_ms(row['p90_ms'])} | "
-            f"{_ms(row['p99_ms'])} | {row['delivered']} | "
+            f"| {LABELS.get(name, name)} | {row.get('information', '—')} | {_ms(row['mean_ms'])} | "
+            f"{_ms(row['p90_ms'])} | {_ms(row['p99_ms'])} | {_ms(row.get('delivered_mean_ms'))} | "
+            f"{row.get('undelivered', '—')} | "
             f"{'—' if transmits is None else f'{100 * transmits:.0f}%'} | " + " | ".join(versus) + " |"
         )
+    return lines + [""]
+
+
+def _test_methods(results: dict) -> list[str]:
+    """Every method on the sealed test set, the ledger line that registered the scoring, and the
+    policies the report ships."""
+    test = results.get("test")
+    if not test:
+        return []
+    lines = ["| method | information | mean (ms) | p90 (ms) | p99 (ms) | delivered-only mean | undelivered |",
+             "|---|---|---:|---:|---:|---:|---:|"]
+    for name, row in test["methods"].items():
+        lines.append(f"| {LABELS.get(name, name)} | {row.get('information', '—')} | {_ms(row['mean_ms'])} | "
+                     f"{_ms(row['p90_ms'])} | {_ms(row['p99_ms'])} | {_ms(row.get('delivered_mean_ms'))} | "
+                     f"{row.get('undelivered', '—')} |")
+    line = test.get("ledger")
+    if line:
+        lines += ["", f"Registered before it ran: the test ledger's line of {line['date']} "
+                  f"(key `{line['key']}`, commit `{line.get('commit') or 'unknown'}`)."]
+    policies = results.get("policies")
+    if policies:
+        lines += ["", "The scored policies ship with this report: "
+                  + ", ".join(f"`{entry['folder']}/`" for entry in policies.values())
+                  + ". `hodt rescore <this folder>` plays them and every baseline again on the current "
+                  "protocol's episodes without training and compares each number with this report's."]
     return lines + [""]
 
 
@@ -278,6 +315,7 @@ def write_report(results: dict, config, stages: dict, delays: dict[str, np.ndarr
         *_claims(results["claims"]),
         "",
         *_test_claims(results),
+        *_test_methods(results),
         *_held_out(results.get("held_out")),
         *_imitation(results.get("imitation")),
         "## Learning curves",

@@ -18,7 +18,7 @@ from rich.console import Console
 
 from hodt import config as configuration
 from hodt.checkpoint import cpu_capability
-from hodt.config import Config
+from hodt.config import PRESETS, Config
 from hodt.errors import UserError
 from hodt.evaluate.ledger import scoring_test
 from hodt.files import file_sha256, write_json, write_text
@@ -48,9 +48,12 @@ def _read_report(report: Path) -> dict:
 
 
 def protocol_config(saved: dict) -> Config:
-    """The report's config with the current protocol's episodes (``PROTOCOL_FIELDS``)."""
+    """The report's config with the current protocol's episodes (``PROTOCOL_FIELDS``) of its preset;
+    a report of a config built in Python (no named preset) keeps its own."""
     config = configuration.from_dict(Config, saved["config"])
-    current = load_config(saved.get("preset", "paper"), {}, saved["scenario"], saved.get("algorithm", "hodt"))
+    if saved.get("preset") not in PRESETS:
+        return config
+    current = load_config(saved["preset"], {}, saved["scenario"], saved.get("algorithm", "hodt"))
     for path in PROTOCOL_FIELDS:
         section, name = path.split(".")
         config = configuration.override(config, path, getattr(getattr(current, section), name))

@@ -1,0 +1,48 @@
+"""The committed paper-preset reports ship the policies they scored, and those policies score the
+committed numbers again without training."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from hodt.checkpoint import cpu_capability
+from hodt.evaluate.scoring import score_run
+from hodt.files import file_sha256
+from hodt.reproduce.rescore import protocol_config
+
+RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results"
+SHIPPED = sorted(path.parent for path in RESULTS.glob("*/results.json")
+                 if "policies" in json.loads(path.read_text()))
+
+
+def test_the_power_reproduction_ships_its_policies():
+    assert RESULTS / "reproduce-power-paper" in SHIPPED
+
+
+@pytest.mark.parametrize("report", SHIPPED, ids=lambda path: path.name)
+def test_every_shipped_policy_is_the_one_scored(report):
+    saved = json.loads((report / "results.json").read_text())
+    for name, entry in saved["policies"].items():
+        folder = report / entry["folder"]
+        assert file_sha256(folder / "model.pt") == entry["model_sha256"], name
+        assert (folder / "config.json").is_file(), name
+
+
+def test_a_shipped_policy_scores_its_committed_number_on_the_common_episode():
+    """Bit for bit on the CPU kernels the report was made on; within 5% on others, where float32
+    kernels may flip a few decisions."""
+    report = RESULTS / "reproduce-power-paper"
+    saved = json.loads((report / "results.json").read_text())
+    config = protocol_config(saved)
+    entry = saved["policies"]["dt_finetuned_medium"]
+    scored = score_run(report / entry["folder"] / "model.pt", config, config.evaluation.seed,
+                       config.evaluation.episodes, "cpu")
+    committed = saved["methods"]["dt_finetuned_medium"]
+    if saved["cpu_capability"] == cpu_capability():
+        assert scored["mean_ms"] == committed["mean_ms"]
+        assert scored["undelivered"] == committed["undelivered"]
+    else:
+        assert scored["mean_ms"] == pytest.approx(committed["mean_ms"], rel=0.05)

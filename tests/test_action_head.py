@@ -19,6 +19,7 @@ from hodt.models.dt_policy import decide
 from hodt.scenarios import SCENARIOS
 from hodt.train.losses import imitation_loss
 from hodt.train.pretrain import Pretrainer, WindowSampler, build_model, dataset_imitation
+from scripts import run_as_main
 
 
 def tiny(action_head: str, num_actions: int = 7, n_layer: int = 2, std: float = 0.3) -> DecisionTransformer:
@@ -308,7 +309,6 @@ def test_cli_factorized_masked_pretrain_then_hierarchical_evaluate(factorized_ru
 
 @pytest.mark.slow
 def test_counterfactual_repair_study(factorized_run, tmp_path, capsys, monkeypatch):
-    import runpy
     import sys
     from pathlib import Path
 
@@ -318,7 +318,7 @@ def test_counterfactual_repair_study(factorized_run, tmp_path, capsys, monkeypat
     (evaluated,) = json.loads((tmp_path / "evaluation.json").read_text())["methods"].values()
     capsys.readouterr()
     monkeypatch.setattr(sys, "argv", [str(script), "--run", str(factorized_run), *transmitting])
-    runpy.run_path(str(script), run_name="__main__")
+    run_as_main(script)
     result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert result["teacher"] == "wmmse" and result["episodes"] == 1
     # unrepaired, the DT plays exactly as `hodt evaluate` scores it

@@ -24,6 +24,7 @@ from hodt.scenarios import SCENARIOS
 from hodt.train.finetune import FineTuner, finetune, lambda_rl_at
 from hodt.train.losses import critic_regression, hybrid_actor_loss, td_target
 from hodt.train.pretrain import build_model, pretrain
+from scripts import run_as_main
 
 # what fine-tuning adds to the shared tiny config (tests/conftest.py)
 FINETUNE = {
@@ -836,7 +837,6 @@ def test_cli_finetune_then_evaluate(pretrained, tmp_path, capsys, tiny_config):
 @pytest.mark.slow
 def test_held_out_study_scores_every_method_on_the_same_episodes(
     pretrained, finished, capsys, monkeypatch, tiny_config):
-    import runpy
     import sys
     from pathlib import Path
 
@@ -845,7 +845,7 @@ def test_held_out_study_scores_every_method_on_the_same_episodes(
     argv = [str(script), "--seed", "7", "--episodes", "3", "--run", f"pt={pretrained['power']}",
             "--run", f"again={pretrained['power']}", "--run", f"ft={run}", "--baselines", "full_power"]
     monkeypatch.setattr(sys, "argv", argv)
-    runpy.run_path(str(script), run_name="__main__")
+    run_as_main(script)
     result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     methods = result["methods"]
     assert list(methods) == ["pt", "again", "ft", "full_power"]
@@ -887,7 +887,7 @@ def test_compare_runs_study_draws_and_tabulates_every_run(finished, tmp_path, ca
     figure = tmp_path / "compare.png"
     argv = [str(script), "--out", str(figure), "--window", "2", "--run", f"a={run}", "--run", f"b={run}"]
     monkeypatch.setattr(sys, "argv", argv)
-    runpy.run_path(str(script), run_name="__main__")
+    run_as_main(script)
     result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert figure.stat().st_size > 0 and list(result["runs"]) == ["a", "b"]
     assert result["runs"]["a"]["last_ms"] == pytest.approx(summary["last"]["mean_ms"])
@@ -900,7 +900,7 @@ def test_compare_runs_study_draws_and_tabulates_every_run(finished, tmp_path, ca
     result = {}
     for extra in (["--max-iterations", "0", "--run", f"cut={run}"], ["--run", f"stopped={stopped}"]):
         monkeypatch.setattr(sys, "argv", [str(script), "--out", str(figure), *extra])
-        runpy.run_path(str(script), run_name="__main__")
+        run_as_main(script)
         result.update(json.loads(capsys.readouterr().out.strip().splitlines()[-1])["runs"])
     first, second = rows(run)[:2]
     assert result["cut"]["kept_ms"] is None and result["cut"]["last_iteration"] == 0
@@ -913,7 +913,6 @@ def test_compare_runs_study_draws_and_tabulates_every_run(finished, tmp_path, ca
 
 @pytest.mark.slow
 def test_joint_deviation_study_matches_a_rollout_of_its_own(pretrained, capsys, monkeypatch, tiny_config):
-    import runpy
     import sys
     from pathlib import Path
 
@@ -924,7 +923,7 @@ def test_joint_deviation_study_matches_a_rollout_of_its_own(pretrained, capsys, 
     argv = [str(script), "--run", str(run), "--slots", ",".join(map(str, t0s)), "--horizon", str(horizon),
             "--episode", "1"]
     monkeypatch.setattr(sys, "argv", argv)
-    runpy.run_path(str(script), run_name="__main__")
+    run_as_main(script)
     result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert result["agents"] == len(result["probes"]) > 0
     # the batched copies against one episode played alone: agent i forced to full power from t0

@@ -67,14 +67,14 @@ def print_table(summary: dict, console: Console) -> None:
                         f"{summary['episodes']} episode(s) x {summary['slots']} slots")
     names = max(map(len, summary["methods"]), default=6)
     table.add_column("method", justify="left", no_wrap=True, min_width=names)
-    for column in ("mean", "p90", "p99", "delivered-only mean", "delivered", "undelivered"):
+    for column in ("mean", "p90", "p99", "delivered only mean", "delivered", "undelivered"):
         table.add_column(column, justify="right")
     for name, row in summary["methods"].items():
         keys = ("mean_ms", "p90_ms", "p99_ms", "delivered_mean_ms")
         cells = ["-" if row.get(key) is None else f"{row[key]:.1f}" for key in keys]
         table.add_row(name, *cells, str(row["delivered"]), str(row.get("undelivered", "-")))
     console.print("mean and percentiles count every packet (an undelivered one at its age when the "
-                  "episode ends); 'delivered only' is the paper's mean", soft_wrap=True)
+                  "episode ends); 'delivered only mean' is the paper's statistic", soft_wrap=True)
     console.print(table)
     optimality = summary.get("coordinate_descent_optimality")
     if optimality:

@@ -385,6 +385,7 @@ def write_sweep_report(summary: dict, out: Path) -> None:
             f"{'yes' if claim['holds'] else 'no'} | {'yes' if claim['robust'] else 'no'} |"
         )
     lines += _sweep_test_claims(summary)
+    lines += _sweep_provenance(summary)
     write_text("\n".join(lines) + "\n", out / "sweep.md")
     write_json(summary, out / "sweep.json")
 
@@ -413,6 +414,20 @@ def _sweep_test_claims(summary: dict) -> list[str]:
         lines.append(f"| {claim['text']} | {_primary(t)} | {' | '.join(per_seed)} | "
                      f"{percent(t['geometric'])} | {_ci95(t['ci95'])} | {percent(t['mean_ratio'])} | "
                      f"{percent(t['median'])} | {_yes(t['holds'])} | {_yes(t['robust'])} |")
+    return lines
+
+
+def _sweep_provenance(summary: dict) -> list[str]:
+    """Where each seed's test scoring is registered and where its scored policies are."""
+    lines = []
+    registered = [(s, line) for s, line in zip(summary["seed_list"], summary.get("ledger", []), strict=False)
+                  if line]
+    if registered:
+        entries = "; ".join(f"seed {s}, {line['date']} (key `{line['key']}`)" for s, line in registered)
+        lines += ["", f"Each seed's test scoring was registered in the test ledger before it ran: {entries}."]
+    if any(summary.get("policies", {}).values()):
+        lines += ["", "Each seed's report (`seed_<s>/report.md`, `results.json`) ships the DTs it scored in "
+                  "`seed_<s>/policies/`; `hodt rescore seed_<s>` scores one again without training."]
     return lines
 
 

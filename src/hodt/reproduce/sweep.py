@@ -106,6 +106,11 @@ def aggregate(scenario: str, preset: str, seeds: list[int], results: list[dict])
         "test_methods": _finite(_test_methods(results)),
         "test_episodes": results[0].get("test", {}).get("episodes"),
         "online_episodes": [r.get("online_episodes", {}) for r in results],
+        "ledger": [r.get("test", {}).get("ledger") for r in results],
+        # each seed's report ships the DTs it scored (``OUT/seed_<s>/policies/``)
+        "policies": {str(s): {name: {**entry, "folder": f"seed_{s}/{entry['folder']}"}
+                              for name, entry in r.get("policies", {}).items()}
+                     for s, r in zip(seeds, results, strict=True)},
     }
 
 

@@ -14,7 +14,7 @@ from hodt.files import file_sha256
 from hodt.reproduce.rescore import protocol_config
 
 RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results"
-SHIPPED = sorted(path.parent for path in RESULTS.glob("*/results.json")
+SHIPPED = sorted(path.parent for path in RESULTS.rglob("results.json")
                  if "policies" in json.loads(path.read_text()))
 
 

@@ -487,8 +487,11 @@ def _row(stats: dict, information: str) -> dict:
 
 
 def information(scenario, name: str) -> str:
-    """What ``name`` decides on: a baseline's label from the registry; a DT is local."""
-    return scenario.information.get(name, DT_INFORMATION)
+    """What ``name`` decides on: a baseline's label from the registry (``unlabelled`` where a
+    scenario gives none); a DT is local."""
+    if name in scenario.methods:
+        return scenario.information.get(name, "unlabelled")
+    return DT_INFORMATION
 
 
 def _baselines(stage: Stage, c: _Runner) -> None:

@@ -260,8 +260,8 @@ def _preset_note(results: dict) -> list[str]:
         "It shortens episodes to 200 slots, shrinks the transformer (width 64, 2 blocks), pretrains "
         "4 × 40 steps on 8 (power) or 4 (beam) episodes and fine-tunes 20 iterations. At that scale "
         "the pretrained DTs stay well above their teachers, they need not beat full power, and the "
-        "fine-tuned medium policy need not pass its teacher; the claims to expect are that fine-tuning "
-        "does not degrade the expert policy and improves on the medium one. The paper-preset report is "
+        "fine-tuned medium policy need not pass its teacher; with 20 iterations even fine-tuning's "
+        "claims on its own starts can go either way. The paper-preset report is "
         f"`docs/results/reproduce-{scenario}-paper/report.md` in the repository "
         f"(`hodt reproduce {scenario} --preset paper`).",
         "",

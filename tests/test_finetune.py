@@ -393,6 +393,27 @@ def test_a_finished_run_extended_with_more_iterations_equals_the_longer_run(
     assert json.loads((run_b / "config.json").read_text())["config"]["finetune"]["iterations"] == 4
 
 
+def test_snapshots_hold_the_actor_after_each_checkpoint_iteration(pretrained, finished, tmp_path,
+                                                                  tiny_config):
+    """Snapshot 2 of the 4-iteration run is the actor a 2-iteration run ends with (its model.pt: the
+    tiny config keeps the last policy), and the last snapshot is the run's own last actor."""
+    run, _ = finished
+    snapshots = sorted(path.name for path in (run / "snapshots").iterdir())
+    assert snapshots == ["iteration_0002", "iteration_0004"]  # checkpoint_every 2, 4 iterations
+    short = tmp_path / "short"
+    finetune(tiny_config(**{"finetune.iterations": 2}), short, "cpu", pretrained=pretrained["power"])
+    for snapshot, reference in (("iteration_0002", short), ("iteration_0004", run)):
+        model, state = load_policy(run / "snapshots" / snapshot / "model.pt")
+        expected = actor_weights(reference)
+        assert all(torch.equal(model.state_dict()[name], expected[name]) for name in expected), snapshot
+        assert state["stage"] == "finetuned"
+    off = tmp_path / "off"
+    finetune(tiny_config(**{"finetune.iterations": 2, "finetune.snapshots": False}), off, "cpu",
+             pretrained=pretrained["power"])
+    assert not (off / "snapshots").exists()
+    assert all(torch.equal(actor_weights(off)[n], actor_weights(short)[n]) for n in actor_weights(off))
+
+
 @pytest.mark.slow
 def test_resume_with_another_config_is_refused(pretrained, finished, tiny_config):
     run, _ = finished

@@ -258,6 +258,8 @@ class FinetuneConfig:
                                       choices=("mean", "relative"))
     checkpoint_every: int = param(10, "iterations between checkpoints (replay is saved every iteration)",
                                   low=1)
+    snapshots: bool = param(True, "save the actor at every checkpoint (snapshots/iteration_NNNN/model.pt), "
+                            "so that selection rules replay without retraining", neutral=ALWAYS)
     threads: int = param(1, "torch intra-op threads of the run: the result depends on it; one thread is "
                          "what every reproduction runs", low=1, neutral=1)
 

@@ -39,6 +39,8 @@ target, RNG, selection; every ``checkpoint_every`` iterations and at the end), r
 online episodes of the buffer, one file per iteration), model.pt (the kept actor, loadable by
 ``hodt evaluate``; rewritten at every checkpoint with the policy kept so far, so that an
 unfinished run has one), last/model.pt (the last actor, when validation kept an earlier one),
+snapshots/iteration_NNNN/model.pt (with ``snapshots``, the actor after each checkpoint's iteration,
+loadable by ``hodt evaluate --run``: a selection rule can be replayed on them without retraining),
 learning_curve.png, summary.json.
 """
 
@@ -729,6 +731,9 @@ class OnlineRun:
             return
         checkpoint.save(self.state_dict(), self.run_dir / "checkpoint.pt")
         self.save_kept_so_far()
+        if f.snapshots:  # the actor after this iteration, so that selection rules replay afterwards
+            snapshot = self.run_dir / "snapshots" / f"iteration_{iteration:04d}" / "model.pt"
+            self.save(snapshot, self.state.target_return)
         # a resume restarts from the last checkpoint and reloads the buffer it had, so an online
         # episode is deleted only once that checkpoint no longer needs it
         for stale in self.replay_dir.glob("episode_*.pt"):

@@ -6,6 +6,7 @@ import pytest
 
 from hodt import config as configuration
 from hodt.cli import main
+from hodt.errors import UserError
 from hodt.report.claims import CLAIMS, Claim
 from hodt.reproduce.sweep import task_options
 from hodt.scenarios import SCENARIOS, load_config
@@ -55,3 +56,15 @@ def test_below_is_strict():
 @pytest.mark.parametrize("device,gpus", [("cpu", 0), ("cuda", 1), ("cuda:1", 1)])
 def test_sweep_tasks_request_a_gpu_on_cuda(device, gpus):
     assert task_options(device) == {"num_cpus": 1, "num_gpus": gpus}
+
+
+def test_integers_are_read_exactly_never_through_a_float():
+    config = configuration.load()
+    exact = 9007199254740993  # 2^53 + 1: a float rounds it to ...992
+    assert configuration.override(config, "pretrain.seed", str(exact)).pretrain.seed == exact
+    assert configuration.override(config, "pretrain.epochs", "1e1").pretrain.epochs == 10
+    for bad in ("1.5", "9007199254740993.0", "1e300", "true", "x"):
+        with pytest.raises(UserError, match="pretrain.epochs"):
+            configuration.override(config, "pretrain.epochs", bad)
+    with pytest.raises(UserError, match="pretrain.seed"):  # above what the generators take
+        configuration.validate(configuration.override(config, "pretrain.seed", str(2**63)))

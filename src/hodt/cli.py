@@ -194,8 +194,8 @@ def _collect_config(scenario: str, policy: str, episodes: int, slots, dataset_se
         overrides[spec.slots_field] = slots
     if episodes < 1:
         raise UserError(f"--episodes must be >= 1, got {episodes}")
-    if dataset_seed < 0:
-        raise UserError(f"--dataset-seed must be >= 0, got {dataset_seed}")
+    if not 0 <= dataset_seed <= configuration.MAX_SEED:
+        raise UserError(f"--dataset-seed must be in [0, 2^63 - 1], got {dataset_seed}")
     config = load_config(preset, overrides, scenario)
     if policy not in spec.methods:
         expected = ", ".join(spec.methods)
@@ -349,6 +349,10 @@ def finetune(
 
     if (from_ is None) == (scratch is None):
         raise UserError("give exactly one of --from PRETRAINED_RUN and --scratch SCENARIO")
+    if scratch is not None and dataset is not None:
+        raise UserError("--dataset gives the anchors of a pretrained run's fine-tuning; training from "
+                        "--scratch has no anchors and would ignore it: drop --dataset, or fine-tune --from a "
+                        "pretrained run")
     scenario_name = get_scenario(scratch).name if scratch else _pretrained_scenario(from_)
     overrides = configuration.parse_assignments(set_ or [])
     config = load_config(preset, overrides, scenario_name, algorithm)
@@ -514,8 +518,8 @@ def reproduce(
     """The whole pipeline: baselines, datasets, pretraining, fine-tuning, evaluation, report."""
     from hodt.reproduce.pipeline import reproduce as run_reproduce
 
-    if train_seed < 0:
-        raise UserError(f"--train-seed must be >= 0, got {train_seed}")
+    if not 0 <= train_seed <= configuration.MAX_SEED:
+        raise UserError(f"--train-seed must be in [0, 2^63 - 1], got {train_seed}")
     spec = get_scenario(scenario)
     config = load_config(preset, configuration.parse_assignments(set_ or []), scenario, algorithm)
     torch_device = resolve_device(device)

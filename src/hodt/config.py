@@ -17,6 +17,7 @@ from typing import Any
 from hodt.errors import UserError
 
 ALWAYS = object()  # ``neutral``: no value of the field changes a result
+MAX_SEED = 2**63 - 1  # the largest seed every consumer takes (generators, HDF5's int64 attributes)
 
 
 def param(default, doc: str, *, low=None, high=None, low_open=False, choices=None, neutral=None):
@@ -164,7 +165,7 @@ class PretrainConfig:
     weight_decay: float = param(1e-4, "AdamW weight decay", low=0.0)
     warmup_steps: int = param(300, "linear warmup steps, then cosine decay to 10%", low=0)
     grad_clip: float = param(1.0, "gradient-norm clip", low=0.0, low_open=True)
-    seed: int = param(0, "seed of initialization, window sampling and dropout", low=0)
+    seed: int = param(0, "seed of initialization, window sampling and dropout", low=0, high=MAX_SEED)
     mask_forced_silent: bool = param(False, "slots with an empty queue (silent whatever the action) carry "
                                      "no cross-entropy; they stay in the context")
     # a missed transmission delays every queued bit a slot (docs/pretraining-results.md)
@@ -194,7 +195,8 @@ class FinetuneConfig:
     # 180 exploratory + 10 validations x 2 episodes = the paper's 200 episodes (docs/finetuning.md)
     iterations: int = param(180, "iterations; each collects one exploratory episode; scenario "
                             "default: beam 160", low=1)
-    seed: int = param(0, "seed of exploration episodes, exploration draws and batch sampling", low=0)
+    seed: int = param(0, "seed of exploration episodes, exploration draws and batch sampling", low=0,
+                      high=MAX_SEED)
     actor_steps: int = param(20, "actor updates per iteration", low=0)
     critic_steps_per_actor_step: int = param(2, "critic updates before each actor update", low=1)
     batch_size: int = param(32, "context blocks of L slots per update (any agent, any episode)", low=1)
@@ -283,12 +285,13 @@ class ReproduceConfig:
                                         low=0.0, high=1.0, neutral=0.0)
     # Here, not in ``evaluation``: they feed no training stage, so changing them reruns only this
     # scoring; why one common episode is not enough: docs/model.md.
-    held_out_seed: int = param(100, "evaluation seed of the report's further held-out episodes", low=0)
+    held_out_seed: int = param(100, "evaluation seed of the report's further held-out episodes", low=0,
+                               high=MAX_SEED)
     held_out_episodes: int = param(8, "further held-out episodes every method plays (0: none)", low=0)
     # The sealed test set: its own seed purpose ("test"), disjoint from every other episode by
     # construction, scored once at the end of a reproduction after a line in the test ledger; no
     # default was chosen on it. Seed 0's episodes are retired to development (docs/model.md).
-    test_seed: int = param(1, "seed of the sealed test episodes (seed purpose test)", low=0)
+    test_seed: int = param(1, "seed of the sealed test episodes (seed purpose test)", low=0, high=MAX_SEED)
     test_episodes: int = param(48, "sealed test episodes every method plays at the end (0: none)", low=0)
 
 
@@ -297,7 +300,8 @@ class EvaluationConfig:
     """The common held-out evaluation episode(s), scored identically for every method."""
 
     # Seed 4's episode is a heavy drop like the paper's; how it was chosen: docs/evaluation-episode.md
-    seed: int = param(4, "evaluation seed; its streams are disjoint from every training seed", low=0)
+    seed: int = param(4, "evaluation seed; its streams are disjoint from every training seed", low=0,
+                      high=MAX_SEED)
     episodes: int = param(1, "evaluation episodes (batched)", low=1)
     batch_gib: float = param(4.0, "scoring plays together at most this much estimated memory (GiB) of "
                              "episodes; more are played in consecutive batches, each episode's score "
@@ -420,6 +424,22 @@ def validate(node, prefix: str = "") -> None:
         )
 
 
+def _integer(raw) -> int:
+    """An integer read exactly: digits as they are (never through a float, which rounds above
+    2^53), and a float-looking value only when it is a whole number a float holds exactly."""
+    if isinstance(raw, bool):
+        raise ValueError
+    if isinstance(raw, int):
+        return raw
+    try:
+        return int(str(raw).strip())
+    except ValueError:
+        as_float = float(raw)
+        if not as_float.is_integer() or abs(as_float) >= 2**53:
+            raise ValueError from None
+        return int(as_float)
+
+
 def _coerce(path: str, target_type, raw):
     """``raw`` (a CLI string or a value) as the field's type."""
     if target_type is bool and isinstance(raw, str):
@@ -428,10 +448,7 @@ def _coerce(path: str, target_type, raw):
         return raw.lower() == "true"
     try:
         if target_type is int:
-            as_float = float(raw)
-            if as_float != int(as_float):
-                raise ValueError
-            return int(as_float)
+            return _integer(raw)
         if target_type is float:
             return float(raw)
     except (TypeError, ValueError, OverflowError):

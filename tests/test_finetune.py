@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 
 import numpy as np
 import pytest
@@ -995,3 +996,29 @@ def test_a_perturbed_teachers_random_actions_are_exploratory_in_the_anchors(tiny
         replaced = torch.from_numpy(dataset.actions[n] != dataset.labels[n])
         assert replaced.any() and torch.equal(episode.explored, replaced)
         assert torch.equal(episode.actions, torch.from_numpy(dataset.actions[n].astype(np.int64)))
+
+
+def test_fine_tuning_a_fine_tuned_run_finds_the_dataset_of_its_pretraining(pretrained, finished, tmp_path,
+                                                                          tiny_config):
+    run, _ = finished
+    again = tmp_path / "again"
+    summary = finetune(tiny_config(**{"finetune.iterations": 1}), again, "cpu", pretrained=run)
+    assert summary["iterations"] == 1
+    pretraining = json.loads((pretrained["power"] / "config.json").read_text())
+    source = json.loads((again / "config.json").read_text())["source"]
+    assert source["pretrained"] == str(run) and "dataset_checksum" in source
+    assert pretraining["dataset"]  # the anchors came from the pretraining run's dataset
+
+
+@pytest.mark.parametrize("damage", ["x\n", "{}\n", "[1, 2]\n"])
+def test_a_resume_over_a_damaged_config_json_is_one_line(finished, pretrained, tmp_path, capsys, tiny_config,
+                                                         damage):
+    run, _ = finished
+    copy = tmp_path / "copy"
+    shutil.copytree(run, copy)
+    (copy / "config.json").write_text(damage)
+    code = main(["finetune", "--from", str(pretrained["power"]), "--out", str(copy), "--resume",
+                 *tiny_config.sets("finetune")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "config.json" in err[0] and "damaged" in err[0], err
+    assert (copy / "config.json").read_text() == damage  # nothing rewritten

@@ -331,3 +331,16 @@ def test_resume_with_another_dataset_is_refused(datasets, tmp_path, tiny_config)
     save(collect(tiny_config(), SCENARIOS["power"], "full_power", 2, 9, "cpu"), other)
     with pytest.raises(UserError, match="dataset"):
         pretrain(tiny_config(**{"pretrain.epochs": 1}), other, run, "cpu", resume=True)
+
+
+@pytest.mark.parametrize("damage", ["x\n", "{}\n"])
+def test_a_resume_over_a_damaged_config_json_is_one_line(datasets, tmp_path, capsys, tiny_config, damage):
+    run = tmp_path / "run"
+    pretrain(tiny_config(**{"pretrain.epochs": 1}), datasets["power"], run, "cpu")
+    (run / "config.json").write_text(damage)
+    capsys.readouterr()
+    code = main(["pretrain", "--dataset", str(datasets["power"]), "--out", str(run), "--resume",
+                 *tiny_config.sets(**{"pretrain.epochs": 1})])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "config.json" in err[0] and "damaged" in err[0], err
+    assert (run / "config.json").read_text() == damage

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -37,6 +38,24 @@ def check_run_folder(run_dir: Path, resume: bool) -> Path:
     if resume and not path.exists():
         raise UserError(f"--resume: no checkpoint in {run_dir}")
     return path
+
+
+def read_identity(run_dir: Path) -> dict:
+    """A run folder's config.json (its identity: the resolved config and its sources), or a one-line
+    ``UserError`` naming the file when it is missing, not JSON, or not a hodt run's."""
+    path = Path(run_dir) / "config.json"
+    try:
+        identity = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise UserError(f"{path} is missing; the run folder is incomplete: start the run again in another "
+                        "--out") from None
+    except (OSError, ValueError):
+        raise UserError(f"{path} is not readable JSON; the run folder is damaged: start the run again in "
+                        "another --out") from None
+    if not isinstance(identity, dict) or not isinstance(identity.get("config"), dict):
+        raise UserError(f"{path} is not a hodt run's config (no 'config' in it); the run folder is damaged: "
+                        "start the run again in another --out")
+    return identity
 
 
 def differences(saved, current, prefix: str = "") -> list[str]:

@@ -191,6 +191,22 @@ def episode_arrays(played: EpisodeResult, exploring: list[torch.Tensor] | None, 
     }
 
 
+def source_dataset(run: Path) -> Path:
+    """The offline dataset a run's policy descends from: a pretraining run's own, or, for a
+    fine-tuned run, that of the run it was fine-tuned from, followed back to its pretraining."""
+    seen = set()
+    while True:
+        identity = checkpoint.read_identity(run)
+        if "dataset" in identity:
+            return Path(identity["dataset"])
+        start = identity.get("source", {}).get("pretrained")  # a fine-tuned run's start
+        if start is None or str(run) in seen:
+            raise UserError(f"{Path(run) / 'config.json'} names no dataset and no pretrained run; pass "
+                            "--dataset")
+        seen.add(str(run))
+        run = Path(start)
+
+
 class FineTuner:
     """Actor, target actor, twin critics and their optimizers; one update of each."""
 
@@ -378,7 +394,7 @@ def _from_pretrained(config: Config, pretrained: Path, dataset_path: Path | None
     dataset = None
     if config.finetune.anchor_episodes > 0:
         if dataset_path is None:
-            dataset_path = Path(json.loads((pretrained / "config.json").read_text())["dataset"])
+            dataset_path = source_dataset(pretrained)
         if not Path(dataset_path).is_file():
             raise UserError(
                 f"anchor episodes need the offline dataset; {dataset_path} does not exist "
@@ -466,7 +482,7 @@ def _open_run(run_dir: Path, source: Source, resume: bool, console: Console,
         "cpu_capability": checkpoint.cpu_capability(),
     }
     if resume:
-        saved = json.loads((run_dir / "config.json").read_text())
+        saved = checkpoint.read_identity(run_dir)
         checkpoint.refuse_changed_resume(run_dir, _resumable(saved), _resumable(identity), "config or source")
         checkpoint.refuse_thread_change(run_dir, saved, allow_thread_change)
         saved_state = checkpoint.load(checkpoint_path)

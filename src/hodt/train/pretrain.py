@@ -235,7 +235,7 @@ def _open_run(run_dir: Path, identity: dict, scenario_name: str, resume: bool, c
     but with ``allow_thread_change``, on another thread count)."""
     checkpoint_path = checkpoint.check_run_folder(run_dir, resume)
     if resume:
-        saved = json.loads((run_dir / "config.json").read_text())
+        saved = checkpoint.read_identity(run_dir)
         checkpoint.refuse_changed_resume(run_dir, _resumable_part(saved, scenario_name),
                                          _resumable_part(identity, scenario_name), "config or dataset")
         checkpoint.refuse_thread_change(run_dir, saved, allow_thread_change)

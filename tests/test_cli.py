@@ -131,3 +131,21 @@ def test_baselines_json_is_strict_json_when_nothing_is_delivered(tmp_path):
         raise ValueError(f"non-JSON constant {token}")
 
     json.loads((tmp_path / "baselines.json").read_text(), parse_constant=reject)
+
+
+@pytest.mark.parametrize("width", [20, 40, 200])
+def test_the_delay_table_keeps_every_number_at_any_terminal_width(width):
+    from rich.console import Console
+
+    from hodt.evaluate.baselines import print_table
+
+    methods = {name: {"mean_ms": 10.0 + i, "p90_ms": 20.0 + i, "p99_ms": 30.0 + i,
+                      "delivered_mean_ms": 9.5 + i, "delivered": 100 + i, "undelivered": i}
+               for i, name in enumerate(POWER_METHODS)}
+    console = Console(width=width, record=True)
+    print_table({"scenario": "power", "seed": 4, "episodes": 1, "slots": 5, "methods": methods}, console)
+    text = console.export_text()
+    shown = " ".join(text.split())
+    for i, name in enumerate(POWER_METHODS):
+        assert name in shown and f"{10.0 + i:.1f}" in shown and f"{9.5 + i:.1f}" in shown, (width, name)
+    assert ("┃" in text) == (width == 200)  # a table only where one fits

@@ -62,20 +62,36 @@ def run_baselines(config: Config, scenario: Scenario, methods: list[str], device
     return summary
 
 
+# the width a table of the seven columns needs beside its method names; narrower, one line a method
+TABLE_WIDTH = 72
+STAT_KEYS = ("mean_ms", "p90_ms", "p99_ms", "delivered_mean_ms")
+
+
 def print_table(summary: dict, console: Console) -> None:
-    table = Table(title=f"{summary['scenario']}: packet delay (ms), evaluation seed {summary['seed']}, "
-                        f"{summary['episodes']} episode(s) x {summary['slots']} slots")
-    names = max(map(len, summary["methods"]), default=6)
-    table.add_column("method", justify="left", no_wrap=True, min_width=names)
-    for column in ("mean", "p90", "p99", "delivered only mean", "delivered", "undelivered"):
-        table.add_column(column, justify="right")
-    for name, row in summary["methods"].items():
-        keys = ("mean_ms", "p90_ms", "p99_ms", "delivered_mean_ms")
-        cells = ["-" if row.get(key) is None else f"{row[key]:.1f}" for key in keys]
-        table.add_row(name, *cells, str(row["delivered"]), str(row.get("undelivered", "-")))
+    """Every method's delays: a table, or on a terminal too narrow for one, a line per method."""
+    title = (f"{summary['scenario']}: packet delay (ms), evaluation seed {summary['seed']}, "
+             f"{summary['episodes']} episode(s) x {summary['slots']} slots")
     console.print("mean and percentiles count every packet (an undelivered one at its age when the "
                   "episode ends); 'delivered only mean' is the paper's statistic", soft_wrap=True)
-    console.print(table)
+    names = max(map(len, summary["methods"]), default=6)
+    rows = {name: ["-" if row.get(key) is None else f"{row[key]:.1f}" for key in STAT_KEYS]
+            for name, row in summary["methods"].items()}
+    if console.width < names + TABLE_WIDTH:
+        console.print(title, soft_wrap=True)
+        for name, (mean, p90, p99, delivered_mean) in rows.items():
+            row = summary["methods"][name]
+            console.print(f"{name}: mean {mean}, p90 {p90}, p99 {p99}, delivered only mean {delivered_mean}; "
+                          f"{row['delivered']} delivered, {row.get('undelivered', '-')} undelivered",
+                          soft_wrap=True, markup=False)
+    else:
+        table = Table(title=title)
+        table.add_column("method", justify="left", no_wrap=True, min_width=names)
+        for column in ("mean", "p90", "p99", "delivered only mean", "delivered", "undelivered"):
+            table.add_column(column, justify="right")
+        for name, cells in rows.items():
+            row = summary["methods"][name]
+            table.add_row(name, *cells, str(row["delivered"]), str(row.get("undelivered", "-")))
+        console.print(table)
     optimality = summary.get("coordinate_descent_optimality")
     if optimality:
         console.print("coordinate descent reached the exhaustive optimum in "

@@ -2,7 +2,9 @@
 
 Every path a command writes is checked before any work starts, and every size it would allocate
 against the machine's memory; an OS error during a run (a full disk, a permission) is one line
-too, and the last good checkpoint stays valid for ``--resume``.
+too, and the last good checkpoint stays valid for ``--resume``. A command holds a lock on its
+output while it works; SIGTERM, SIGHUP and SIGINT end it as Ctrl-C does, and it names the command
+that continues.
 """
 
 from __future__ import annotations
@@ -11,7 +13,10 @@ import functools
 import json
 import os
 import shlex
+import signal
 import sys
+import threading
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated
 
@@ -19,8 +24,8 @@ import torch
 import typer
 from rich.console import Console
 
+from hodt import checkpoint, files
 from hodt import config as configuration
-from hodt import files
 from hodt.errors import UserError
 from hodt.evaluate.ledger import current_command, default_ledger
 from hodt.progress import new_progress
@@ -177,14 +182,25 @@ def baselines(
     torch_device = resolve_device(device)
     out = out or Path("results") / f"baselines-{spec.name}"
     files.check_output_folder(out)
-    if (out / "baselines.json").exists() and not force:
-        raise UserError(f"--out {out} already holds baselines.json; pass --force to replace it or choose "
-                        "another --out")
+    _refuse_existing_baselines(out, force)
     _check_baselines_memory(config, spec, torch_device)
+    files.lock_output(out)
+    _refuse_existing_baselines(out, force)  # written by a command that held the lock until now
     console = Console(stderr=True)
     summary = run_baselines(config, spec, methods, torch_device, out, console)
     print_table(summary, Console())
     console.print(f"wrote {out / 'baselines.json'} and the delay plot in {out}")
+
+
+def _refuse_existing_baselines(out: Path, force: bool) -> None:
+    if (out / "baselines.json").exists() and not force:
+        raise UserError(f"--out {out} already holds baselines.json; pass --force to replace it or choose "
+                        "another --out")
+
+
+def _refuse_existing_dataset(out: Path, force: bool) -> None:
+    if out.exists() and not force:
+        raise UserError(f"--out {out} already exists; pass --force to replace it or choose another --out")
 
 
 def _collect_config(scenario: str, policy: str, episodes: int, slots, dataset_seed: int, preset, set_):
@@ -233,9 +249,10 @@ def collect(
     spec, config = _collect_config(scenario, policy, episodes, slots, dataset_seed, preset, set_)
     torch_device = resolve_device(device)
     files.check_output_file(out)
-    if out.exists() and not force:
-        raise UserError(f"--out {out} already exists; pass --force to replace it or choose another --out")
+    _refuse_existing_dataset(out, force)
     _check_collect_memory(config, spec, episodes, torch_device)
+    files.lock_output(out)
+    _refuse_existing_dataset(out, force)  # written by a command that held the lock until now
     console = Console(stderr=True)
     with new_progress(console) as progress:
         task = progress.add_task(f"{policy} x {episodes}", total=getattr(config, spec.section).traffic.slots,
@@ -285,6 +302,8 @@ def pretrain(
     torch_device = resolve_device(device)
     _check_dataset(dataset)
     files.check_output_folder(out)
+    checkpoint.check_run_folder(out, resume)
+    files.lock_output(out)
     summary = run_pretrain(config, dataset, out, torch_device, resume=resume, tensorboard=tensorboard,
                            allow_thread_change=allow_thread_change)
     final = summary["final"]
@@ -359,6 +378,8 @@ def finetune(
     torch_device = resolve_device(device)
     _check_dataset(dataset)
     files.check_output_folder(out)
+    checkpoint.check_run_folder(out, resume)
+    files.lock_output(out)
     replaced = replaced_by_pretrained(overrides, scenario_name) if from_ else []
     if replaced:
         movable = ", ".join(SCENARIOS[scenario_name].condition_fields)
@@ -450,6 +471,7 @@ def evaluate(
     torch_device = resolve_device(device)
     out = out or run
     files.check_output_folder(out)
+    files.lock_output(out)
     result = evaluate_model(model.to(torch_device), config, state["scenario"], state["target_return"],
                             torch_device, purpose=purpose)
     spec = SCENARIOS[state["scenario"]]
@@ -526,6 +548,7 @@ def reproduce(
     suffix = "" if algorithm == "hodt" else f"-{algorithm}"
     out = out or Path("results") / f"reproduce-{scenario}-{preset}{suffix}-seed{train_seed}"
     files.check_output_folder(out)
+    _lock_reproduction(out, config, only)
     results = run_reproduce(scenario, config, train_seed, out, torch_device, preset=preset, only=only,
                             tensorboard=tensorboard, algorithm=algorithm,
                             parallel=parallel and (os.cpu_count() or 1) > 1,
@@ -551,6 +574,17 @@ def reproduce(
     Console(stderr=True).print(f"wrote {out / 'report.md'} and {out / 'results.json'}")
 
 
+def _lock_reproduction(out: Path, config, only: str | None) -> None:
+    """One chain's lock for ``--only CHAIN`` (two chains fill one --out side by side); every lock
+    for a whole reproduction, whose chain processes run under it."""
+    from hodt.reproduce.pipeline import chains
+
+    if only is None:
+        files.lock_output(out)
+    for chain in (chains(config) if only is None else (only,)):
+        files.lock_output(out, part=chain)
+
+
 @_command()
 def rescore(
     report: Annotated[Path, typer.Argument(help="a report folder: `hodt reproduce --out`, or one under "
@@ -568,6 +602,7 @@ def rescore(
     out = out or report
     files.check_output_folder(out)
     torch_device = resolve_device(device)
+    files.lock_output(out)
     results = run_rescore(report, out, torch_device, ledger or default_ledger(out), current_command(),
                           Console(stderr=True))
     for name, row in results["agreement"].items():
@@ -603,6 +638,7 @@ def sweep(
     suffix = "" if algorithm == "hodt" else f"-{algorithm}"
     out = out or Path("results") / f"sweep-{scenario}-{preset}{suffix}"
     files.check_output_folder(out)
+    files.lock_output(out)
     console = Console(stderr=True)
     summary = run_sweep(
         scenario,
@@ -638,6 +674,7 @@ def _study(name: str, scenario: str, reproduction: Path, at: list[float] | None,
     torch_device = resolve_device(device)
     out = out or reproduction / f"study-{name}"
     files.check_output_folder(out)
+    files.lock_output(out)
     command = shlex.join(["hodt", *sys.argv[1:]]) if sys.argv[1:2] == ["study"] else f"hodt study {name}"
     summary = run_study(name, scenario, config, train_seed, reproduction, list(at or []), out, torch_device,
                         command, Console(stderr=True), adapted=list(adapted or []),
@@ -755,8 +792,57 @@ def _parser_message(error: typer.TyperException) -> str:
     return " ".join((format_message() if format_message else str(error)).split())
 
 
+class _Signalled:
+    """The signal that ended the command, if one did (SIGTERM, SIGHUP or SIGINT)."""
+
+    number: int | None = None
+
+
+@contextmanager
+def _signals_end_the_command():
+    """SIGTERM, SIGHUP and SIGINT raise KeyboardInterrupt, so that a scheduler's or a shell's
+    signal to this process alone ends the command as Ctrl-C does: the chain processes of
+    ``reproduce`` with it, every stage resumable. SIGHUP stays ignored where it is (``nohup``)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def interrupt(number, frame):
+        _Signalled.number = number
+        raise KeyboardInterrupt
+
+    wanted = [signal.SIGTERM, signal.SIGINT, *([signal.SIGHUP] if hasattr(signal, "SIGHUP") else [])]
+    previous = {number: signal.getsignal(number) for number in wanted}
+    _Signalled.number = None
+    for number in wanted:
+        if not (number != signal.SIGINT and previous[number] == signal.SIG_IGN):
+            signal.signal(number, interrupt)
+    try:
+        yield
+    finally:
+        for number, handler in previous.items():
+            signal.signal(number, handler)
+
+
+def _interrupted(argv: list[str]) -> int:
+    resumes = _command_name(argv) in (*_RESUMABLE, "reproduce", "sweep", "study")
+    verb = "resume" if resumes else "run again"
+    number = _Signalled.number or signal.SIGINT
+    what = "interrupted" if number == signal.SIGINT else f"stopped by {signal.Signals(number).name}"
+    print(f"hodt: {what}; {verb} with {continue_command(argv)}", file=sys.stderr)
+    return 128 + number
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        with _signals_end_the_command():
+            return _main(argv)
+    finally:
+        files.release_outputs()
+
+
+def _main(argv: list[str]) -> int:
     try:
         return app(args=argv, prog_name="hodt", standalone_mode=False) or 0
     except UserError as error:
@@ -765,11 +851,8 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as error:
         print(f"hodt: error: {files.describe_os_error(error, _rerun_hint(argv))}", file=sys.stderr)
         return 2
-    except _Interrupted:
-        resumes = _command_name(argv) in (*_RESUMABLE, "reproduce", "sweep", "study")
-        verb = "resume" if resumes else "run again"
-        print(f"hodt: interrupted; {verb} with {continue_command(argv)}", file=sys.stderr)
-        return 130
+    except (_Interrupted, KeyboardInterrupt):  # the latter: a signal outside the command itself
+        return _interrupted(argv)
     except typer.Abort:
         print("hodt: aborted", file=sys.stderr)
         return 130

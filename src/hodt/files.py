@@ -2,7 +2,10 @@
 
 A writer fills ``NAME.tmp`` next to the target and renames it over the target; when the writer
 fails (a full disk, a permission error, an interruption) the temporary file is removed and the
-target keeps its previous contents, so the last good checkpoint stays valid.
+target keeps its previous contents, so the last good checkpoint stays valid. hodt writes regular
+files and folders only: a device, socket or FIFO where it would write is refused, never replaced;
+a symbolic link is written through (its target is what changes). A command holds a lock on its
+output while it works, so a second command on the same output is refused (``lock_output``).
 """
 
 from __future__ import annotations
@@ -13,6 +16,8 @@ import json
 import os
 import re
 import shutil
+import stat
+import sys
 import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -69,12 +74,34 @@ def _likely_cause(path: Path) -> int:
     return errno.EIO
 
 
+def special_kind(path: Path) -> str | None:
+    """What ``path`` is when it is neither a regular file nor a folder ("a FIFO", ...), else None
+    (also when nothing is there); a link counts as what it points at."""
+    try:
+        mode = os.stat(path).st_mode
+    except OSError:
+        return None
+    kinds = ((stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
+             (stat.S_ISFIFO, "a FIFO"), (stat.S_ISSOCK, "a socket"))
+    return next((name for test, name in kinds if test(mode)), None)
+
+
+def _refuse_special(path: Path, flag: str | None = None) -> None:
+    kind = special_kind(path)
+    if kind is not None:
+        where = f"{flag} {path}" if flag else str(path)
+        raise UserError(f"{where} is {kind}, not a regular file; hodt writes regular files and folders "
+                        f"only and never replaces {kind}: choose another {flag or 'place'}")
+
+
 @contextmanager
 def atomic_path(path: Path) -> Iterator[Path]:
     """Yields a temporary path to write; on success it replaces ``path``, on failure it is removed.
 
-    A failed write surfaces as an ``OSError`` that names ``path``, whichever library wrote."""
-    path = Path(path)
+    A link is written through; a device, socket or FIFO at ``path`` is refused. A failed write
+    surfaces as an ``OSError`` that names ``path``, whichever library wrote."""
+    path = Path(os.path.realpath(path)) if Path(path).is_symlink() else Path(path)
+    _refuse_special(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = temporary_path(path)
     try:
@@ -127,17 +154,79 @@ def _check_place(folder: Path, flag: str, target: Path) -> None:
 def check_output_folder(path: Path, flag: str = "--out") -> None:
     """Refuse, before any work, a folder hodt could not write: a file, under a file, unwritable."""
     path = Path(path)
+    _refuse_special(path, flag)
     if path.exists() and not path.is_dir():
         raise UserError(f"{flag} {path} is a file, not a folder; choose another {flag} or remove the file")
     _check_place(path, flag, path)
 
 
 def check_output_file(path: Path, flag: str = "--out") -> None:
-    """Refuse, before any work, a file hodt could not write: a folder, under a file, unwritable."""
-    path = Path(path)
+    """Refuse, before any work, a file hodt could not write: a folder, a device, socket or FIFO,
+    under a file, unwritable; a link is checked as the file it points at."""
+    path = Path(os.path.realpath(path)) if Path(path).is_symlink() else Path(path)
+    _refuse_special(path, flag)
     if path.is_dir():
         raise UserError(f"{flag} {path} is a folder, not a file; give a file name such as {path / 'data.h5'}")
     _check_place(path.parent, flag, path)
+
+
+try:
+    import fcntl
+except ImportError:  # not on Windows: outputs go unlocked there
+    fcntl = None
+
+# the output locks this process holds: (descriptor, lock file)
+_HELD: list[tuple[int, Path]] = []
+
+
+def lock_output(path: Path, *, part: str | None = None, flag: str = "--out") -> None:
+    """Hold the lock of the output ``path`` (or of one ``part`` of it, such as a reproduction chain)
+    until ``release_outputs``: a second hodt process that asks for it is refused in one line naming
+    the holder's PID. The lock is ``flock`` on a file in the user's lock folder (``_lock_folder``)
+    named after the output's real path, so the output itself is not touched and a lock left by a
+    killed process is stale and taken over."""
+    if fcntl is None:
+        return
+    key = str(Path(path).resolve()) + ("" if part is None else f"#{part}")
+    lock = _lock_folder() / f"{hashlib.sha256(key.encode()).hexdigest()[:32]}.lock"
+    while True:
+        descriptor = os.open(lock, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o600)
+        try:
+            fcntl.flock(descriptor, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            holder = os.pread(descriptor, 4096, 0).decode(errors="replace").strip() or "unknown"
+            os.close(descriptor)
+            raise UserError(f"{flag} {path} is being written by another hodt process (PID {holder}); wait "
+                            f"for it to end or choose another {flag}") from None
+        try:  # the holder before us may have removed the file between our open and our lock
+            if os.stat(lock).st_ino == os.fstat(descriptor).st_ino:
+                break
+        except FileNotFoundError:
+            pass
+        os.close(descriptor)
+    os.ftruncate(descriptor, 0)
+    command = " ".join(Path(sys.argv[0]).name.split() + sys.argv[1:])
+    os.pwrite(descriptor, f"{os.getpid()}: {command}\n".encode(), 0)
+    _HELD.append((descriptor, lock))
+
+
+def _lock_folder() -> Path:
+    """``/tmp/hodt-locks-UID``: one folder per user, fixed so that commands started from any shell
+    (or nohup, cron, a batch job) see each other's locks; refused if someone else owns it."""
+    folder = Path("/tmp" if Path("/tmp").is_dir() else tempfile.gettempdir()) / f"hodt-locks-{os.getuid()}"
+    folder.mkdir(mode=0o700, exist_ok=True)
+    info = os.lstat(folder)
+    if not stat.S_ISDIR(info.st_mode) or info.st_uid != os.getuid():
+        raise UserError(f"the lock folder {folder} is not a folder of this user; remove it and run again")
+    return folder
+
+
+def release_outputs() -> None:
+    """Let go of every output lock this process holds (``lock_output``)."""
+    while _HELD:
+        descriptor, lock = _HELD.pop()
+        lock.unlink(missing_ok=True)
+        os.close(descriptor)
 
 
 _OS_ADVICE = {

@@ -52,6 +52,10 @@ def world(tmp_path_factory, tiny_config):
     state = checkpoint.load(uncapped / "model.pt")
     del state["state_dict"]["scaler.return_ceiling"]
     checkpoint.save(state, uncapped / "model.pt")
+    unfinished = root / "unfinished"  # a pretraining run still at work: model.pt comes at its end
+    shutil.copytree(run, unfinished)
+    (unfinished / "model.pt").unlink()
+    (unfinished / "summary.json").unlink()
     results = root / "results"
     results.mkdir()
     (results / "baselines.json").write_text("{}\n")
@@ -91,6 +95,10 @@ BAD_INPUTS = [
     (["collect", "power", "--policy", "itlinq", "--episodes", "100000000", "--out", "{w}/big.h5", *COLLECT],
      "of memory"),
     (["baselines", "power", "--episodes", "100000000", "--out", "{w}/big"], "of memory"),
+    (["collect", "power", "--policy", "itlinq", "--episodes", "1", "--out", "{w}/big.h5", "--slots",
+      "1000000000", "--set", "power.rings=1"], "lower power.traffic.slots"),
+    (["baselines", "power", "--set", "power.traffic.slots=1000000000", "--out", "{w}/big"],
+     "lower power.traffic.slots"),
     # inputs that are not what they claim to be
     (["pretrain", "--dataset", "{w}/folder", "--out", "{w}/r"], "is a directory"),
     (["pretrain", "--dataset", "{w}/nope.h5", "--out", "{w}/r"], "does not exist"),
@@ -107,6 +115,35 @@ BAD_INPUTS = [
     (["evaluate", "--run", "{w}/file"], "is a file"),
     (["evaluate", "--run", "{w}/folder"], "no model.pt"),
     (["evaluate", "--run", "{w}/mixed"], "mixes two runs"),
+    (["evaluate", "--run", "{w}/unfinished"], "has not finished"),
+    # sizes that do not fit, refused before a run folder is made
+    (["pretrain", "--dataset", "{w}/d.h5", "--out", "{w}/r", "--set", "pretrain.batch_size=100000000"],
+     "lower pretrain.batch_size"),
+    (["pretrain", "--dataset", "{w}/d.h5", "--out", "{w}/r", "--set", "model.d_model=65536"],
+     "lower model.d_model"),
+    (["finetune", "--from", "{w}/run", "--out", "{w}/r", "--set", "finetune.batch_size=100000000"],
+     "lower finetune.batch_size"),
+    (["finetune", "--scratch", "power", "--out", "{w}/r", "--set", "model.d_model=65536", *COLLECT[2:],
+      "--set", "power.traffic.slots=24"], "lower model.d_model"),
+    # settings a trained policy cannot take: its shape, its slot embedding, what scoring does not read
+    (["evaluate", "--run", "{w}/run", "--set", "power.max_neighbors=3"], "max_neighbors 6 -> 3"),
+    (["evaluate", "--run", "{w}/run", "--set", "power.power_levels=4"], "num_actions 7 -> 4"),
+    (["evaluate", "--run", "{w}/run", "--set", "model.d_model=128"], "d_model 16 -> 128"),
+    (["evaluate", "--run", "{w}/run", "--set", "model.n_head=4"], "n_head 2 -> 4"),
+    (["evaluate", "--run", "{w}/run", "--set", "model.n_layer=2"], "n_layer 1 -> 2"),
+    (["evaluate", "--run", "{w}/run", "--set", "model.context=8"], "context 4 -> 8"),
+    (["evaluate", "--run", "{w}/run", "--set", "model.action_head=factorized"], "action_head flat -> fact"),
+    (["evaluate", "--run", "{w}/run", "--set", "power.traffic.slots=25"], "slot embedding"),
+    (["evaluate", "--run", "{w}/run", "--set", "model.dropout=0.1"], "would change nothing"),
+    (["evaluate", "--run", "{w}/run", "--set", "pretrain.seed=3"], "would change nothing"),
+    (["evaluate", "--run", "{w}/run", "--set", "beam.beams=4"], "reads only the power.*"),
+    (["evaluate", "--run", "{w}/run", "--set", "power.max_neighbors=-1"], "power.max_neighbors"),
+    (["finetune", "--from", "{w}/run", "--out", "{w}/r", "--set", "model.d_model=32"], "d_model 16 -> 32"),
+    (["finetune", "--from", "{w}/run", "--out", "{w}/r", "--set", "power.max_neighbors=4"],
+     "max_neighbors 6 -> 4"),
+    (["finetune", "--from", "{w}/run", "--out", "{w}/r", "--set", "power.doppler_hz=5"],
+     "keeps its model, pretraining and power settings"),
+    (["finetune", "--from", "{w}/run", "--out", "{w}/r", "--set", "pretrain.seed=5"], "--set pretrain.seed"),
     # flags and values
     (["baselines", "nope", "--out", "{w}/x"], "unknown scenario 'nope'"),
     (["baselines", "power", "--set", "power.bogus=1", "--out", "{w}/x"], "unknown config field power.bogus;"),
@@ -222,24 +259,33 @@ def test_ctrl_c_before_the_first_checkpoint_reruns_the_same_command(world, tmp_p
     assert not list(tmp_path.iterdir())
 
 
-def test_finetune_from_names_the_settings_it_replaces(world, tmp_path, capsys, tiny_config, monkeypatch):
+def test_finetune_from_moves_the_condition_fields_only(world, tmp_path, capsys, monkeypatch):
     import hodt.train.finetune as finetune_module
 
     called = {}
 
     def stop(*args, **kwargs):
         called.update(kwargs)
-        raise KeyboardInterrupt  # the note comes before any work
+        raise KeyboardInterrupt
 
     monkeypatch.setattr(finetune_module, "finetune", stop)
     code = main(["finetune", "--from", str(world / "run"), "--out", str(tmp_path / "ft"),
-                 "--set", "model.d_model=32", "--set", "power.max_neighbors=4", "--set", "power.rings=2",
-                 "--set", "finetune.iterations=2"])
-    assert code == 130
-    note = capsys.readouterr().err.splitlines()[0]
-    assert note.startswith("hodt: note: --from ") and "--set model.d_model, power.max_neighbors" in note
-    assert "finetune.iterations" not in note and "power.rings" not in note.partition("--set")[2]
+                 "--set", "power.rings=2", "--set", "finetune.iterations=2"])
+    assert code == 130, capsys.readouterr().err
     assert called["moved"] == {"power.rings": "2"}  # the network size moves; the model stays
+
+
+def test_scoring_takes_the_settings_it_accepts(world, tmp_path, capsys):
+    """A shorter episode and another load are accepted by a trained policy and change its score."""
+    scores = {}
+    for name, sets in (("as_trained", []), ("shorter", ["power.traffic.slots=12"]),
+                       ("loaded", ["power.traffic.arrival_rate_pps=60"])):
+        out = tmp_path / name
+        argv = ["evaluate", "--run", str(world / "run"), "--out", str(out)]
+        assert main([*argv, *[word for pair in sets for word in ("--set", pair)]]) == 0
+        scores[name] = json.loads((out / "evaluation.json").read_text())["methods"]
+    capsys.readouterr()
+    assert scores["shorter"] != scores["as_trained"] and scores["loaded"] != scores["as_trained"]
 
 
 # --- a full disk, in a process of its own -------------------------------------------------------------
@@ -330,3 +376,15 @@ def test_full_disk_during_finetune_then_resume(world, tmp_path, tiny_config):
     resumed = _run([*args, "--out", str(run), "--resume"], "--after", "99")
     assert resumed.returncode == 0, resumed.stderr
     assert (run / "summary.json").is_file()
+
+
+def test_policy_shape_is_the_shape_training_gives(world):
+    from hodt.scenarios import SHAPE_FIELDS, policy_shape
+
+    state = checkpoint.load(world / "run" / "model.pt")
+    config = json.loads(state["config"])
+    from hodt import config as configuration
+
+    shape = policy_shape(configuration.from_dict(configuration.Config, config), "power")
+    assert {name: shape[name] for name in (*SHAPE_FIELDS, "max_slots")} == \
+        {name: state["model_config"][name] for name in (*SHAPE_FIELDS, "max_slots")}

@@ -66,6 +66,16 @@ def test_a_simulator_that_does_not_fit_is_refused_before_it_allocates(monkeypatc
         PowerEnv(power(18).power, "evaluation", 0, range(2))
 
 
+def test_the_refusal_names_the_field_that_sizes_it(monkeypatch):
+    short_of_memory(monkeypatch, 2**30)
+    long = power(1, slots=10**8).power
+    with pytest.raises(UserError, match=r"x 1 episode\(s\).*; use a lower power.traffic.slots$"):
+        PowerEnv(long, "evaluation", 0, range(1))
+    short_of_memory(monkeypatch)
+    with pytest.raises(UserError, match=r"use fewer episodes or a lower power.rings$"):
+        PowerEnv(power(18).power, "evaluation", 0, range(2))
+
+
 @pytest.mark.parametrize("command", [["baselines", "power"], ["collect", "power", "--policy", "full_power",
                                                               "--episodes", "1"]])
 def test_the_cli_refuses_it_in_one_line_with_exit_2_and_writes_nothing(command, monkeypatch, capsys,

@@ -125,7 +125,8 @@ def _check_collect_memory(config, spec, episodes: int, device) -> None:
     recorded = observation.own.nelement() + observation.neighbors.nelement()  # float32 each
     per_slot = 4 * recorded + 26 * observation.own.shape[1]  # and action, reward, return-to-go
     estimate = episodes * (3 * slots * per_slot + 2 * state)
-    files.check_memory(estimate, f"collecting {episodes} episodes", "collect fewer --episodes")
+    advice = "collect fewer --episodes or lower --slots" if episodes > 1 else "lower --slots"
+    files.check_memory(estimate, f"collecting {episodes} episodes", advice)
 
 
 def _check_baselines_memory(config, spec, device) -> None:
@@ -142,7 +143,8 @@ def _check_baselines_memory(config, spec, device) -> None:
     kept = traffic.slots * agents * 8 * (1 + 4 * max(1.0, traffic.arrival_rate_pps * traffic.slot_s))
     estimate = together * (4 * state + 16 * 8 * agents * agents) + episodes * int(kept)
     files.check_memory(estimate, f"{episodes} evaluation episodes ({together} played together)",
-                       "pass fewer --episodes or a lower --set evaluation.batch_gib")
+                       f"pass fewer --episodes, a lower --set evaluation.batch_gib or a lower "
+                       f"{spec.slots_field}")
 
 
 def _methods(spec, chosen: list[str] | None) -> list[str]:
@@ -335,12 +337,28 @@ def condition_overrides(overrides: dict, scenario_name: str) -> dict:
     return {key: value for key, value in overrides.items() if key in paths}
 
 
-def replaced_by_pretrained(overrides: dict, scenario_name: str) -> list[str]:
-    """The user's ``--set`` fields that fine-tuning from a pretrained run replaces by that run's
-    values: its model, its pretraining and its scenario section but for the condition fields."""
-    owned = ("model.", "pretrain.", f"{SCENARIOS[scenario_name].section}.")
+def _refuse_replaced_settings(from_: Path, overrides: dict, scenario_name: str) -> None:
+    """Fine-tuning ``--from`` a run keeps that run's model, pretraining and scenario section but
+    for the condition fields: a ``--set`` of any other field there is refused, naming it (and what
+    it would change in the trained policy's shape)."""
+    from hodt.models.io import load_policy
+
+    scenario = SCENARIOS[scenario_name]
+    owned = ("model.", "pretrain.", f"{scenario.section}.")
     moved = condition_overrides(overrides, scenario_name)
-    return [key for key in overrides if key.startswith(owned) and key not in moved]
+    replaced = {key: value for key, value in overrides.items() if key.startswith(owned) and key not in moved}
+    if not replaced:
+        return
+    if (from_ / "model.pt").is_file():
+        _, state = load_policy(from_ / "model.pt")
+        trained_config = configuration.from_dict(configuration.Config, json.loads(state["config"]))
+        _refuse_reshaping(state["model_config"], trained_config, replaced, scenario_name,
+                          f"the policy in {from_}")
+    movable = ", ".join(f"{scenario.section}.{name}" for name in scenario.condition_fields)
+    key = next(iter(replaced))
+    raise UserError(f"--set {key}: fine-tuning --from {from_} keeps its model, pretraining and "
+                    f"{scenario_name} settings (all but {movable}), so it would change nothing; drop it, or "
+                    "pretrain with it")
 
 
 @_command()
@@ -375,16 +393,13 @@ def finetune(
     scenario_name = get_scenario(scratch).name if scratch else _pretrained_scenario(from_)
     overrides = configuration.parse_assignments(set_ or [])
     config = load_config(preset, overrides, scenario_name, algorithm)
+    if from_:
+        _refuse_replaced_settings(from_, overrides, scenario_name)
     torch_device = resolve_device(device)
     _check_dataset(dataset)
     files.check_output_folder(out)
     checkpoint.check_run_folder(out, resume)
     files.lock_output(out)
-    replaced = replaced_by_pretrained(overrides, scenario_name) if from_ else []
-    if replaced:
-        movable = ", ".join(SCENARIOS[scenario_name].condition_fields)
-        print(f"hodt: note: --from {from_} sets the model, pretraining and {scenario_name} settings "
-              f"(all but {movable}); it replaces --set {', '.join(replaced)}", file=sys.stderr)
     summary = run_finetune(
         config,
         out,
@@ -421,11 +436,52 @@ def _check_run_scenario(run: Path, scenario: str) -> None:
                         "the folder mixes two runs")
 
 
+# what scoring a trained policy reads besides its scenario's section and evaluation.*
+_SCORING_MODEL_FIELDS = ("model.decoding", "model.silence_threshold", "model.cap_return_to_go",
+                         "model.extrapolate_return_to_go")
+
+
+def _refuse_unscored_settings(overrides: dict, section: str) -> None:
+    """Refuse a ``--set`` that scoring a trained policy does not read (it would change nothing)."""
+    for key in overrides:
+        if not key.startswith((f"{section}.", "model.", "evaluation.")) or \
+                key == "model.dropout":
+            raise UserError(f"--set {key}: scoring a trained policy reads only the {section}.*, evaluation.* "
+                            f"and {', '.join(_SCORING_MODEL_FIELDS)} settings, so it would change nothing")
+
+
+def _refuse_reshaping(trained: dict, config, overrides: dict, scenario_name: str, policy: str) -> None:
+    """Refuse, naming the field, a ``--set`` that ``policy`` (a trained DT of shape ``trained``,
+    trained under ``config``) cannot take: one that changes its inputs, outputs or architecture
+    (``SHAPE_FIELDS``), or episodes longer than its slot embedding covers."""
+    from hodt.scenarios import SHAPE_FIELDS, policy_shape
+
+    section = SCENARIOS[scenario_name].section
+    for key, value in overrides.items():
+        if not key.startswith((f"{section}.", "model.")):
+            continue
+        candidate = configuration.override(config, key, value)
+        configuration.validate(candidate)
+        shape = policy_shape(candidate, scenario_name)
+        changed = [f"{name} {trained[name]} -> {shape[name]}" for name in SHAPE_FIELDS
+                   if shape[name] != trained[name]]
+        if changed:
+            raise UserError(f"--set {key}={value} changes {', '.join(changed)}, which {policy} cannot take; "
+                            f"train a new policy with it (hodt pretrain --set {key}={value})")
+        if shape["max_slots"] > trained["max_slots"]:
+            most = trained["max_slots"]
+            raise UserError(f"--set {key}={value}: episodes of {shape['max_slots']} slots are longer than "
+                            f"the {most} {policy} was trained on (its slot embedding); give at most {most}")
+
+
 def _load_run(run: Path):
     from hodt.models.io import load_policy
 
     if run.is_file():
         raise UserError(f"--run {run} is a file; give the run folder that holds model.pt")
+    if not (run / "model.pt").is_file() and (run / "checkpoint.pt").is_file():
+        raise UserError(f"--run {run} has not finished: a run writes its model.pt when it ends; wait for it, "
+                        "or finish it with --resume")
     if not (run / "model.pt").is_file():
         raise UserError(f"--run {run}: no model.pt there; point it at a `hodt pretrain` or `finetune` run")
     model, state = load_policy(run / "model.pt")
@@ -458,11 +514,14 @@ def evaluate(
             soft_wrap=True,
         )
     config = configuration.from_dict(configuration.Config, json.loads(state["config"]))
+    overrides = configuration.parse_assignments(set_ or [])
+    _refuse_unscored_settings(overrides, SCENARIOS[state["scenario"]].section)
+    _refuse_reshaping(state["model_config"], config, overrides, state["scenario"], f"the policy in {run}")
     if eval_seed is not None:
         config = configuration.override(config, "evaluation.seed", eval_seed)
     if episodes is not None:
         config = configuration.override(config, "evaluation.episodes", episodes)
-    for path, value in configuration.parse_assignments(set_ or []).items():
+    for path, value in overrides.items():
         config = configuration.override(config, path, value)
     configuration.validate(config)
     if purpose not in ("evaluation", "test"):

@@ -145,3 +145,24 @@ def load_config(preset: str = "paper", overrides: dict[str, Any] | None = None,
     """The resolved, validated config: the preset, then ``scenario``'s defaults, then the
     algorithm's switches (``hodt.config.ALGORITHMS``), then the overrides."""
     return configuration.resolve(config_layers(preset, overrides, scenario, algorithm))[0]
+
+
+# the fields of a decision transformer's DTConfig that a trained policy's weights fix
+SHAPE_FIELDS = ("num_actions", "own_features", "shared_features", "max_neighbors", "context", "d_model",
+                "n_layer", "n_head", "action_head")
+
+
+def policy_shape(config: Config, scenario_name: str) -> dict[str, Any]:
+    """The shape of a decision transformer trained on ``scenario_name`` under ``config``: the
+    ``SHAPE_FIELDS`` (input and output sizes read off one episode's first observation, the sizes
+    of ``config.model``) and ``max_slots``, the episode length its slot embedding covers."""
+    scenario = get(scenario_name)
+    env = scenario.make_env(config, "evaluation", 0, [0], "cpu")
+    observation = env.reset()
+    *_, neighbors, shared = observation.neighbors.shape
+    model = config.model
+    section = getattr(config, scenario.section)
+    return {"num_actions": env.num_actions,
+            "own_features": observation.own.shape[-1], "shared_features": shared, "max_neighbors": neighbors,
+            "context": model.context, "d_model": model.d_model, "n_layer": model.n_layer,
+            "n_head": model.n_head, "action_head": model.action_head, "max_slots": section.traffic.slots}

@@ -109,12 +109,17 @@ def simulator_bytes(config: PowerConfig, episodes: int) -> int:
     matrices of channel state and its neighbor construction at reset, and the queues' per-slot
     records and the per-packet delay accounting. At 1,027 cells one episode of 1000 slots needs
     about 0.5 GiB (0.58 GiB resident measured for 60 slots)."""
+    return episodes * sum(_simulator_terms(config).values())
+
+
+def _simulator_terms(config: PowerConfig) -> dict[str, int]:
+    """``simulator_bytes`` of one episode by the field that sizes each term."""
     K, traffic = config.num_links, config.traffic
     fading = 32 * fading_chunk(K) * K * K
     channel = 24 * 8 * K * K
     packets = traffic.slots * K * max(1.0, traffic.arrival_rate_pps * traffic.slot_s)
     records = 3 * 8 * traffic.slots * K + 10 * 8 * int(packets)
-    return episodes * (fading + channel + records)
+    return {"power.rings": fading + channel, "power.traffic.slots": records}
 
 
 def complex_normal(normals: torch.Tensor) -> torch.Tensor:
@@ -196,9 +201,11 @@ class PowerEnv(BatchedEnv):
         device: torch.device | str = "cpu",
     ):
         episodes = list(episodes)
+        terms = _simulator_terms(config)
+        lower = f"a lower {max(terms, key=terms.get)}"
         check_memory(simulator_bytes(config, len(episodes)),
                      f"the power simulator of {config.num_links} cells x {len(episodes)} episode(s)",
-                     "use fewer episodes or fewer power.rings")
+                     f"use fewer episodes or {lower}" if len(episodes) > 1 else f"use {lower}")
         super().__init__(config.traffic, config.num_links, purpose, seed, episodes, device)
         self.config = config
         self.num_actions = config.power_levels

@@ -16,6 +16,7 @@ import torch
 from hodt import config as configuration
 from hodt.checkpoint import load, save
 from hodt.config import Config, ModelConfig
+from hodt.files import check_memory
 from hodt.models.decision_transformer import DecisionTransformer, DTConfig
 
 
@@ -29,12 +30,41 @@ def dt_config(model: ModelConfig, num_actions: int, own_features: int, shared_fe
     )
 
 
-def new_model(config: Config, num_actions: int, own_features: int, shared_features: int,
-              max_neighbors: int, max_slots: int) -> DecisionTransformer:
-    """A freshly initialized DT, seeded by ``pretrain.seed``; its feature scaler is still unfitted."""
-    shape = dt_config(config.model, num_actions, own_features, shared_features, max_neighbors, max_slots)
+def new_model(config: Config, shape: DTConfig) -> DecisionTransformer:
+    """A freshly initialized DT of ``shape``, seeded by ``pretrain.seed``; its feature scaler is
+    still unfitted."""
     torch.manual_seed(config.pretrain.seed)
     return DecisionTransformer(shape)
+
+
+def parameter_count(shape: DTConfig) -> int:
+    """Parameters of a DT of ``shape``, counted on the meta device (nothing is allocated)."""
+    with torch.device("meta"):
+        return sum(parameter.numel() for parameter in DecisionTransformer(shape).parameters())
+
+
+def activation_bytes(shape: DTConfig, batch: int) -> int:
+    """What autograd keeps for one backward pass through ``batch`` windows (float32): per token
+    and block about 17 d_model values (the block's input, q, k, v, the attention output, the MLP's
+    4 d_model before and after its activation, the norms) and two n_head x tokens attention rows;
+    the embeddings' inputs and outputs besides."""
+    tokens = 3 * shape.context
+    block = tokens * (17 * shape.d_model + 2 * shape.n_head * tokens)
+    embedding = tokens * 4 * shape.d_model + shape.context * shape.x_dim
+    return 4 * batch * (shape.n_layer * block + embedding)
+
+
+def check_training_memory(shape: DTConfig, batch: int, batch_field: str, weight_copies: int) -> None:
+    """Refuse, before anything is allocated, training that does not fit in the available memory:
+    the weights (``weight_copies`` of them: the actor, its targets, its references), their
+    gradients and AdamW moments, and the activations of a ``batch``; the advice names the field
+    whose term is the larger."""
+    parameters = parameter_count(shape)
+    state = 4 * parameters * (3 + weight_copies)
+    activations = activation_bytes(shape, batch)
+    lower = batch_field if activations >= state else "model.d_model or model.n_layer"
+    check_memory(state + activations, f"training a decision transformer of {parameters:,} parameters on "
+                 f"batches of {batch} windows", f"lower {lower}")
 
 
 def save_policy(model: DecisionTransformer, path: Path, target_return: float, scenario: str,

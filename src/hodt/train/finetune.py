@@ -76,9 +76,9 @@ from hodt.figures import learning_curve
 from hodt.files import write_json, write_text
 from hodt.metrics import MetricsLog
 from hodt.models.critic import TwinCritics, polyak_update
-from hodt.models.decision_transformer import DecisionTransformer
+from hodt.models.decision_transformer import DecisionTransformer, DTConfig
 from hodt.models.dt_policy import DecisionTransformerPolicy, rollout_threads
-from hodt.models.io import load_policy, new_model, save_policy
+from hodt.models.io import check_training_memory, dt_config, load_policy, new_model, save_policy
 from hodt.progress import stage_progress
 from hodt.rollout import EpisodeResult, rollout
 from hodt.scenarios import SCENARIOS
@@ -412,6 +412,13 @@ def _from_pretrained(config: Config, pretrained: Path, dataset_path: Path | None
     )
 
 
+def check_actor_memory(shape: DTConfig, config: Config) -> None:
+    """The actor's training (``check_training_memory``): its weights, its target, its trust
+    region's reference and the best validated policy kept besides."""
+    copies = 3 + (config.finetune.lambda_kl > 0)
+    check_training_memory(shape, config.finetune.batch_size, "finetune.batch_size", weight_copies=copies)
+
+
 def _from_scratch(config: Config, scenario_name: str) -> Source:
     """A randomly initialized DT sized for the scenario, its feature scaler fitted on one
     uniform-random episode (online data: it enters the replay buffer and the interaction budget)."""
@@ -421,9 +428,10 @@ def _from_scratch(config: Config, scenario_name: str) -> Source:
     played = rollout(env, UniformRandom(env, config.finetune.seed), record_rows=1, keep_rewards=True)
     arrays = episode_arrays(played, None, 0)
     T, K, F = arrays["own"].shape
-    model = new_model(
-        config, env.num_actions, F, arrays["neighbors"].shape[-1], arrays["neighbors"].shape[-2], T
-    )
+    *_, neighbors, shared = arrays["neighbors"].shape
+    shape = dt_config(config.model, env.num_actions, F, shared, neighbors, T)
+    check_actor_memory(shape, config)
+    model = new_model(config, shape)
     mask = arrays["neighbor_mask"][None].expand(T, K, -1)
     rewards = arrays["rewards"]
     model.scaler.fit(arrays["own"], arrays["neighbors"][mask], rewards.sum(0)[None], returns_to_go(rewards))
@@ -904,6 +912,7 @@ def _finetune(config: Config, run_dir: Path, device, pretrained: Path | None, sc
         if pretrained is not None
         else _from_scratch(config, scratch_scenario)
     )
+    check_actor_memory(source.model.config, source.config)
     saved_state = _open_run(run_dir, source, resume, console, allow_thread_change)
     run = OnlineRun(source, run_dir, device)
     if saved_state is not None:

@@ -43,9 +43,9 @@ from hodt.evaluate.scoring import evaluate_model
 from hodt.figures import learning_curve
 from hodt.files import write_json, write_text
 from hodt.metrics import MetricsLog
-from hodt.models.decision_transformer import DecisionTransformer
+from hodt.models.decision_transformer import DecisionTransformer, DTConfig
 from hodt.models.dt_policy import decide
-from hodt.models.io import new_model, save_policy
+from hodt.models.io import check_training_memory, dt_config, new_model, save_policy
 from hodt.progress import stage_progress
 from hodt.scenarios import SCENARIOS
 from hodt.train.losses import imitation_loss
@@ -117,11 +117,16 @@ def dataset_imitation(model: DecisionTransformer, sampler: WindowSampler, config
     return imitation_metrics(torch.cat(predicted, 1), torch.cat(teacher, 1), torch.cat(queued, 1))
 
 
+def model_shape(config: Config, dataset: Dataset) -> DTConfig:
+    """The shape of a DT trained on ``dataset``: ``config.model``'s sizes, the data's widths."""
+    return dt_config(config.model, dataset.num_actions, dataset.own.shape[-1], dataset.neighbors.shape[-1],
+                     dataset.neighbors.shape[-2], dataset.shape[1])
+
+
 def build_model(config: Config, dataset: Dataset) -> DecisionTransformer:
     """A new DT sized for the dataset, its feature scaler fitted on the dataset's features."""
     N, T, K = dataset.shape
-    model = new_model(config, dataset.num_actions, dataset.own.shape[-1], dataset.neighbors.shape[-1],
-                      dataset.neighbors.shape[-2], T)
+    model = new_model(config, model_shape(config, dataset))
     shared = torch.from_numpy(dataset.neighbors)[torch.from_numpy(dataset.neighbor_mask)[:, None]
                                                  .expand(N, T, K, -1)]
     model.scaler.fit(torch.from_numpy(dataset.own), shared, torch.from_numpy(dataset.episode_returns),
@@ -292,6 +297,8 @@ def _pretrain(config: Config, dataset_path: Path, run_dir: Path, device, resume:
     config = scenario_config(dataset, config)
     if config.pretrain.loss_weighting == "backlog" and dataset.backlog() is None:
         raise UserError(f"pretrain.loss_weighting=backlog: dataset {dataset_path} records no backlog_bits")
+    check_training_memory(model_shape(config, dataset), config.pretrain.batch_size, "pretrain.batch_size",
+                          weight_copies=1 + (config.pretrain.weight_average_decay > 0))
     run_dir = Path(run_dir)
     checkpoint_path = _open_run(run_dir, _identity(config, dataset_path, dataset), dataset.scenario, resume,
                                 console, allow_thread_change)

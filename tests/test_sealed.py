@@ -63,3 +63,21 @@ def test_an_environment_cannot_be_built_on_sealed_episodes():
     config = load_config("quick", {}, "power")
     with pytest.raises(UserError, match="sealed"):
         SCENARIOS["power"].make_env(config, "test", config.reproduce.test_seed, range(1), torch.device("cpu"))
+
+
+def test_the_ledger_names_the_commit_the_process_started_from(monkeypatch, tmp_path):
+    """A commit made while a long run works is not the code that ran: the commit is read once."""
+    ledger.source_commit.cache_clear()
+    heads = iter(["a" * 40, "b" * 40])
+
+    def git(argv, **kwargs):
+        out = next(heads) if argv[1] == "rev-parse" else ""
+        return subprocess.CompletedProcess(argv, 0, stdout=out, stderr="")
+
+    monkeypatch.setattr(ledger.subprocess, "run", git)
+    try:
+        assert ledger.source_commit() == "a" * 40
+        line = ledger.append(tmp_path / "ledger.jsonl", {"what": "a test"})
+        assert line["commit"] == "a" * 40
+    finally:
+        ledger.source_commit.cache_clear()

@@ -27,7 +27,7 @@ from rich.console import Console
 from hodt import checkpoint, files
 from hodt import config as configuration
 from hodt.errors import UserError
-from hodt.evaluate.ledger import current_command, default_ledger
+from hodt.evaluate.ledger import current_command, default_ledger, source_commit
 from hodt.progress import new_progress
 from hodt.scenarios import SCENARIOS, config_layers, load_config
 from hodt.scenarios import get as get_scenario
@@ -894,6 +894,8 @@ def _interrupted(argv: list[str]) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] in (["reproduce"], ["sweep"], ["study"], ["rescore"]):
+        source_commit()  # the ledger names the code that starts the run
     try:
         with _signals_end_the_command():
             return _main(argv)

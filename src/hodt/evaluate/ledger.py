@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import datetime
 import fcntl
+import functools
 import json
 import os
 import shlex
@@ -41,9 +42,11 @@ def current_command() -> str:
     return shlex.join(["hodt", *sys.argv[1:]])
 
 
+@functools.cache
 def source_commit() -> str | None:
     """The git commit of the hodt source that runs, ``+dirty`` when it has uncommitted changes;
-    None outside a git checkout."""
+    None outside a git checkout. Read once per process (the commands that score the test set read
+    it as they start): a commit made while a long run works is not the code that ran."""
     source = Path(__file__).resolve().parent
     try:
         run = {"cwd": source, "capture_output": True, "text": True, "timeout": 10, "check": True}

@@ -168,11 +168,11 @@ class PretrainConfig:
     seed: int = param(0, "seed of initialization, window sampling and dropout", low=0, high=MAX_SEED)
     mask_forced_silent: bool = param(False, "slots with an empty queue (silent whatever the action) carry "
                                      "no cross-entropy; they stay in the context")
-    # a missed transmission delays every queued bit a slot (docs/pretraining-results.md)
+    # a missed transmission delays every queued bit a slot (docs/experiments/backlog-weighting/README.md)
     loss_weighting: str = param("uniform", "each slot's weight in the cross-entropy: the same (uniform), or "
                                 "its agent's backlog after arrivals, so an empty queue weighs nothing "
                                 "(backlog)", choices=("uniform", "backlog"), neutral="uniform")
-    # the average smooths the last epochs' step-to-step noise (docs/pretraining-results.md)
+    # the average smooths the last epochs' step-to-step noise (docs/experiments/imitation-gap/README.md)
     weight_average_decay: float = param(0.0, "decay of an exponential moving average of the weights, "
                                         "updated every step; each epoch evaluates it and model.pt holds "
                                         "it (0: the last step's weights, the paper's)", low=0.0, high=0.9999,

@@ -54,7 +54,7 @@ class NoisyTeacher:
     On each agent-slot with packets queued, with probability ``epsilon`` the action played is
     drawn uniformly from all actions (the teacher's included); ``labels`` collects what the teacher
     chose on every slot. Recording a dataset this way puts states off the teacher's own path, with
-    the teacher's decision on each, into the data (docs/pretraining-results.md, perturbed teacher).
+    the teacher's decision on each, into the data (docs/experiments/perturbed-teacher/README.md).
     Draws come from the episode's ``action-noise`` stream, so they do not depend on the batch.
     """
 

@@ -148,7 +148,7 @@ def test_td_target_and_critic_regression_by_hand():
 
 
 def test_team_critic_reward_by_hand():
-    from hodt.train.finetune import scoped_rewards
+    from hodt.train.episodes import scoped_rewards
 
     rewards = torch.tensor([[-1.0, -2.0, -6.0], [-3.0, 0.0, 0.0]], dtype=torch.float64)
     team = scoped_rewards(rewards, "team")

@@ -1,1 +1,1 @@
-"""Training stages: offline pretraining (and, later, online fine-tuning)."""
+"""Training stages: offline pretraining, online fine-tuning, and what every training run shares."""

@@ -8,20 +8,31 @@ their action until their commitment runs out; everyone else follows the policy. 
 ``hold_slots=1`` removes the temporal extension: the two ablations of the mechanism.
 
 Only local information is used: the trigger travels over the same neighbor links as the shared
-observations, and every agent draws its own exploratory action.
+observations, and every agent draws its own exploratory action. ``ExploringPolicy`` puts the
+process on top of the actor during a rollout.
 """
 
 from __future__ import annotations
 
 import torch
 
+from hodt.baselines.policy import LocalPolicy
+from hodt.models.dt_policy import DecisionTransformerPolicy
+
 
 class NeighborhoodExploration:
     """Stateful exploration over E episodes x K agents; call once per slot."""
 
-    def __init__(self, neighbor_index: torch.Tensor, neighbor_mask: torch.Tensor, num_actions: int,
-                 epsilon: float, hold_slots: int, correlated: bool = True,
-                 generator: torch.Generator | None = None):
+    def __init__(
+        self,
+        neighbor_index: torch.Tensor,
+        neighbor_mask: torch.Tensor,
+        num_actions: int,
+        epsilon: float,
+        hold_slots: int,
+        correlated: bool = True,
+        generator: torch.Generator | None = None,
+    ):
         if not 0.0 <= epsilon <= 1.0:
             raise ValueError(f"epsilon must be in [0, 1], got {epsilon}")
         if hold_slots < 1:
@@ -56,3 +67,35 @@ class NeighborhoodExploration:
         actions = torch.where(exploring.to(device), self.held.to(device), policy_actions)
         self.remaining = (self.remaining - 1).clamp(min=0)
         return actions, exploring.to(device)
+
+
+class ExploringPolicy(LocalPolicy):
+    """The actor on every row; the first ``explore_rows`` rows get the exploration process on top.
+    The transformer's history records the played action; ``exploring`` logs, slot by slot, which
+    agents played an exploratory action."""
+
+    def __init__(self, actor: DecisionTransformerPolicy, explore_rows: int, make_exploration):
+        self.actor = actor
+        self.explore_rows = explore_rows
+        self.make_exploration = make_exploration  # called at the start of the episode
+        self.exploration: NeighborhoodExploration | None = None
+        self.explored = 0
+        self.exploring: list[torch.Tensor] = []  # per slot (E, K) bool, on the CPU
+
+    def act(self, observation):
+        actions = self.actor.act(observation)
+        if observation.slot == 0:
+            self.exploration = self.make_exploration()
+            self.exploring = []
+        exploring = torch.zeros(actions.shape, dtype=torch.bool, device=actions.device)
+        if self.exploration is not None and self.explore_rows:
+            rows = slice(0, self.explore_rows)
+            explored, exploring[rows] = self.exploration(actions[rows])
+            actions = torch.cat([explored, actions[self.explore_rows :]])
+            self.explored += int(exploring.sum())
+            self.actor.played(actions)
+        self.exploring.append(exploring.cpu())
+        return actions
+
+    def record(self, reward):
+        self.actor.record(reward)

@@ -40,8 +40,6 @@ from hodt.data.dataset import load as load_dataset
 from hodt.errors import UserError
 from hodt.evaluate.imitation import imitation_metrics
 from hodt.evaluate.scoring import evaluate_model
-from hodt.figures import learning_curve
-from hodt.files import write_json, write_text
 from hodt.metrics import MetricsLog
 from hodt.models.decision_transformer import DecisionTransformer, DTConfig
 from hodt.models.dt_policy import decide
@@ -49,6 +47,14 @@ from hodt.models.io import check_training_memory, dt_config, new_model, save_pol
 from hodt.progress import stage_progress
 from hodt.scenarios import SCENARIOS
 from hodt.train.losses import imitation_loss
+from hodt.train.run import (
+    computation,
+    kept_metrics,
+    open_run,
+    plot_learning_curve,
+    wall_clock_origin,
+    write_summary,
+)
 
 
 def _by_agent(array: np.ndarray, device) -> torch.Tensor:
@@ -159,8 +165,7 @@ def _identity(config: Config, dataset_path: Path, dataset: Dataset) -> dict:
     return {"config": configuration.to_dict(config), "dataset": str(dataset_path),
             "dataset_policy": dataset.policy, "dataset_action_noise": dataset.action_noise,
             "dataset_scenario": dataset.scenario, "dataset_shape": list(dataset.shape),
-            "dataset_checksum": dataset.checksum,
-            "torch_threads": checkpoint.torch_threads(), "cpu_capability": checkpoint.cpu_capability()}
+            "dataset_checksum": dataset.checksum, **computation()}
 
 
 def _resumable_part(identity: dict, scenario_name: str) -> dict:
@@ -234,29 +239,6 @@ class Pretrainer:
         return state["epoch"]
 
 
-def _open_run(run_dir: Path, identity: dict, scenario_name: str, resume: bool, console: Console,
-              allow_thread_change: bool = False) -> Path:
-    """The checkpoint path, after refusing a start over a run or a resume of a different one (or,
-    but with ``allow_thread_change``, on another thread count)."""
-    checkpoint_path = checkpoint.check_run_folder(run_dir, resume)
-    if resume:
-        saved = checkpoint.read_identity(run_dir)
-        checkpoint.refuse_changed_resume(run_dir, _resumable_part(saved, scenario_name),
-                                         _resumable_part(identity, scenario_name), "config or dataset")
-        checkpoint.refuse_thread_change(run_dir, saved, allow_thread_change)
-        checkpoint.warn_compute_change(run_dir, saved, console)
-    else:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        write_json(identity, run_dir / "config.json")
-    return checkpoint_path
-
-
-def _earlier_rows(run_dir: Path, before_epoch: int) -> list[dict]:
-    """The metrics rows of the epochs a resumed run keeps (later ones are replayed)."""
-    lines = (run_dir / "metrics.jsonl").read_text().splitlines() if before_epoch > 1 else []
-    return [json.loads(line) for line in lines if line.strip() and json.loads(line)["epoch"] < before_epoch]
-
-
 def _epoch_row(epoch: int, p, losses: list[float], learning_rate: float, evaluation: dict,
                imitation: dict, wall: float) -> dict:
     return {"epoch": epoch, "step": epoch * p.steps_per_epoch, "loss": float(np.mean(losses)),
@@ -300,17 +282,17 @@ def _pretrain(config: Config, dataset_path: Path, run_dir: Path, device, resume:
     check_training_memory(model_shape(config, dataset), config.pretrain.batch_size, "pretrain.batch_size",
                           weight_copies=1 + (config.pretrain.weight_average_decay > 0))
     run_dir = Path(run_dir)
-    checkpoint_path = _open_run(run_dir, _identity(config, dataset_path, dataset), dataset.scenario, resume,
-                                console, allow_thread_change)
+    saved = open_run(run_dir, _identity(config, dataset_path, dataset), resume, console,
+                     resumable=lambda identity: _resumable_part(identity, dataset.scenario),
+                     differs="config or dataset", allow_thread_change=allow_thread_change)
     model = build_model(config, dataset).to(device)
     trainer = Pretrainer(model, config)
-    first_epoch = trainer.load_state_dict(checkpoint.load(checkpoint_path)) + 1 if resume else 1
-    metrics = _earlier_rows(run_dir, first_epoch)
-    write_text("".join(json.dumps(row) + "\n" for row in metrics), run_dir / "metrics.jsonl")
+    first_epoch = trainer.load_state_dict(saved) + 1 if saved is not None else 1
+    metrics = kept_metrics(run_dir, "epoch", first_epoch)
     target_return = dataset.top_quartile_return()
     sampler = WindowSampler(model, dataset, device)
     p = config.pretrain
-    started = time.perf_counter() - (metrics[-1]["wall_seconds"] if metrics else 0.0)
+    started = wall_clock_origin(metrics)
     with MetricsLog(run_dir, tensorboard) as log, stage_progress(console, progress) as progress:
         epochs = progress.add_task("epochs", total=p.epochs, completed=first_epoch - 1, status="", log="unit")
         steps = progress.add_task("steps ", total=p.steps_per_epoch, status="")
@@ -326,7 +308,7 @@ def _pretrain(config: Config, dataset_path: Path, run_dir: Path, device, resume:
             metrics.append(_epoch_row(epoch, p, losses, trainer.scheduler.get_last_lr()[0], evaluation,
                                       imitation, time.perf_counter() - started))
             log.append(metrics[-1])
-            checkpoint.save(trainer.state_dict(epoch), checkpoint_path)
+            checkpoint.save(trainer.state_dict(epoch), run_dir / "checkpoint.pt")
             progress.update(epochs, advance=1, status=_epoch_status(evaluation, imitation))
     return _finish(trainer.policy, run_dir, config, dataset, target_return, metrics)
 
@@ -337,11 +319,11 @@ def _finish(model: DecisionTransformer, run_dir: Path, config: Config, dataset: 
     dataset_return = float(dataset.episode_returns.mean())
     save_policy(model, run_dir / "model.pt", target_return, dataset.scenario, dataset.policy, config,
                 dataset_average_return=dataset_return)
-    learning_curve(metrics, dataset_return, run_dir / "learning_curve.png",
-                   title=f"offline pretraining on {dataset.scenario} / {dataset.policy}", x_label="epoch")
+    plot_learning_curve(run_dir, metrics, dataset_return, f"offline pretraining on {dataset.scenario} / "
+                        f"{dataset.policy}", "epoch")
     summary = {"scenario": dataset.scenario, "dataset_policy": dataset.policy,
                "epochs": config.pretrain.epochs, "final": metrics[-1], "target_return": target_return,
                "dataset_average_return": dataset_return,
                "wall_seconds": metrics[-1]["wall_seconds"]}
-    write_json(summary, run_dir / "summary.json")
+    write_summary(run_dir, summary)
     return summary

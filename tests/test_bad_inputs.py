@@ -270,9 +270,17 @@ def test_finetune_from_moves_the_condition_fields_only(world, tmp_path, capsys, 
 
     monkeypatch.setattr(finetune_module, "finetune", stop)
     code = main(["finetune", "--from", str(world / "run"), "--out", str(tmp_path / "ft"),
-                 "--set", "power.rings=2", "--set", "finetune.iterations=2"])
+                 "--set", "power.rings=2", "--set", "finetune.iterations=2",
+                 "--set", "model.d_model=16", "--set", "power.traffic.slots=24"])  # the run's own values
     assert code == 130, capsys.readouterr().err
     assert called["moved"] == {"power.rings": "2"}  # the network size moves; the model stays
+
+
+def test_scoring_accepts_a_fixed_field_at_the_trained_value(world, tmp_path, capsys):
+    out = tmp_path / "same"
+    assert main(["evaluate", "--run", str(world / "run"), "--out", str(out), "--set", "model.d_model=16",
+                 "--set", "pretrain.epochs=1"]) == 0
+    capsys.readouterr()
 
 
 def test_scoring_takes_the_settings_it_accepts(world, tmp_path, capsys):
@@ -367,7 +375,7 @@ def test_full_disk_during_pretrain_then_resume(world, tmp_path, tiny_config):
 
 @pytest.mark.slow
 def test_full_disk_during_finetune_then_resume(world, tmp_path, tiny_config):
-    sets = tiny_config.sets(**{"finetune.checkpoint_every": 1, "finetune.anchor_episodes": 0})
+    sets = tiny_config.sets("finetune", **{"finetune.checkpoint_every": 1, "finetune.anchor_episodes": 0})
     args = ["finetune", "--from", str(world / "run"), *sets]
     run = tmp_path / "run"
     result = _run([*args, "--out", str(run)], "--after", "1")

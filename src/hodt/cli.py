@@ -347,13 +347,15 @@ def _refuse_replaced_settings(from_: Path, overrides: dict, scenario_name: str) 
     owned = ("model.", "pretrain.", f"{scenario.section}.")
     moved = condition_overrides(overrides, scenario_name)
     replaced = {key: value for key, value in overrides.items() if key.startswith(owned) and key not in moved}
+    if not replaced or not (from_ / "model.pt").is_file():
+        return  # a missing model.pt is refused where the run is read
+    _, state = load_policy(from_ / "model.pt")
+    trained_config = configuration.from_dict(configuration.Config, json.loads(state["config"]))
+    replaced = _changes(trained_config, replaced)
     if not replaced:
         return
-    if (from_ / "model.pt").is_file():
-        _, state = load_policy(from_ / "model.pt")
-        trained_config = configuration.from_dict(configuration.Config, json.loads(state["config"]))
-        _refuse_reshaping(state["model_config"], trained_config, replaced, scenario_name,
-                          f"the policy in {from_}")
+    policy = f"the policy in {from_}"
+    _refuse_reshaping(state["model_config"], trained_config, replaced, scenario_name, policy)
     movable = ", ".join(f"{scenario.section}.{name}" for name in scenario.condition_fields)
     key = next(iter(replaced))
     raise UserError(f"--set {key}: fine-tuning --from {from_} keeps its model, pretraining and "
@@ -441,6 +443,13 @@ _SCORING_MODEL_FIELDS = ("model.decoding", "model.silence_threshold", "model.cap
                          "model.extrapolate_return_to_go")
 
 
+def _changes(config, overrides: dict) -> dict:
+    """The ``--set`` fields whose value differs from ``config``'s (the same value changes nothing
+    and is accepted wherever a field is fixed)."""
+    return {key: value for key, value in overrides.items()
+            if configuration.override(config, key, value) != config}
+
+
 def _refuse_unscored_settings(overrides: dict, section: str) -> None:
     """Refuse a ``--set`` that scoring a trained policy does not read (it would change nothing)."""
     for key in overrides:
@@ -515,8 +524,9 @@ def evaluate(
         )
     config = configuration.from_dict(configuration.Config, json.loads(state["config"]))
     overrides = configuration.parse_assignments(set_ or [])
-    _refuse_unscored_settings(overrides, SCENARIOS[state["scenario"]].section)
-    _refuse_reshaping(state["model_config"], config, overrides, state["scenario"], f"the policy in {run}")
+    changes = _changes(config, overrides)
+    _refuse_unscored_settings(changes, SCENARIOS[state["scenario"]].section)
+    _refuse_reshaping(state["model_config"], config, changes, state["scenario"], f"the policy in {run}")
     if eval_seed is not None:
         config = configuration.override(config, "evaluation.seed", eval_seed)
     if episodes is not None:

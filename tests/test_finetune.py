@@ -9,6 +9,7 @@ import shutil
 import numpy as np
 import pytest
 import torch
+from scipy import stats
 
 import hodt.train.finetune as finetune_module
 from hodt import checkpoint
@@ -1022,3 +1023,54 @@ def test_a_resume_over_a_damaged_config_json_is_one_line(finished, pretrained, t
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and "config.json" in err[0] and "damaged" in err[0], err
     assert (copy / "config.json").read_text() == damage  # nothing rewritten
+
+
+def test_paired_selection_replaces_only_on_a_significant_safe_improvement():
+    from types import SimpleNamespace
+
+    from hodt.train.selection import replaces
+
+    f = SimpleNamespace(selection_rule="paired", selection_alpha=0.05, selection_runaway_ratio=1.25)
+    rng = np.random.default_rng(0)
+    kept_cost = rng.uniform(1e6, 3e6, size=16)
+    kept = {"validation_returns": list(-kept_cost), "validation_score": -1.0}
+    better = kept_cost * rng.uniform(0.85, 0.95, size=16)
+    assert replaces(list(-better), 0.0, kept, f)
+    one_runaway = better.copy()
+    one_runaway[3] = 1.3 * kept_cost[3]  # better on average, but one episode runs away
+    assert not replaces(list(-one_runaway), 0.0, kept, f)
+    noise = kept_cost * rng.uniform(0.8, 1.2, size=16)  # no real change: the test does not decide
+    log_ratio = np.log(noise / kept_cost)
+    p = stats.ttest_1samp(log_ratio, 0.0, alternative="less").pvalue
+    assert replaces(list(-noise), 0.0, kept, f) == (p < 0.05) and p > 0.05
+    assert not replaces(list(-kept_cost), 0.0, kept, f)  # the same policy: no spread, kept
+    assert replaces(list(-better), 0.0, None, f)  # nothing kept yet: the first validated policy
+    best = SimpleNamespace(selection_rule="best")
+    assert replaces([], -0.5, kept, best) and not replaces([], -1.5, kept, best)
+
+
+def test_paired_selection_needs_paired_episodes(tiny_config):
+    from hodt import config as configuration
+    from hodt.errors import UserError
+
+    with pytest.raises(UserError, match="validation_episodes >= 2"):
+        configuration.validate(tiny_config(**{"finetune.selection_rule": "paired",
+                                              "finetune.validation_episodes": 1}))
+
+
+@pytest.mark.slow
+def test_paired_selection_keeps_what_the_rule_says_on_the_logged_returns(pretrained, tmp_path, tiny_config):
+    from hodt.train.selection import replaces
+
+    config = tiny_config(**{"finetune.selection_rule": "paired", "finetune.validation_episodes": 3,
+                            "finetune.validate_every": 1, "finetune.iterations": 4,
+                            "finetune.selection_alpha": 0.45})
+    summary = finetune(config, tmp_path / "run", "cpu", pretrained=pretrained["power"])
+    validated = [(m["policy_iteration"], m["validation_returns"]) for m in rows(tmp_path / "run")]
+    validated.append((summary["iterations"], summary["last"]["validation_returns"]))
+    kept = None
+    for iteration, returns in validated:  # the rule replayed on what the run logged
+        if replaces(returns, 0.0, kept, config.finetune):
+            kept = {"policy_iteration": iteration, "validation_returns": returns}
+    assert summary["selected"]["policy_iteration"] == kept["policy_iteration"]
+    assert summary["selected"]["validation_returns"] == kept["validation_returns"]

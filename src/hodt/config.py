@@ -258,6 +258,17 @@ class FinetuneConfig:
                                       "(mean), or mean over episodes of return / |return of the run's "
                                       "first policy| (relative: every episode weighs alike)",
                                       choices=("mean", "relative"))
+    # one noisy draw must not replace a good start (docs/finetuning.md, the deciding experiment)
+    selection_rule: str = param("best", "how validation replaces the kept policy: a higher validation score "
+                                "(best), or a one-sided paired t-test on the per-episode log cost ratio "
+                                "against the kept policy at selection_alpha, no episode above "
+                                "selection_runaway_ratio x its cost (paired)", choices=("best", "paired"),
+                                neutral="best")
+    selection_alpha: float = param(0.05, "paired selection: significance level of the one-sided test",
+                                   low=0.0, high=0.5, low_open=True, neutral=0.05)
+    selection_runaway_ratio: float = param(1.25, "paired selection: a candidate costing more than this "
+                                           "multiple of the kept policy's cost on any validation episode "
+                                           "is refused", low=1.0, neutral=1.25)
     checkpoint_every: int = param(10, "iterations between checkpoints (replay is saved every iteration)",
                                   low=1)
     snapshots: bool = param(True, "save the actor at every checkpoint (snapshots/iteration_NNNN/model.pt), "
@@ -415,6 +426,9 @@ def validate(node, prefix: str = "") -> None:
             f"config {prefix}select_on_validation=True needs {prefix}validation_episodes >= 1 "
             f"(or set {prefix}select_on_validation=False)"
         )
+    if isinstance(node, FinetuneConfig) and node.selection_rule == "paired" and node.validation_episodes < 2:
+        raise UserError(f"config {prefix}selection_rule=paired tests on paired episodes: it needs "
+                        f"{prefix}validation_episodes >= 2")
     if isinstance(node, ModelConfig) and node.d_model % node.n_head:
         raise UserError(f"config {prefix}n_head={node.n_head} must divide {prefix}d_model={node.d_model}")
     if isinstance(node, PowerConfig) and node.max_power_dbm < node.min_power_dbm:

@@ -27,9 +27,10 @@ collected it (after i - 1 iterations of updates). The evaluation episode never e
 buffer, the return target, any update or the model selection.
 
 Model selection: validation episodes have their own seed purpose (disjoint from evaluation and
-exploration by construction). With ``select_on_validation``, model.pt is the policy with the best
-validation score over the validated policies (the pretrained one first, then every
-``validate_every`` iterations) and the last one.
+exploration by construction). With ``select_on_validation``, model.pt is the policy validation
+kept among the validated policies (the pretrained one first, then every ``validate_every``
+iterations) and the last one: the best score, or with ``selection_rule = paired`` each candidate
+against the policy kept so far by a paired test (``hodt.train.selection``).
 ``validation_criterion`` scores the mean return, or the per-episode return relative to the run's
 first policy, averaged. summary.json holds the scores of the kept policy ("final"), of the last
 policy ("last"), which was kept ("selected"), and every episode played in the network
@@ -68,6 +69,7 @@ from hodt.train.episodes import check_replay_memory, critic_rewards, episode_arr
 from hodt.train.exploration import ExploringPolicy, NeighborhoodExploration
 from hodt.train.finetune_folder import FinetuneFolder, open_finetune_run
 from hodt.train.run import kept_metrics, wall_clock_origin
+from hodt.train.selection import replaces, validation_score
 from hodt.train.source import Source, check_actor_memory, load_source
 from hodt.train.updates import FineTuner
 
@@ -232,14 +234,14 @@ class OnlineRun:
             "validation_returns": returns,
             "validation_score": score,
         }
-        better = score is not None and (state.selected is None or score > state.selected["validation_score"])
-        if not better:
+        if score is None or not replaces(returns, score, state.selected, f):
             return
         evaluation = delay_stats(played.delays.episodes(self.eval_rows))
         eval_return = float(played.returns[self.eval_rows].double().mean())
         state.selected = {
             "policy_iteration": iteration - 1,
             "validation_return": played.validation["validation_return"],
+            "validation_returns": returns,
             "validation_score": score,
             "target_return": state.target_return,
             "eval": {"return": eval_return, **evaluation},
@@ -315,10 +317,12 @@ class OnlineRun:
         )
         score = validation_score(returns, state.validation_reference or returns, f.validation_criterion)
         final["validation_return"], final["validation_score"] = float(np.mean(returns)), score
-        if state.selected is None or score > state.selected["validation_score"]:
+        final["validation_returns"] = returns
+        if replaces(returns, score, state.selected, f):
             state.selected = {
                 "policy_iteration": f.iterations,
                 "validation_return": final["validation_return"],
+                "validation_returns": returns,
                 "validation_score": score,
                 "target_return": state.target_return,
                 "eval": final,
@@ -400,15 +404,6 @@ class Collected:
     delays: PacketDelays
     explored_fraction: float
     validation: dict = field(default_factory=dict)  # validation_return(s) and score, once validated
-
-
-def validation_score(returns: list, reference: list, criterion: str) -> float:
-    """Higher is better. ``mean``: the mean return, dominated by the heaviest episode (returns are
-    negative and scale with the load); ``relative``: the mean over episodes of return / |reference
-    return|, the reference being the run's first policy, so that every episode weighs alike."""
-    if criterion == "mean":
-        return float(np.mean(returns))
-    return float(np.mean([r / max(abs(ref), 1e-12) for r, ref in zip(returns, reference, strict=True)]))
 
 
 def lambda_rl_at(f, iteration: int) -> float:

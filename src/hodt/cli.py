@@ -148,13 +148,7 @@ def _check_baselines_memory(config, spec, device) -> None:
 
 
 def _methods(spec, chosen: list[str] | None) -> list[str]:
-    methods = chosen or list(spec.methods)
-    unknown = [m for m in methods if m not in spec.methods]
-    if unknown:
-        raise UserError(
-            f"unknown method {unknown[0]!r} for {spec.name}; expected one of {', '.join(spec.methods)}"
-        )
-    return methods
+    return [spec.check_method(name) for name in chosen or spec.methods]
 
 
 @_command()
@@ -215,9 +209,7 @@ def _collect_config(scenario: str, policy: str, episodes: int, slots, dataset_se
     if not 0 <= dataset_seed <= configuration.MAX_SEED:
         raise UserError(f"--dataset-seed must be in [0, 2^63 - 1], got {dataset_seed}")
     config = load_config(preset, overrides, scenario)
-    if policy not in spec.methods:
-        expected = ", ".join(spec.methods)
-        raise UserError(f"unknown policy {policy!r} for {spec.name}; expected one of {expected}")
+    spec.check_method(policy, "policy")
     return spec, config
 
 

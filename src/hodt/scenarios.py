@@ -58,6 +58,14 @@ class Scenario:
         return {**self.defaults, **self.preset_defaults.get(preset, {}), **datasets,
                 "reproduce.dataset_episodes": episodes}
 
+    def check_method(self, name: str, what: str = "method") -> str:
+        """``name`` when it is one of the scenario's methods, else a one-line ``UserError``
+        naming ``what`` was asked for (a method, a policy, a config field)."""
+        if name not in self.methods:
+            expected = ", ".join(self.methods)
+            raise UserError(f"unknown {what} {name!r} for {self.name}; expected one of {expected}")
+        return name
+
     @property
     def slots_field(self) -> str:
         """Dotted config path of the episode length."""

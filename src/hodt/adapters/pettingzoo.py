@@ -20,7 +20,7 @@ from pettingzoo import ParallelEnv
 from hodt import config as configuration
 from hodt.config import Config
 from hodt.errors import UserError
-from hodt.scenarios import SCENARIOS
+from hodt.scenarios import get as get_scenario
 
 
 class HodtParallelEnv(ParallelEnv):
@@ -29,9 +29,7 @@ class HodtParallelEnv(ParallelEnv):
     def __init__(
         self, scenario: str = "power", config: Config | None = None, seed: int = 0, device: str = "cpu"
     ):
-        if scenario not in SCENARIOS:
-            raise UserError(f"unknown scenario {scenario!r}; expected one of {', '.join(SCENARIOS)}")
-        self.scenario = SCENARIOS[scenario]
+        self.scenario = get_scenario(scenario)
         self.config = config or configuration.load("paper")
         self.device = device
         self.render_mode = None

@@ -113,9 +113,7 @@ def collect(config: Config, scenario, policy_name: str, episodes: int, seed: int
 
     ``action_noise`` > 0: the policy plays as a ``NoisyTeacher`` and its own choices are recorded
     as ``labels``."""
-    if policy_name not in scenario.methods:
-        raise UserError(f"unknown policy {policy_name!r} for {scenario.name}; expected one of "
-                        f"{', '.join(scenario.methods)}")
+    scenario.check_method(policy_name, "policy")
     if not 0.0 <= action_noise <= 1.0:
         raise UserError(f"action noise must be within [0, 1], got {action_noise}")
     env = scenario.make_env(config, "dataset", seed, range(episodes), device)

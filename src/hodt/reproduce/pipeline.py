@@ -41,6 +41,7 @@ from hodt.report.claims import check_claims, check_claims_paired
 from hodt.report.markdown import write_report
 from hodt.reproduce.chains import run_in_parallel
 from hodt.scenarios import DT_INFORMATION, SCENARIOS
+from hodt.scenarios import get as get_scenario
 from hodt.train.finetune import finetune
 from hodt.train.pretrain import pretrain
 
@@ -136,11 +137,8 @@ def plan(config: Config, scenario_name: str, seed: int, root: Path) -> dict[str,
         )
     }
     for quality in chains(config):
-        policy = dataset_policy(config, scenario, quality)
-        if policy not in scenario.methods:
-            raise UserError(
-                f"config reproduce.{quality}_policy={policy!r} must be one of {', '.join(scenario.methods)}"
-            )
+        policy = scenario.check_method(dataset_policy(config, scenario, quality),
+                                       f"config reproduce.{quality}_policy")
         collect_stage = Stage(
             f"collect-{quality}",
             {
@@ -215,8 +213,7 @@ def evaluate_run(run_dir: Path, config: Config, device) -> tuple[dict, list]:
 
 
 def _check_request(scenario_name: str, config: Config, only: str | None) -> None:
-    if scenario_name not in SCENARIOS:
-        raise UserError(f"unknown scenario {scenario_name!r}; expected one of {', '.join(SCENARIOS)}")
+    get_scenario(scenario_name)
     if only is not None and only not in chains(config):
         raise UserError(f"--only must be one of {', '.join(chains(config))} (reproduce.chains), got {only!r}")
     held_out = config.reproduce.held_out_episodes > 0 and only is None

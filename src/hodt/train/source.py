@@ -21,6 +21,7 @@ from hodt.models.decision_transformer import DecisionTransformer, DTConfig
 from hodt.models.io import check_training_memory, dt_config, load_policy, new_model
 from hodt.rollout import rollout
 from hodt.scenarios import SCENARIOS
+from hodt.scenarios import get as get_scenario
 from hodt.train.episodes import episode_arrays, returns_to_go
 
 
@@ -144,9 +145,7 @@ def check_actor_memory(shape: DTConfig, config: Config) -> None:
 def from_scratch(config: Config, scenario_name: str) -> Source:
     """A randomly initialized DT sized for the scenario, its feature scaler fitted on one
     uniform-random episode (online data: it enters the replay buffer and the interaction budget)."""
-    if scenario_name not in SCENARIOS:
-        raise UserError(f"unknown scenario {scenario_name!r}; expected one of {', '.join(SCENARIOS)}")
-    env = SCENARIOS[scenario_name].make_env(config, "exploration", config.finetune.seed, [0], "cpu")
+    env = get_scenario(scenario_name).make_env(config, "exploration", config.finetune.seed, [0], "cpu")
     played = rollout(env, UniformRandom(env, config.finetune.seed), record_rows=1, keep_rewards=True)
     arrays = episode_arrays(played, None, 0)
     T, K, F = arrays["own"].shape

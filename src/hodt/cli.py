@@ -312,13 +312,13 @@ def pretrain(
 
 
 def _pretrained_scenario(from_: Path) -> str:
-    from hodt import checkpoint
+    from hodt.models.io import policy_info
 
     if from_.is_file():
         raise UserError(f"--from {from_} is a file; give the run folder of a finished `hodt pretrain`")
     if not (from_ / "model.pt").is_file():
         raise UserError(f"--from {from_}: no model.pt there; point it at a finished `hodt pretrain` run")
-    return checkpoint.load(from_ / "model.pt")["scenario"]
+    return policy_info(from_ / "model.pt")["scenario"]
 
 
 def condition_overrides(overrides: dict, scenario_name: str) -> dict:

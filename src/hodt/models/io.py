@@ -77,6 +77,13 @@ def save_policy(model: DecisionTransformer, path: Path, target_return: float, sc
           "config": json.dumps(configuration.to_dict(config))}, path)
 
 
+def policy_info(path: Path) -> dict:
+    """What a ``model.pt`` holds besides its weights (scenario, target return, config, ...)."""
+    state = load(path)
+    del state["state_dict"]
+    return state
+
+
 def load_policy(path: Path) -> tuple[DecisionTransformer, dict]:
     """The actor of a ``model.pt`` (in eval mode) and the rest of the file."""
     state = load(path)

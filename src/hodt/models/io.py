@@ -38,9 +38,16 @@ def new_model(config: Config, shape: DTConfig) -> DecisionTransformer:
 
 
 def parameter_count(shape: DTConfig) -> int:
-    """Parameters of a DT of ``shape``, counted on the meta device (nothing is allocated)."""
-    with torch.device("meta"):
-        return sum(parameter.numel() for parameter in DecisionTransformer(shape).parameters())
+    """Parameters of a DT of ``shape``, counted on the meta device (nothing is allocated) for one
+    and two blocks, the blocks being alike: building a very deep model would take minutes."""
+
+    def count(blocks: int) -> int:
+        with torch.device("meta"):
+            model = DecisionTransformer(dataclasses.replace(shape, n_layer=blocks))
+        return sum(parameter.numel() for parameter in model.parameters())
+
+    one = count(1)
+    return one + (shape.n_layer - 1) * (count(2) - one)
 
 
 def activation_bytes(shape: DTConfig, batch: int) -> int:

@@ -1074,3 +1074,14 @@ def test_paired_selection_keeps_what_the_rule_says_on_the_logged_returns(pretrai
             kept = {"policy_iteration": iteration, "validation_returns": returns}
     assert summary["selected"]["policy_iteration"] == kept["policy_iteration"]
     assert summary["selected"]["validation_returns"] == kept["validation_returns"]
+
+
+@pytest.mark.parametrize("damage", ["x\n", '{"iteration": 1}\n'])
+def test_a_resume_over_damaged_metrics_is_refused(finished, pretrained, tmp_path, tiny_config, damage):
+    run, _ = finished
+    copy = tmp_path / "copy"
+    shutil.copytree(run, copy)
+    (copy / "metrics.jsonl").write_text(damage)
+    with pytest.raises(UserError, match=r"metrics.jsonl line 1 .*damaged"):
+        finetune(tiny_config(), copy, "cpu", pretrained=pretrained["power"], resume=True)
+    assert (copy / "metrics.jsonl").read_text() == damage  # nothing rewritten

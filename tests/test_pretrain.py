@@ -344,3 +344,18 @@ def test_a_resume_over_a_damaged_config_json_is_one_line(datasets, tmp_path, cap
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and "config.json" in err[0] and "damaged" in err[0], err
     assert (run / "config.json").read_text() == damage
+
+
+@pytest.mark.parametrize("damage", ["x\n", '{"epoch": "one", "wall_seconds": 1}\n', "[1]\n"])
+def test_a_resume_over_damaged_metrics_is_one_line_and_writes_nothing(datasets, tmp_path, capsys,
+                                                                      tiny_config, damage):
+    run = tmp_path / "run"
+    pretrain(tiny_config(**{"pretrain.epochs": 1}), datasets["power"], run, "cpu")
+    (run / "metrics.jsonl").write_text(damage)
+    before = {path.name: path.stat().st_mtime_ns for path in run.iterdir()}
+    capsys.readouterr()
+    code = main(["pretrain", "--dataset", str(datasets["power"]), "--out", str(run), "--resume",
+                 *tiny_config.sets(**{"pretrain.epochs": 1})])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "metrics.jsonl line 1" in err[0] and "damaged" in err[0], err
+    assert {path.name: path.stat().st_mtime_ns for path in run.iterdir()} == before

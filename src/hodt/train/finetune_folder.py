@@ -60,6 +60,7 @@ def open_finetune_run(
         console,
         resumable=_resumable,
         differs="config or source",
+        counter="iteration",
         allow_thread_change=allow_thread_change,
         refuse_checkpoint=refuse_shortening,
         rewrite_identity=True,  # so that an extended run records its new iterations

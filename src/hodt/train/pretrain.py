@@ -284,7 +284,7 @@ def _pretrain(config: Config, dataset_path: Path, run_dir: Path, device, resume:
     run_dir = Path(run_dir)
     saved = open_run(run_dir, _identity(config, dataset_path, dataset), resume, console,
                      resumable=lambda identity: _resumable_part(identity, dataset.scenario),
-                     differs="config or dataset", allow_thread_change=allow_thread_change)
+                     differs="config or dataset", counter="epoch", allow_thread_change=allow_thread_change)
     model = build_model(config, dataset).to(device)
     trainer = Pretrainer(model, config)
     first_epoch = trainer.load_state_dict(saved) + 1 if saved is not None else 1

@@ -12,6 +12,7 @@ from pathlib import Path
 from rich.console import Console
 
 from hodt import checkpoint
+from hodt.errors import UserError
 from hodt.figures import learning_curve
 from hodt.files import write_json, write_text
 
@@ -30,6 +31,7 @@ def open_run(
     *,
     resumable: Callable[[dict], dict],
     differs: str,
+    counter: str,
     allow_thread_change: bool,
     refuse_checkpoint: Callable[[dict], None] | None = None,
     rewrite_identity: bool = False,
@@ -37,8 +39,9 @@ def open_run(
     """The checkpoint a ``resume`` continues from (None for a new run). Refused: a start over a run,
     a resume with no checkpoint, a resume of another run (``resumable`` of the saved identity and of
     ``identity`` differ; ``differs`` names what), a resume on another thread count (unless
-    ``allow_thread_change``), and a checkpoint ``refuse_checkpoint`` refuses. Every refusal comes
-    before the warning that a resume computes differently. config.json is ``identity``, written for
+    ``allow_thread_change``), a checkpoint ``refuse_checkpoint`` refuses, and a metrics.jsonl that
+    is not rows counted by ``counter``. Every refusal comes before the warning that a resume
+    computes differently and before anything is written. config.json is ``identity``, written for
     a new run and, with ``rewrite_identity``, for a resume too."""
     checkpoint_path = checkpoint.check_run_folder(run_dir, resume)
     state = None
@@ -49,6 +52,7 @@ def open_run(
         state = checkpoint.load(checkpoint_path)
         if refuse_checkpoint is not None:
             refuse_checkpoint(state)
+        _metric_rows(run_dir / "metrics.jsonl", counter)
         checkpoint.warn_compute_change(run_dir, saved, console)
     if state is None or rewrite_identity:
         write_json(identity, run_dir / "config.json")
@@ -59,9 +63,27 @@ def kept_metrics(run_dir: Path, counter: str, first: int) -> list[dict]:
     """The rows of metrics.jsonl whose ``counter`` ("epoch", "iteration") is below ``first``, the
     first one this process runs; the file is rewritten to hold just those, since a resumed run
     replays every row after its checkpoint."""
-    lines = (run_dir / "metrics.jsonl").read_text().splitlines() if first > 1 else []
-    rows = [json.loads(line) for line in lines if line.strip() and json.loads(line)[counter] < first]
-    write_text("".join(json.dumps(row) + "\n" for row in rows), run_dir / "metrics.jsonl")
+    path = run_dir / "metrics.jsonl"
+    rows = [row for row in _metric_rows(path, counter) if row[counter] < first] if first > 1 else []
+    write_text("".join(json.dumps(row) + "\n" for row in rows), path)
+    return rows
+
+
+def _metric_rows(path: Path, counter: str) -> list[dict]:
+    """Every row of a metrics.jsonl; a line that is not one (JSON with its ``counter`` and
+    ``wall_seconds``) is a one-line ``UserError`` naming the file and the line."""
+    rows = []
+    for number, line in enumerate(path.read_text().splitlines(), start=1):
+        if not line.strip():
+            continue
+        try:
+            row = json.loads(line)
+        except ValueError:
+            row = None
+        if not isinstance(row, dict) or not isinstance(row.get(counter), int) or "wall_seconds" not in row:
+            raise UserError(f"{path} line {number} is not a metrics row (JSON with its {counter} and "
+                            "wall_seconds); the run folder is damaged: start the run again in another --out")
+        rows.append(row)
     return rows
 
 

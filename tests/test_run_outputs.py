@@ -49,3 +49,17 @@ def test_a_replay_buffer_larger_than_the_memory_is_refused(tmp_path, capsys, tin
     error = capsys.readouterr().err.strip().splitlines()[-1]
     assert error.startswith("hodt: error: a replay buffer of") and "finetune.replay_episodes" in error
     assert not (tmp_path / "run" / "checkpoint.pt").exists()
+
+
+def test_the_replay_buffer_is_checked_once_a_process(tmp_path, capsys, tiny_config, monkeypatch):
+    """Once, at the first episode: a check at every iteration would stop a long run when another
+    process holds memory for a moment, although the buffer it checks was sized at the start."""
+    import hodt.train.finetune as finetune_module
+
+    checks = []
+    real = finetune_module.check_replay_memory
+    monkeypatch.setattr(finetune_module, "check_replay_memory", lambda *a: checks.append(real(*a)))
+    args = ["finetune", "--scratch", "power", "--out", str(tmp_path / "run"), *tiny_config.sets()]
+    assert main(args) == 0
+    capsys.readouterr()
+    assert len(checks) == 1

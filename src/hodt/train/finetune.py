@@ -163,6 +163,7 @@ class OnlineRun:
         ]
         self.validation_keys = [("validation", f.seed, j) for j in range(f.validation_episodes)]
         self.eval_rows = list(range(1, 1 + len(self.evaluation_keys)))
+        self.replay_checked = False  # the full buffer's memory, checked once a process
 
     def iteration(self, iteration: int, started: float) -> dict:
         """One iteration of the online algorithm; returns its metrics row."""
@@ -200,10 +201,11 @@ class OnlineRun:
         with rollout_threads(self.device):
             played = rollout(env, policy, record_rows=1, keep_rewards=True)
         arrays = episode_arrays(played, policy.exploring, 0)
-        if iteration == self.state.iteration + 1:  # the first of this process: before the buffer grows
+        if not self.replay_checked:  # the first episode of this process: before the buffer grows
             check_replay_memory(
                 f, self.model.config, self.source.dataset is not None, *arrays["actions"].shape
             )
+            self.replay_checked = True
         self.folder.save_episode(iteration, arrays)
         self.replay.add(make_episode(self.model, **arrays, critic_view=self.critic_view))
         # summed over the recorded slots, not accumulated during the rollout: the order of the sum

@@ -41,10 +41,10 @@ RUNAWAY = 2.0  # an episode above this multiple of the teacher's delay has run a
 
 def start_of(run: Path) -> Path:
     """The pretrained run a fine-tuning run started from."""
-    identity = json.loads((run / "config.json").read_text())
-    if "pretrained" not in identity:
+    source = json.loads((run / "config.json").read_text()).get("source", {})
+    if "pretrained" not in source:
         raise SystemExit(f"{run}: config.json names no pretrained start (a run from scratch?)")
-    return Path(identity["pretrained"])
+    return Path(source["pretrained"])
 
 
 def judged(kept: list, start: list, teacher: list) -> dict:

@@ -70,7 +70,7 @@ from hodt.train.exploration import ExploringPolicy, NeighborhoodExploration
 from hodt.train.finetune_folder import FinetuneFolder, open_finetune_run
 from hodt.train.run import kept_metrics, wall_clock_origin
 from hodt.train.selection import replaces, validation_score
-from hodt.train.source import Source, check_actor_memory, load_source
+from hodt.train.source import Source, load_source
 from hodt.train.updates import FineTuner
 
 
@@ -97,7 +97,6 @@ def finetune(
     run_dir = Path(run_dir)
     with checkpoint.training_threads(config.finetune.threads):
         source = load_source(config, pretrained, scratch_scenario, dataset_path, moved or {})
-        check_actor_memory(source.model.config, source.config)
         saved_state = open_finetune_run(run_dir, source, resume, console, allow_thread_change)
         run = OnlineRun(source, FinetuneFolder(run_dir, source), device)
         if saved_state is not None:

@@ -103,6 +103,7 @@ def from_pretrained(config: Config, pretrained: Path, dataset_path: Path | None,
         config, model=saved.model, pretrain=saved.pretrain, **{section: getattr(saved, section)}
     )
     config = moved_conditions(config, scenario_name, moved)
+    check_actor_memory(model.config, config)
     identity = {
         "pretrained": str(pretrained),
         "pretrained_model_sha256": files.file_sha256(pretrained / "model.pt"),

@@ -157,6 +157,43 @@ def test_team_critic_reward_by_hand():
     assert scoped_rewards(rewards, "own") is rewards
 
 
+def test_advantage_weighted_cross_entropy_by_hand():
+    logits = torch.tensor([[0.0, math.log(3.0)], [0.0, 0.0]])  # pi = (1/4, 3/4), (1/2, 1/2)
+    actions = torch.tensor([1, 0])
+    q = torch.tensor([[1.0, 3.0], [2.0, 0.0]])
+    # A(played) = 3 - 2.5 = 0.5 and 2 - 1 = 1; -log pi(played) = -log 3/4 and log 2
+    _, info = hybrid_actor_loss(logits, actions, q, 1.0, 0.0, rl_objective="played")
+    assert info["rl_loss"] == pytest.approx((0.5 * -math.log(0.75) + 1.0 * math.log(2.0)) / 2, rel=1e-6)
+
+
+def test_the_played_objective_vanishes_with_the_advantage_the_expected_one_does_not():
+    def rl_gradient(objective, scale):
+        logits = torch.tensor([[0.3, -0.2, 0.1]], requires_grad=True)
+        q = scale * torch.tensor([[0.0, 1.0, -2.0]])
+        with_rl, _ = hybrid_actor_loss(logits, torch.tensor([1]), q, 1.0, 0.0, rl_objective=objective)
+        without, _ = hybrid_actor_loss(logits, torch.tensor([1]), None, 1.0, 0.0)
+        return torch.autograd.grad(with_rl - without, logits)[0]
+
+    assert torch.allclose(rl_gradient("played", 1e-3), 1e-3 * rl_gradient("played", 1.0), rtol=1e-4)
+    assert torch.allclose(rl_gradient("expected", 1e-3), rl_gradient("expected", 1.0), rtol=1e-4)
+    assert rl_gradient("played", 1.0)[0, 1] < 0  # the played action had a positive advantage
+
+
+def test_unweighted_team_backlog_by_hand():
+    from hodt.train.episodes import critic_rewards, scoped_rewards
+
+    own = torch.zeros(3, 2, 4)
+    own[..., 2] = torch.tensor([[4.0, 0.0], [2.0, 6.0], [1.0, 1.0]])  # bits queued after arrivals
+    rewards = torch.full((3, 2), -99.0, dtype=torch.float64)  # not read
+    backlog = scoped_rewards(rewards, "team_backlog", own, backlog_feature=2)
+    # the next slot's mean queue, every link once; the last slot repeats the one before
+    assert torch.equal(backlog, torch.tensor([[-4.0] * 2, [-1.0] * 2, [-1.0] * 2], dtype=torch.float64))
+    mask = torch.tensor([[True, False], [True, True]])  # neighborhoods of 2 and 3 links: mean 2.5
+    linear = critic_rewards(rewards, own, mask, scale=5.0, transform="linear", scope="team_backlog",
+                            backlog_feature=2)
+    assert torch.allclose(linear, backlog.float() / 2.0)
+
+
 def test_polyak_moves_targets_by_exactly_kappa():
     critics = TwinCritics(x_dim=3, max_neighbors=2, num_actions=4, hidden=5)
     before = [p.clone() for p in critics.target.parameters()]
@@ -991,7 +1028,7 @@ def test_fine_tuning_at_moved_conditions_plays_the_moved_network(pretrained, tmp
 def test_a_perturbed_teachers_random_actions_are_exploratory_in_the_anchors(tiny_config):
     config = tiny_config()
     dataset = collect(config, SCENARIOS["power"], "itlinq", 3, 0, "cpu", action_noise=0.5)
-    anchors = finetune_module._anchors(dataset, build_model(config, dataset), 2, lambda r: r.float())
+    anchors = finetune_module._anchors(dataset, build_model(config, dataset), 2, lambda r, *_: r.float())
     best = sorted(np.argsort(-dataset.episode_returns.mean(axis=1), kind="stable")[:2].tolist())
     for n, episode in zip(best, anchors, strict=True):
         replaced = torch.from_numpy(dataset.actions[n] != dataset.labels[n])

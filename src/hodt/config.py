@@ -205,6 +205,12 @@ class FinetuneConfig:
     grad_clip: float = param(1.0, "gradient-norm clip (actor and critics)", low=0.0, low_open=True)
     lambda_rl: float = param(1.0, "weight of the critic-guided RL term (0: supervised only, ODT); "
                              "scenario defaults: power 6, beam 5", low=0.0)
+    # "played" vanishes with the advantage, so near a good policy the update stops (docs/finetuning.md)
+    rl_objective: str = param("expected", "the RL term: the policy's expected advantage over all actions "
+                              "over the batch's advantage standard deviation (expected, the paper's), "
+                              "or the advantage-weighted cross-entropy of the played actions, in the "
+                              "critic's reward units (played)", choices=("expected", "played"),
+                              neutral="expected")
     lambda_entropy: float = param(0.01, "weight of the entropy bonus", low=0.0)
     critic_gamma: float = param(0.9, "bootstrapping discount gamma_c of the critic", low=0.0, high=0.999)
     polyak: float = param(0.005, "kappa: target networks move this fraction per step (1: no targets)",
@@ -212,9 +218,11 @@ class FinetuneConfig:
     critic_reward: str = param("log", "critic's reward: r / s (linear) or sign(r) log1p(|r| / s) (log), "
                                "s the offline data's mean per-slot |r|", choices=("linear", "log"))
     # Not in the paper (its critic learns r_k); the team reward helps power only (docs/finetuning.md)
-    critic_reward_scope: str = param("own", "reward the critics learn for agent k: its own r_k (own), or "
-                                     "the mean over all agents of r_m (team); scenario default: power "
-                                     "team", choices=("own", "team"))
+    critic_reward_scope: str = param("own", "reward the critics learn for agent k: its own r_k (own), "
+                                     "the mean over all agents of r_m (team), or minus the mean over "
+                                     "all agents of the bits queued, every link counted once "
+                                     "(team_backlog); scenario default: power team",
+                                     choices=("own", "team", "team_backlog"))
     critic_hidden: int = param(256, "hidden width of the two-layer critic MLPs", low=1)
     twin_critics: bool = param(True, "bootstrap on the minimum of two critics (False: one critic)")
     neighbor_actions: bool = param(True, "critic conditioned on the neighbors' concurrent actions")

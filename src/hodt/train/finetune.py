@@ -136,12 +136,13 @@ class OnlineRun:
         self.config, self.f, self.source, self.folder, self.device = config, f, source, folder, device
         self.model = source.model.to(device)
         self.scenario = SCENARIOS[source.scenario_name]
-        slots = getattr(config, self.scenario.section).traffic.slots
+        section = getattr(config, self.scenario.section)
         self.critic_view = functools.partial(
             critic_rewards,
-            scale=float(self.model.scaler.return_scale) / slots,
+            scale=float(self.model.scaler.return_scale) / section.traffic.slots,
             transform=f.critic_reward,
             scope=f.critic_reward_scope,
+            backlog_feature=self.scenario.own_features(section).index("backlog_bits"),
         )
         torch.manual_seed(f.seed)  # critic initialization
         self.tuner = FineTuner(self.model, config)

@@ -1,4 +1,4 @@
-"""``hodt study scale|load``: a reproduction's DTs scored where the network moved."""
+"""``hodt study scale|load|channel``: a reproduction's DTs scored where the network moved."""
 
 from __future__ import annotations
 
@@ -81,6 +81,26 @@ def test_a_moved_condition_equals_scoring_there_independently(scale, reproductio
     assert versus["geometric"] == pytest.approx(np.exp(np.mean(np.log(ratio))) - 1, rel=1e-12)
     low, high = versus["ci95"]
     assert low <= versus["geometric"] <= high
+
+
+@pytest.mark.slow
+def test_channel_study_scores_the_dts_on_a_3gpp_channel(reproduction, tiny, tmp_path):
+    pytest.importorskip("sionna", reason="the extra sionna is not installed")
+    out = tmp_path / "channel"
+    summary = study.run_study("channel", "power", power_config(tiny), 0, reproduction, ["umi"], out, "cpu",
+                              "hodt study channel")
+    assert [(row["value"], row["trained"]) for row in summary["conditions"]] == [("paper", True), ("umi", False)]
+    umi = summary["conditions"][1]
+    config = power_config(tiny, **{"power.channel": "umi"})
+    with sealed_test_scoring():
+        wmmse = score_baseline(config, SCENARIOS["power"], "delayed_wmmse", config.reproduce.test_seed,
+                               config.reproduce.test_episodes, "cpu", purpose="test")
+    assert umi["methods"]["delayed_wmmse"] == wmmse
+    assert umi["methods"]["delayed_wmmse"] != summary["conditions"][0]["methods"]["delayed_wmmse"]
+    assert "| large-scale channel | paper (trained) | umi |" in (out / "study.md").read_text()
+    assert (out / "figures" / "study.png").is_file()
+    ledger = [json.loads(line) for line in (out / "test-ledger.jsonl").read_text().splitlines()]
+    assert [line["what"] for line in ledger] == ["hodt study: condition channel=umi"]
 
 
 @pytest.mark.slow

@@ -792,6 +792,26 @@ def study_load(
            ledger)
 
 
+@_command(study_app, name="channel")
+def study_channel(
+    scenario: ScenarioArg,
+    reproduction: Reproduction,
+    at: Annotated[list[str] | None, typer.Option(help="channels scored (default uma umi)")] = None,
+    preset: Preset = "quick",
+    train_seed: TrainSeed = 0,
+    algorithm: Algorithm = "hodt",
+    out: StudyOut = None,
+    device: Device = "cpu",
+    set_: Sets = None,
+    adapted: AdaptedRuns = None,
+    ledger: Ledger = None,
+) -> None:
+    """The DTs on 3GPP TR 38.901 UMa and UMi channels (power.channel), beside the baselines, on test
+    episodes."""
+    _study("channel", scenario, reproduction, at, preset, train_seed, algorithm, out, device, set_, adapted,
+           ledger)
+
+
 def _shown(value) -> str:
     """A value as ``--set`` takes it."""
     return str(value).lower() if isinstance(value, bool) else str(value)

@@ -10,6 +10,7 @@ Invalid values fail at load time with a message naming the field and its allowed
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -62,6 +63,19 @@ class PowerConfig:
     max_power_dbm: float = param(23.0, "largest transmit power (dBm)")
     neighbor_threshold_db: float = param(-8.0, "relative path loss a_j->i / a_i->i for a neighbor (dB)")
     max_neighbors: int = param(6, "neighbors per agent, strongest first", low=0)
+    # 38.901 through Sionna, the optional extra (docs/model.md, "3GPP channels")
+    channel: str = param("paper", "large-scale channel: the paper's path-loss law on the hexagonal layout "
+                         "(paper), or 3GPP TR 38.901 urban macro (uma) or micro (umi) from Sionna, with "
+                         "line of sight, shadowing and wraparound (extra: sionna)",
+                         choices=("paper", "uma", "umi"), neutral="paper")
+    inter_site_distance_m: float = param(0.0, "distance between neighbouring sites of the 38.901 channels "
+                                         "(m; 0: the scenario's, UMa 500, UMi 200; the paper channel's "
+                                         "geometry is cell_radius_m)", low=0.0, neutral=0.0)
+    carrier_frequency_hz: float = param(2e9, "carrier frequency of the 38.901 channels (Hz)", low=5e8,
+                                        high=1e11, neutral=2e9)
+    indoor_probability: float = param(0.0, "share of users indoors in the 38.901 channels, with the "
+                                      "low-loss outdoor-to-indoor penetration", low=0.0, high=1.0,
+                                      neutral=0.0)
     traffic: TrafficConfig = field(default_factory=TrafficConfig)
 
     @property
@@ -444,6 +458,27 @@ def validate(node, prefix: str = "") -> None:
             f"config {prefix}max_power_dbm={node.max_power_dbm} must be >= "
             f"{prefix}min_power_dbm={node.min_power_dbm}"
         )
+    if isinstance(node, PowerConfig):
+        _check_channel_fields(node, prefix)
+
+
+# fields that only one kind of large-scale channel reads
+PAPER_CHANNEL_FIELDS = ("cell_radius_m", "min_distance_m", "pathloss_intercept_db", "pathloss_slope_db")
+TR38901_FIELDS = ("inter_site_distance_m", "carrier_frequency_hz", "indoor_probability")
+
+
+def _check_channel_fields(node: PowerConfig, prefix: str) -> None:
+    """A 38.901 channel needs Sionna; a field the chosen channel does not read must stay at its
+    default, so that a setting never goes silently unused."""
+    if node.channel != "paper" and importlib.util.find_spec("sionna") is None:
+        raise UserError(f"config {prefix}channel={node.channel} needs Sionna: install the extra with "
+                        "`uv sync --extra sionna`")
+    unread = TR38901_FIELDS if node.channel == "paper" else PAPER_CHANNEL_FIELDS
+    default = PowerConfig()
+    for name in unread:
+        if getattr(node, name) != getattr(default, name):
+            raise UserError(f"config {prefix}{name} is not read by {prefix}channel={node.channel}; "
+                            f"leave it at {getattr(default, name):g} or choose another channel")
 
 
 def _integer(raw) -> int:

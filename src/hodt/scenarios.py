@@ -100,7 +100,7 @@ SCENARIOS = {
         },
         datasets={"expert": "wmmse", "medium": "delayed_wmmse"},
         dataset_episodes={"paper": 40, "quick": 8},
-        condition_fields=("rings", "traffic.arrival_rate_pps"),
+        condition_fields=("rings", "traffic.arrival_rate_pps", "channel"),
         episode_bytes=lambda config: simulator_bytes(config.power, 1),
     ),
     "beam": Scenario(

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import torch
 
 from hodt.config import PowerConfig
+from hodt.envs import tr38901
 from hodt.envs.base import BatchedEnv, Observation, neighbor_table
 from hodt.envs.seeding import ChunkedDraws, generators
 from hodt.files import check_memory
@@ -217,12 +218,15 @@ class PowerEnv(BatchedEnv):
     def _reset_channel(self) -> None:
         c, device = self.config, self.device
         layout = generators(self.purpose, self.seed, self.episode_ids, "layout")
-        offsets = torch.stack([drop_users(c, g) for g in layout])  # (E, K, 2)
-        self.user_xy = self.ap_xy + offsets
-        # distance[e, j, k]: AP j to user k
-        distance = (self.ap_xy[None, :, None, :] - self.user_xy[:, None, :, :]).norm(dim=-1)
-        self.distance = distance.to(device)
-        self.path_gain = path_loss_gain(c, self.distance)  # alpha (E, K, K)
+        if c.channel == "paper":
+            offsets = torch.stack([drop_users(c, g) for g in layout])  # (E, K, 2)
+            self.user_xy = self.ap_xy + offsets
+            # distance[e, j, k]: AP j to user k
+            distance = (self.ap_xy[None, :, None, :] - self.user_xy[:, None, :, :]).norm(dim=-1)
+            self.distance = distance.to(device)
+            self.path_gain = path_loss_gain(c, self.distance)  # alpha (E, K, K)
+        else:
+            self._reset_tr38901(layout)
         direct = torch.diagonal(self.path_gain, dim1=1, dim2=2)  # (E, K)
         relative = self.path_gain / direct[:, None, :]  # [e, j, i] = alpha_{j->i} / alpha_{i->i}
         threshold = 10.0 ** (c.neighbor_threshold_db / 10.0)
@@ -246,6 +250,18 @@ class PowerEnv(BatchedEnv):
         self.previous_power = torch.zeros(E, K, dtype=torch.float64, device=device)
         self.previous_interference = torch.full((E, K), self.noise_w, dtype=torch.float64, device=device)
         self.previous_se = torch.zeros(E, K, dtype=torch.float64, device=device)
+
+    def _reset_tr38901(self, layout: list[torch.Generator]) -> None:
+        """Positions, wraparound distances and large-scale gains of each episode from Sionna's 38.901
+        model, one drop per episode seeded from its layout stream."""
+        c = self.config
+        seeds = [int(torch.randint(0, 2**63 - 1, (1,), generator=g)) for g in layout]
+        drops = [tr38901.large_scale(c.channel, c.rings, c.inter_site_distance_m, c.carrier_frequency_hz,
+                                     c.indoor_probability, seed) for seed in seeds]
+        self.ap_xy = drops[0].ap_xy  # Sionna's grid; the same in every episode
+        self.user_xy = torch.stack([d.user_xy for d in drops])
+        self.distance = torch.stack([d.distance for d in drops]).to(self.device)
+        self.path_gain = torch.stack([d.path_gain for d in drops]).to(self.device)
 
     def _advance_channel(self) -> None:
         self.previous_gain = self.gain

@@ -17,8 +17,14 @@ def _ms(stats: dict) -> str:
     return f"{text} ({stats['undelivered']} undelivered)" if stats.get("undelivered") else text
 
 
+def _shown(value) -> str:
+    """A condition as the report writes it: numbers in short form, names as they are."""
+    return value if isinstance(value, str) else f"{value:g}"
+
+
 def _header(summary: dict) -> list[str]:
-    columns = [f"{row['axis']:g}{' (trained)' if row['trained'] else ''}" for row in summary["conditions"]]
+    columns = [f"{_shown(row['axis'])}{' (trained)' if row['trained'] else ''}"
+               for row in summary["conditions"]]
     return [f"| {summary['axis']} | " + " | ".join(columns) + " |",
             "|---|" + "---:|" * len(columns)]
 
@@ -67,7 +73,7 @@ def _adapted(summary: dict) -> list[str]:
     for row, run in runs:
         episodes = "—" if run["online_episodes"] is None else str(run["online_episodes"])
         delay = _ms(row["methods"][run["name"]])
-        lines.append(f"| {_label(run['name'])} | {row['axis']:g} | {episodes} | {delay} | "
+        lines.append(f"| {_label(run['name'])} | {_shown(row['axis'])} | {episodes} | {delay} | "
                      f"{_interval(run['versus_teacher'])} vs {LABELS.get(run['teacher'], run['teacher'])} | "
                      f"{_interval(run['versus_finetuned'])} | {_interval(run['versus_pretrained'])} |")
     return lines + [""]
@@ -104,7 +110,7 @@ def write_study_report(summary: dict, out: Path) -> None:
               for name in _names(summary)}
     condition_curves(x, series, out / "figures" / "study.png", x_label=summary["axis"],
                      log_x=summary["study"] == "scale", trained=trained,
-                     title=f"{summary['scenario']}: trained at {trained:g}, no retraining elsewhere"
+                     title=f"{summary['scenario']}: trained at {_shown(trained)}, no retraining elsewhere"
                      + (" (but 'fine-tuned here')" if any(row.get("adapted") for row in conditions) else ""))
     test = summary["test"]
     wall = sum(row["wall_seconds"] for row in conditions)
@@ -114,7 +120,7 @@ def write_study_report(summary: dict, out: Path) -> None:
         f"`{summary['command']}`",
         "",
         f"The decision transformers of the reproduction in `{summary['reproduction']}` (training "
-        f"seed {summary['train_seed']}), trained at {summary['field']} = {summary['trained_value']:g}, "
+        f"seed {summary['train_seed']}), trained at {summary['field']} = {_shown(summary['trained_value'])}, "
         f"scored without retraining where {summary['field']} moved, beside the baselines. Every method "
         f"plays the same sealed test episodes of each condition ({test['episodes']} episodes of test "
         f"seed {test['seed']}; none of them chose anything). Scoring took {wall:.0f} s in all.",

@@ -1,8 +1,10 @@
-"""``hodt study scale|load``: a reproduction's four DTs, scored without retraining where the network
-moved (more cells, another packet load), beside the baselines, on the sealed test episodes.
+"""``hodt study scale|load|channel``: a reproduction's four DTs, scored without retraining where the
+network moved (more cells, another packet load, 3GPP channels), beside the baselines, on the sealed
+test episodes.
 
 A condition is one value of one field of the scenario's config section (``power.rings`` for
-``scale``, ``power.traffic.arrival_rate_pps`` for ``load``); everything else is the reproduction's
+``scale``, ``power.traffic.arrival_rate_pps`` for ``load``, ``power.channel`` for ``channel``);
+everything else is the reproduction's
 config. Every method plays the same test episodes of each condition (the ``test`` seed purpose,
 ``reproduce.test_seed``, ``reproduce.test_episodes``). The trained condition is the reproduction's
 own test set, read from its test stage when that is done. Each condition is scored once into
@@ -46,6 +48,10 @@ class Study:
     def default_values(self, trained) -> list:
         return [self.cast(round(d * trained, 6)) if self.relative else d for d in self.defaults]
 
+    def parse(self, raw):
+        """A condition's value as a config file or ``--set`` wrote it."""
+        return self.cast(raw) if self.cast is str else self.cast(float(raw))
+
     def axis_value(self, value, section) -> float:
         """The value the report's axis shows: the number of cells for ``rings``."""
         return section.num_links if self.field == "rings" else value
@@ -56,6 +62,7 @@ STUDIES = {
     # power, trained at 25 packets/s: 15, 20 and 30
     "load": Study("load", "traffic.arrival_rate_pps", "arrival rate (packets/s)", (0.6, 0.8, 1.2),
                   relative=True),
+    "channel": Study("channel", "channel", "large-scale channel", ("uma", "umi"), str),
 }
 
 # the baselines a study scores beside the DTs (the exhaustive and random ones add nothing here)
@@ -138,7 +145,7 @@ def adapted_runs(config: Config, scenario: str, train_seed: int, reproduction: P
         if path not in moved:
             raise UserError(f"--adapted {run}: fine-tuned without moving {path} (`--set {path}=VALUE`)")
         episodes = json.loads((run / "summary.json").read_text()).get("online_episodes", {}).get("total")
-        value = study.cast(float(moved[path]))
+        value = study.parse(moved[path])
         found.append(Adapted(f"dt_adapted_{quality}", quality, value, run / "model.pt", episodes))
     names = [a.name for a in found]
     if len(set(names)) < len(names):

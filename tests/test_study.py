@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -10,6 +11,7 @@ import pytest
 import hodt.reproduce.study as study
 from hodt.cli import main
 from hodt.envs.seeding import sealed_test_scoring
+from hodt.errors import UserError
 from hodt.evaluate.scoring import score_baseline, score_run
 from hodt.reproduce.pipeline import reproduce
 from hodt.scenarios import SCENARIOS, load_config
@@ -89,7 +91,8 @@ def test_channel_study_scores_the_dts_on_a_3gpp_channel(reproduction, tiny, tmp_
     out = tmp_path / "channel"
     summary = study.run_study("channel", "power", power_config(tiny), 0, reproduction, ["umi"], out, "cpu",
                               "hodt study channel")
-    assert [(row["value"], row["trained"]) for row in summary["conditions"]] == [("paper", True), ("umi", False)]
+    conditions = [(row["value"], row["trained"]) for row in summary["conditions"]]
+    assert conditions == [("paper", True), ("umi", False)]
     umi = summary["conditions"][1]
     config = power_config(tiny, **{"power.channel": "umi"})
     with sealed_test_scoring():
@@ -101,6 +104,23 @@ def test_channel_study_scores_the_dts_on_a_3gpp_channel(reproduction, tiny, tmp_
     assert (out / "figures" / "study.png").is_file()
     ledger = [json.loads(line) for line in (out / "test-ledger.jsonl").read_text().splitlines()]
     assert [line["what"] for line in ledger] == ["hodt study: condition channel=umi"]
+
+
+@pytest.mark.slow
+def test_a_report_that_ships_its_policies_is_studied_as_its_reproduction(scale, reproduction, tiny, tmp_path):
+    report = tmp_path / "report"
+    report.mkdir()
+    shutil.copy(reproduction / "results.json", report)
+    shutil.copytree(reproduction / "policies", report / "policies")
+    _, summary = scale
+    again = study.run_study("scale", "power", power_config(tiny), 0, report, [2], tmp_path / "out", "cpu",
+                            "hodt study scale")
+    for mine, theirs in zip(again["conditions"], summary["conditions"], strict=True):
+        for name in theirs["methods"]:
+            assert mine["methods"][name] == theirs["methods"][name], (mine["value"], name)
+    with pytest.raises(UserError, match="made with another config"):
+        study.run_study("scale", "power", power_config(tiny, **{"finetune.lambda_rl": 2.0}), 0, report, [2],
+                        tmp_path / "other", "cpu", "hodt study scale")
 
 
 @pytest.mark.slow

@@ -32,7 +32,7 @@ PROTOCOL_FIELDS = ("evaluation.seed", "evaluation.episodes", "reproduce.held_out
                    "reproduce.held_out_episodes", "reproduce.test_seed", "reproduce.test_episodes")
 
 
-def _read_report(report: Path) -> dict:
+def read_report(report: Path) -> dict:
     path = Path(report) / "results.json"
     if not path.is_file():
         raise UserError(f"{report}: no results.json there; give a `hodt reproduce --out` folder or a report "
@@ -89,7 +89,7 @@ def rescore(report: Path, out: Path, device, ledger: Path, command: str,
     """Score the report's shipped policies and the baselines on the current protocol's episodes;
     write ``OUT/rescored.json`` and ``OUT/rescored.md``."""
     console = console or Console(stderr=True)
-    saved = _read_report(report)
+    saved = read_report(report)
     scenario_name = saved["scenario"]
     scenario = SCENARIOS[scenario_name]
     config = protocol_config(saved)

@@ -33,6 +33,7 @@ from hodt.progress import stage_progress
 from hodt.report.claims import paired_interval
 from hodt.report.study import write_study_report
 from hodt.reproduce.pipeline import chains, dataset_policy, dt_stages, plan, score_methods
+from hodt.reproduce.rescore import protocol_config, read_report, shipped_models
 from hodt.scenarios import SCENARIOS
 
 
@@ -83,10 +84,29 @@ def condition_config(config: Config, scenario: str, study: Study, value) -> Conf
     return moved
 
 
+def shipped_report(config: Config, scenario: str, train_seed: int, reproduction: Path) -> dict | None:
+    """The results.json of a report that ships its policies (``hodt rescore`` reads the same), when
+    ``reproduction`` is one made with this config; None for a ``hodt reproduce --out`` folder."""
+    if not (reproduction / "results.json").is_file() or (reproduction / "stages").is_dir():
+        return None
+    saved = read_report(reproduction)
+    same = (saved["scenario"] == scenario and saved["seed"] == train_seed
+            and configuration.key_dict(protocol_config(saved)) == configuration.key_dict(config))
+    if not same:
+        raise UserError(f"--reproduction {reproduction}: its report was made with another config, scenario "
+                        "or training seed; give the --preset, --train-seed, --algorithm and --set it ran")
+    return saved
+
+
 def trained_models(config: Config, scenario: str, train_seed: int, reproduction: Path) -> dict[str, Path]:
-    """The DTs of the reproduction in ``reproduction`` made with exactly this config."""
-    stages = plan(config, scenario, train_seed, reproduction)
+    """The DTs of the reproduction in ``reproduction`` made with exactly this config: its stages, or
+    the policies its report ships."""
     dts = dt_stages(chains(config))
+    saved = shipped_report(config, scenario, train_seed, reproduction)
+    if saved is not None:
+        models = shipped_models(reproduction, saved)
+        return {name: models[name] for name in dts}
+    stages = plan(config, scenario, train_seed, reproduction)
     missing = [name for name in dts.values() if not stages[name].done]
     if missing:
         raise UserError(
@@ -98,11 +118,21 @@ def trained_models(config: Config, scenario: str, train_seed: int, reproduction:
 
 def _trained_condition_scores(config: Config, scenario: str, seed: int, reproduction: Path) -> dict | None:
     """The reproduction's own test-set scores, restricted to what a study reports."""
-    path = plan(config, scenario, seed, reproduction)["test"].folder / "test.json"
-    if not path.is_file():
-        return None
-    saved = json.loads(path.read_text())
-    return {name: saved["methods"][name] for name in [*STUDY_BASELINES[scenario], *dt_stages(chains(config))]}
+    saved = shipped_report(config, scenario, seed, reproduction)
+    if saved is not None:
+        test, r = saved["test"], config.reproduce
+        if (test["seed"], test["episodes"]) != (r.test_seed, r.test_episodes):
+            return None  # scored on another protocol's test set: score here again
+        # without what the report added to each row (``with_references``)
+        added = ("information", "reference", "median_change", "episodes_better", "episodes_compared")
+        methods = {name: {k: v for k, v in row.items() if k not in added}
+                   for name, row in test["methods"].items()}
+    else:
+        path = plan(config, scenario, seed, reproduction)["test"].folder / "test.json"
+        if not path.is_file():
+            return None
+        methods = json.loads(path.read_text())["methods"]
+    return {name: methods[name] for name in [*STUDY_BASELINES[scenario], *dt_stages(chains(config))]}
 
 
 def _comparisons(config: Config, scenario: str, methods: dict[str, dict]) -> dict[str, dict]:
@@ -129,9 +159,8 @@ class Adapted:
 def adapted_runs(config: Config, scenario: str, train_seed: int, reproduction: Path, study: Study,
                  runs: list[Path]) -> list[Adapted]:
     """Each run's chain (the reproduction's pretrained DT it started from) and condition."""
-    stages = plan(config, scenario, train_seed, reproduction)
-    starts = {file_sha256(stages[f"pretrain-{q}"].folder / "model.pt"): q for q in chains(config)
-              if stages[f"pretrain-{q}"].done}
+    models = trained_models(config, scenario, train_seed, reproduction)
+    starts = {file_sha256(models[f"dt_pretrained_{q}"]): q for q in chains(config)}
     path = f"{SCENARIOS[scenario].section}.{study.field}"
     found = []
     for run in runs:

@@ -126,13 +126,15 @@ def learning_curve(metrics: list[dict], dataset_return: float | None, path: Path
 
 def condition_curves(x: list[float], series: dict[str, list[float | None]], path: Path, *, x_label: str,
                      log_x: bool, trained: float, title: str) -> None:
-    """Mean delay of each method (one line each) against a condition; the trained one marked."""
-    fig, ax = plt.subplots(figsize=(6.4, 4.4))
+    """Mean delay of each method (one line each) against a condition; the trained one marked.
+    Named conditions (channels) are categories: markers only, no line between them."""
+    categorical = any(isinstance(v, str) for v in x)
+    fig, ax = plt.subplots(figsize=(8.4 if categorical else 6.4, 4.4))
     for index, (name, values) in enumerate(series.items()):
         y = [np.nan if v is None else v for v in values]
         dashed = name.startswith("DT")
-        ax.plot(x, y, marker="o" if dashed else "s", ms=4, ls="--" if dashed else "-",
-                color=f"C{index}", label=name)
+        ax.plot(x, y, marker="o" if dashed else "s", ms=6 if categorical else 4,
+                ls="none" if categorical else "--" if dashed else "-", color=f"C{index}", label=name)
     ax.axvline(trained, color="0.5", lw=1.0, ls=":", label="trained here")
     if log_x:
         ax.set_xscale("log")
@@ -143,5 +145,9 @@ def condition_curves(x: list[float], series: dict[str, list[float | None]], path
     ax.set_ylabel("mean packet delay (ms)")
     ax.set_title(title)
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
+    if categorical:  # beside the axes, where it hides no category's markers
+        ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0))
+        fig.tight_layout()
+    else:
+        ax.legend(fontsize=8)
     save_figure(fig, path)

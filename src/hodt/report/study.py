@@ -127,8 +127,8 @@ def write_study_report(summary: dict, out: Path) -> None:
         "",
         "## Mean packet delay (ms)",
         "",
-        "Pooled over every delivered packet of the test episodes; packets still queued at the end "
-        "of an episode are counted as undelivered.",
+        "Mean over every packet of the test episodes, one still queued when its episode ends counted "
+        "at its age then; in brackets, how many were still queued.",
         "",
         *_delays(summary),
         "![mean delay per condition](figures/study.png)",

@@ -60,7 +60,7 @@ def test_the_trained_condition_is_the_reproductions_test_set(scale, reproduction
     saved = json.loads(test_json.read_text())["methods"]
     for name, row in trained["methods"].items():
         assert row == saved[name], name
-    assert set(trained["methods"]) == {*study.STUDY_BASELINES["power"], *study.dt_stages()}
+    assert set(trained["methods"]) == {*SCENARIOS["power"].studied_baselines, *study.dt_stages()}
 
 
 @pytest.mark.slow

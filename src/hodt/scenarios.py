@@ -50,6 +50,8 @@ class Scenario:
     # estimated peak memory (bytes) of one episode of the simulator, which scoring batches by
     # (``evaluation.batch_gib``); None: small enough to play every episode together
     episode_bytes: Callable | None = None  # (config) -> int
+    # the baselines `hodt study` scores beside the DTs (empty: every method)
+    study_baselines: tuple[str, ...] = ()
 
     def layer(self, preset: str) -> dict[str, Any]:
         """This scenario's config layer under ``preset``: its defaults and its datasets."""
@@ -65,6 +67,11 @@ class Scenario:
             expected = ", ".join(self.methods)
             raise UserError(f"unknown {what} {name!r} for {self.name}; expected one of {expected}")
         return name
+
+    @property
+    def studied_baselines(self) -> tuple[str, ...]:
+        """The baselines `hodt study` scores: ``study_baselines``, or every method."""
+        return self.study_baselines or self.methods
 
     @property
     def slots_field(self) -> str:
@@ -102,6 +109,8 @@ SCENARIOS = {
         dataset_episodes={"paper": 40, "quick": 8},
         condition_fields=("rings", "traffic.arrival_rate_pps", "channel"),
         episode_bytes=lambda config: simulator_bytes(config.power, 1),
+        # random power and the original's own-SNR ITLinQ add nothing to a study
+        study_baselines=("full_power", "itlinq", "delayed_itlinq", "wmmse", "delayed_wmmse"),
     ),
     "beam": Scenario(
         name="beam",
@@ -130,6 +139,7 @@ SCENARIOS = {
         datasets={"expert": "coordinate_descent", "medium": "max_gain"},
         dataset_episodes={"paper": 10, "quick": 4},
         condition_fields=("traffic.arrival_rate_pps",),
+        study_baselines=("max_gain", "coordinate_descent"),  # exhaustive search and random add nothing
     ),
 }
 

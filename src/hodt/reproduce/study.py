@@ -66,9 +66,6 @@ STUDIES = {
     "channel": Study("channel", "channel", "large-scale channel", ("uma", "umi"), str),
 }
 
-# the baselines a study scores beside the DTs (the exhaustive and random ones add nothing here)
-STUDY_BASELINES = {"power": ("full_power", "itlinq", "delayed_itlinq", "wmmse", "delayed_wmmse"),
-                   "beam": ("max_gain", "coordinate_descent")}
 
 
 def _current(config: Config, scenario: str, path: str):
@@ -132,7 +129,8 @@ def _trained_condition_scores(config: Config, scenario: str, seed: int, reproduc
         if not path.is_file():
             return None
         methods = json.loads(path.read_text())["methods"]
-    return {name: methods[name] for name in [*STUDY_BASELINES[scenario], *dt_stages(chains(config))]}
+    studied = [*SCENARIOS[scenario].studied_baselines, *dt_stages(chains(config))]
+    return {name: methods[name] for name in studied}
 
 
 def _comparisons(config: Config, scenario: str, methods: dict[str, dict]) -> dict[str, dict]:
@@ -224,7 +222,7 @@ def _score_condition(condition: Config, scenario: str, models: dict[str, Path], 
                      console: Console | None, ledger: Path, baselines=None) -> dict[str, dict]:
     """The methods on the condition's test episodes, after a line in the test ledger."""
     r = condition.reproduce
-    baselines = STUDY_BASELINES[scenario] if baselines is None else baselines
+    baselines = SCENARIOS[scenario].studied_baselines if baselines is None else baselines
     resolved = json.dumps(configuration.key_dict(condition), sort_keys=True)
     key = hashlib.sha256(resolved.encode()).hexdigest()[:12]
     with scoring_test(ledger, scenario=scenario, key=key, seed=r.test_seed, episodes=r.test_episodes,

@@ -50,7 +50,9 @@ def start_of(run: Path) -> Path:
 def judged(kept: list, start: list, teacher: list) -> dict:
     """The numbers of one run: kept against its start and against the teacher, episode by episode."""
     kept_, start_, teacher_ = (np.array(values, dtype=float) for values in (kept, start, teacher))
-    worse = stats.ttest_1samp(np.log(kept_ / start_), 0.0, alternative="greater").pvalue
+    ratios = np.log(kept_ / start_)
+    # a run that kept its start plays its start's episodes exactly: no evidence of a loss
+    worse = 1.0 if not ratios.any() else stats.ttest_1samp(ratios, 0.0, alternative="greater").pvalue
     return {"vs_start": paired_interval(kept_, start_), "vs_teacher": paired_interval(kept_, teacher_),
             "p_worse_than_start": float(worse), "worst_vs_teacher": float(np.max(kept_ / teacher_))}
 

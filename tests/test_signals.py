@@ -31,6 +31,12 @@ def _command(tiny_config, out: Path, iterations: int) -> list[str]:
     return ["reproduce", "power", "--out", str(out), *sets]
 
 
+def _default_hangup() -> None:
+    """The child starts with SIGHUP's default action, whatever pytest inherited (under ``nohup``
+    it is ignored, and hodt keeps it ignored, as it should)."""
+    signal.signal(signal.SIGHUP, signal.SIG_DFL)
+
+
 def _start(argv: list[str], cwd: Path) -> subprocess.Popen:
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     return subprocess.Popen(
@@ -40,6 +46,7 @@ def _start(argv: list[str], cwd: Path) -> subprocess.Popen:
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
+        preexec_fn=_default_hangup,
     )
 
 

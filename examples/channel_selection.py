@@ -116,11 +116,15 @@ def register() -> ChannelStudyConfig:
         make_env=lambda config, purpose, seed, episodes, device: ChannelEnv(config.channel, purpose, seed,
                                                                             episodes, device),
         methods=CHANNEL_METHODS,
+        information={"random": "local", "round_robin": "local"},  # neither reads another link's state
         make_policy=make_channel_policy,
         complementary_delay_plot=False,
         section="channel",
         own_features=lambda section: OWN_FEATURES,
         shared_features=lambda section: OWN_FEATURES,
+        # what `hodt reproduce` collects its two datasets with
+        datasets={"expert": "round_robin", "medium": "random"},
+        labels={"round_robin": "round robin (Expert)", "random": "random (Medium)"},
     )
     return ChannelStudyConfig()
 

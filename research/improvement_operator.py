@@ -12,10 +12,13 @@ age at the episode's end.
 
 Run:  uv run python research/improvement_operator.py --seed 100 --episodes 32 \\
           --run A0/medium-s0=runs/a0-medium-s0 --run A1/medium-s0=runs/a1-medium-s0 \\
-          [--teacher delayed_wmmse] [--snapshot-of A0/medium-s0 --snapshots 40,80,120]
+          [--teacher delayed_wmmse] [--snapshot-of A0/medium-s0 --snapshots 40,80,120] \\
+          [--merge improvement_operator.json]
 A name's second part starts with its chain (``medium``, ``expert``). ``--snapshots`` scores a run's
 snapshots (``RUN/snapshots/iteration_NNNN``) as well, each as a run of its own, for replaying a
-selection rule. The last line printed is one JSON object with every number.
+selection rule. ``--merge`` adds the runs of an earlier output (same episodes and teacher) and
+reuses its scores of the policies it played, so that the arms are judged over every run so far.
+The last line printed is one JSON object with every number.
 """
 
 from __future__ import annotations
@@ -87,8 +90,10 @@ def main() -> None:
     parser.add_argument("--snapshot-of", default=None, metavar="ARM/START",
                         help="a run whose snapshots to score")
     parser.add_argument("--snapshots", default="", help="iterations, comma-separated (e.g. 40,80,120)")
+    parser.add_argument("--merge", type=Path, default=None, help="an earlier output to extend")
     args = parser.parse_args()
     check_not_sealed("evaluation", args.seed)
+    earlier = _earlier(args.merge, args) if args.merge else {"runs": {}, "scored": {}}
     runs = {}
     for entry in args.run:  # every folder checked before the first minute of scoring
         name, sep, folder = entry.partition("=")
@@ -103,16 +108,17 @@ def main() -> None:
     _, state = load_policy(next(iter(runs.values())) / "model.pt")
     config = configuration.from_dict(configuration.Config, json.loads(state["config"]))
     scenario = SCENARIOS[state["scenario"]]
-    scored: dict[str, dict] = {}
+    scored: dict[str, list] = dict(earlier["scored"])
 
     def delays(model_path: Path) -> list:
         key = str(model_path.resolve())
         if key not in scored:
-            scored[key] = score_run(model_path, config, args.seed, args.episodes, "cpu")
-        return scored[key]["episodes"]
+            scored[key] = score_run(model_path, config, args.seed, args.episodes, "cpu")["episodes"]
+        return scored[key]
 
-    teacher = score_baseline(config, scenario, args.teacher, args.seed, args.episodes, "cpu")["episodes"]
-    table = {}
+    teacher = earlier.get("teacher_episodes") or score_baseline(config, scenario, args.teacher, args.seed,
+                                                                args.episodes, "cpu")["episodes"]
+    table = {name: row for name, row in earlier["runs"].items() if name not in runs}
     for name, folder in runs.items():
         start = start_of(runs[name.partition("@")[0]])
         table[name] = {"folder": str(folder), "start": str(start),
@@ -127,7 +133,17 @@ def main() -> None:
     verdicts = eligibility({name: row for name, row in table.items() if "@" not in name})
     print(json.dumps({"seed": args.seed, "episodes": args.episodes, "teacher": args.teacher,
                       "teacher_episodes": teacher, "runs": table, "arms": verdicts,
-                      "scored": {path: row["episodes"] for path, row in scored.items()}}))
+                      "scored": scored}))
+
+
+def _earlier(path: Path, args) -> dict:
+    """An earlier output of this script, refused when it scored other episodes or another teacher."""
+    lines = path.read_text().strip().splitlines()
+    earlier = json.loads(lines[-1]) if lines else {}
+    for key in ("seed", "episodes", "teacher"):
+        if earlier.get(key) != getattr(args, key):
+            raise SystemExit(f"--merge {path}: its {key} is {earlier.get(key)!r}, not {getattr(args, key)!r}")
+    return earlier
 
 
 if __name__ == "__main__":

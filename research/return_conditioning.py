@@ -37,8 +37,8 @@ from hodt.scenarios import SCENARIOS
 class Recording(DecisionTransformerPolicy):
     """Keeps the target (E, K) each slot's decision was conditioned on."""
 
-    def _decide(self, observation):
-        action = super()._decide(observation)
+    def _decide(self, *tensors):
+        action = super()._decide(*tensors)
         self.targets.append(self.remaining.clone())
         self.paced.append(self.remaining < self.target)
         return action

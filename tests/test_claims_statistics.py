@@ -12,8 +12,6 @@ import numpy as np
 import pytest
 
 from hodt.report.claims import (
-    CLAIMS,
-    Claim,
     check_claims,
     judge,
     log_ratio_interval,
@@ -24,6 +22,7 @@ from hodt.report.claims import (
 )
 from hodt.report.markdown import write_sweep_report
 from hodt.reproduce.sweep import aggregate
+from hodt.scenarios import SCENARIOS, Claim
 
 BELOW = Claim("a below b", "a", "b", "<", 0.0, primary=True)
 ABOVE = Claim("a above b", "a", "b", ">", 0.0)
@@ -107,9 +106,9 @@ def test_mismatched_episodes_are_an_error():
     with pytest.raises(ValueError, match="not the same seeds and episodes"):
         paired_interval([1.0, 2.0], [1.0, 2.0, 3.0])
     with pytest.raises(ValueError, match="different numbers of episodes"):
-        paired_change(CLAIMS["power"][5], {"dt_pretrained_expert": [1.0], "dt_finetuned_medium": [1.0, 2.0],
-                                           "full_power": [2.0], "delayed_itlinq": [2.0],
-                                           "random_power": [2.0]})
+        paired_change(SCENARIOS["power"].claims[5],
+                      {"dt_pretrained_expert": [1.0], "dt_finetuned_medium": [1.0, 2.0], "full_power": [2.0],
+                       "delayed_itlinq": [2.0], "random_power": [2.0]})
 
 
 def test_one_seed_of_the_two_stage_statistic_is_the_one_run_statistic():
@@ -159,7 +158,7 @@ def test_shared_episode_effects_widen_the_two_stage_interval_beyond_seeds_only()
 
 
 def test_paired_change_seeds_takes_the_worst_dt_and_best_reference_per_seed_and_episode():
-    claim = next(c for c in CLAIMS["power"] if c.method == "worst_dt" and c.reference == "itlinq")
+    claim = next(c for c in SCENARIOS["power"].claims if c.method == "worst_dt" and c.reference == "itlinq")
     assert not claim.primary
     per_seed = [
         {"dt_pretrained_expert": [5.0, 1.0], "dt_finetuned_medium": [1.0, 6.0], "itlinq": [10.0, 12.0]},
@@ -173,7 +172,7 @@ def test_paired_change_seeds_takes_the_worst_dt_and_best_reference_per_seed_and_
 
 
 def test_the_primary_claims_are_the_papers_headline_ones():
-    primary = {s: [c.text for c in claims if c.primary] for s, claims in CLAIMS.items()}
+    primary = {name: [c.text for c in scenario.claims if c.primary] for name, scenario in SCENARIOS.items()}
     assert primary == {
         "power": ["DT pretrained (Expert) within 10% of ideal WMMSE",
                   "fine-tuning improves the medium policy beyond its teacher "
@@ -182,7 +181,7 @@ def test_the_primary_claims_are_the_papers_headline_ones():
         "beam": ["fine-tuning improves the medium policy beyond its teacher (at least 25% below max-gain)",
                  "fine-tuned (Medium) below pretrained (Medium)"],
     }
-    beats = [c for c in CLAIMS["power"] if c.method == "worst_dt"]
+    beats = [c for c in SCENARIOS["power"].claims if c.method == "worst_dt"]
     assert [c.reference for c in beats] == [("full_power", "delayed_itlinq", "random_power"), "itlinq"]
     assert "delayed ITLinQ" in beats[0].text and "genie ITLinQ" in beats[1].text
 
@@ -215,7 +214,7 @@ def test_a_sweep_judges_every_claim_on_the_test_set_over_seeds_and_episodes(tmp_
                 "episodes"} <= set(test)
         assert test["seeds"] == 3 and test["episodes"] == 12 and len(test["per_seed"]) == 3
         episodes = [{n: r["test"]["methods"][n]["episodes"] for n in r["test"]["methods"]} for r in results]
-        source = next(c for c in CLAIMS["power"] if c.text == claim["text"])
+        source = next(c for c in SCENARIOS["power"].claims if c.text == claim["text"])
         assert test == {**paired_change_seeds(source, episodes), "per_seed": test["per_seed"]}
         assert test["per_seed"][0]["geometric"] == paired_change(source, episodes[0])["geometric"]
     below = next(c for c in judged if c["text"] == "fine-tuned (Medium) below pretrained (Medium)")

@@ -7,9 +7,8 @@ import pytest
 from hodt import config as configuration
 from hodt.cli import main
 from hodt.errors import UserError
-from hodt.report.claims import CLAIMS, Claim
 from hodt.reproduce.sweep import task_options
-from hodt.scenarios import SCENARIOS, load_config
+from hodt.scenarios import SCENARIOS, Claim, load_config
 
 
 def shown(capsys, *args) -> dict[str, tuple[str, str]]:
@@ -45,7 +44,7 @@ def test_the_registry_holds_the_scenario_defaults():
 
 
 def test_below_is_strict():
-    below = next(c for c in CLAIMS["power"] if c.text.startswith("fine-tuned (Medium) below"))
+    below = next(c for c in SCENARIOS["power"].claims if c.text.startswith("fine-tuned (Medium) below"))
     means = {"dt_finetuned_medium": 40.0, "dt_pretrained_medium": 40.0}
     assert below.relative(means) == 0.0 and not below.holds(below.relative(means))
     assert below.holds(below.relative({**means, "dt_finetuned_medium": 39.9}))

@@ -197,8 +197,8 @@ class Conditioning(DecisionTransformerPolicy):
         super().__init__(*args, **kwargs)
         self.seen, self.rewards = [], []
 
-    def _decide(self, observation):
-        action = super()._decide(observation)
+    def _decide(self, *tensors):
+        action = super()._decide(*tensors)
         self.seen.append(self.remaining.clone())
         return action
 

@@ -12,6 +12,7 @@ from hodt import config as configuration
 from hodt.data.dataset import collect, load, save
 from hodt.evaluate.scoring import evaluate_model
 from hodt.models.io import load_policy
+from hodt.reproduce.pipeline import reproduce
 from hodt.scenarios import SCENARIOS
 from hodt.train.finetune import finetune
 from hodt.train.pretrain import pretrain
@@ -54,3 +55,22 @@ def test_round_robin_never_collides_with_a_neighbor(channel_config):
     index, mask = env.neighbor_index[0], env.neighbor_mask[0]
     assert mask.any()
     assert (bands[index[mask]] != bands.repeat_interleave(mask.sum(1))).all()
+
+
+@pytest.mark.slow
+def test_a_reproduction_of_the_new_scenario_writes_its_report(channel_config, tmp_path):
+    """The registry entry is all a scenario declares: `hodt reproduce` collects both datasets with the
+    entry's policies, trains both chains and reports with no paper table and no claims."""
+    config = channel_config
+    for key, value in {"reproduce.dataset_episodes": 2, "reproduce.held_out_episodes": 2,
+                       "reproduce.test_episodes": 2}.items():
+        config = configuration.override(config, key, value)
+    results = reproduce("channel", config, 0, tmp_path / "out", "cpu", show_progress=False,
+                        ledger=tmp_path / "ledger.jsonl")
+    report = (tmp_path / "out" / "report.md").read_text()
+    assert results["claims"] == [] and set(results["test"]["methods"]) == {
+        "random", "round_robin", "dt_pretrained_expert", "dt_finetuned_expert", "dt_pretrained_medium",
+        "dt_finetuned_medium"}
+    assert "| round robin (Expert) | local |" in report and "paper mean" not in report
+    assert "declares no claims" in report and "## The sealed test set" in report
+    assert len((tmp_path / "ledger.jsonl").read_text().splitlines()) == 1

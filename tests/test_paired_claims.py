@@ -4,7 +4,8 @@ mean of ratios, median."""
 import numpy as np
 import pytest
 
-from hodt.report.claims import CLAIMS, Claim, paired_change
+from hodt.report.claims import paired_change
+from hodt.scenarios import SCENARIOS, Claim
 
 BELOW = Claim("a below b", "a", "b", "<", 0.0)
 TEN_PERCENT_BELOW = Claim("a at least 10% below b", "a", "b", "<=", -0.10)
@@ -39,7 +40,7 @@ def test_a_policy_equal_to_its_reference_is_not_below_it():
 
 
 def test_worst_dt_and_the_best_reference_are_taken_per_episode():
-    claim = next(c for c in CLAIMS["power"] if c.method == "worst_dt")
+    claim = next(c for c in SCENARIOS["power"].claims if c.method == "worst_dt")
     dts = {"dt_pretrained_expert": [5.0, 1.0], "dt_finetuned_expert": [1.0, 1.0],
            "dt_pretrained_medium": [1.0, 6.0], "dt_finetuned_medium": [1.0, 1.0]}
     references = {"full_power": [10.0, 20.0], "delayed_itlinq": [20.0, 12.0], "random_power": [30.0, 30.0]}

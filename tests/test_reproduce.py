@@ -14,7 +14,7 @@ from hodt.cli import main
 from hodt.errors import UserError
 from hodt.evaluate import ledger
 from hodt.files import file_sha256
-from hodt.report.claims import CLAIMS, PAPER_TABLES, check_claims
+from hodt.report.claims import check_claims
 from hodt.reproduce.pipeline import reproduce
 from hodt.reproduce.rescore import rescore
 from hodt.reproduce.sweep import aggregate, interval
@@ -129,7 +129,7 @@ def test_every_artifact_and_the_results_shape(power_run):
         assert stats["information"] == SCENARIOS["power"].information.get(name, "local")
     assert saved["methods"]["delayed_itlinq"]["information"] == "delayed"
     assert saved["methods"]["itlinq"]["information"] == "genie"
-    assert [c["text"] for c in saved["claims"]] == [c.text for c in CLAIMS["power"]]
+    assert [c["text"] for c in saved["claims"]] == [c.text for c in SCENARIOS["power"].claims]
     assert set(saved["wall_seconds"]) == {*STAGES, "evaluate"} and saved["cached_stages"] == []
     report = (out / "report.md").read_text()
     assert "DT fine-tuned (Medium)" in report and "figures/delay_ccdf.png" in report
@@ -219,7 +219,7 @@ def test_a_medium_only_reproduction_reuses_the_medium_chain_and_judges_only_its_
     for name, row in medium["methods"].items():
         assert row == full["methods"][name], name
     texts = [c["text"] for c in medium["claims"]]
-    assert texts == [c.text for c in CLAIMS["power"] if "xpert" not in c.text]
+    assert texts == [c.text for c in SCENARIOS["power"].claims if "xpert" not in c.text]
     worst, = [c for c in medium["claims"] if "delayed ITLinQ" in c["text"]]  # every DT: the medium ones here
     means = {name: row["mean_ms"] for name, row in medium["methods"].items()}
     best_baseline = min(means["full_power"], means["delayed_itlinq"], means["random_power"])
@@ -353,8 +353,8 @@ def test_bad_inputs_exit_2(args, needle, tmp_path, capsys):
 
 
 def test_claims_on_the_papers_own_table_hold():
-    for scenario, table in PAPER_TABLES.items():
-        methods = {name: {"mean_ms": row[0]} for name, row in table.items()}
+    for scenario, spec in SCENARIOS.items():
+        methods = {name: {"mean_ms": row[0]} for name, row in spec.paper_table.items()}
         methods.setdefault("random_power", {"mean_ms": 468.2})
         assert all(claim["holds"] for claim in check_claims(scenario, methods)), scenario
 

@@ -3,6 +3,7 @@ config defaults each scenario brings (the layer between the preset and the user'
 
 from __future__ import annotations
 
+import operator
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -18,6 +19,58 @@ from hodt.figures import beam_deployment
 
 # what a decision transformer reads: its own and its neighbors' observations X_k
 DT_INFORMATION = "local"
+
+# the stages of a reproduction's decision transformers
+DT_METHODS = ("dt_pretrained_expert", "dt_finetuned_expert", "dt_pretrained_medium", "dt_finetuned_medium")
+
+DT_LABELS = {
+    "dt_pretrained_expert": "DT pretrained (Expert)",
+    "dt_finetuned_expert": "DT fine-tuned (Expert)",
+    "dt_pretrained_medium": "DT pretrained (Medium)",
+    "dt_finetuned_medium": "DT fine-tuned (Medium)",
+}
+
+
+@dataclass(frozen=True)
+class Claim:
+    text: str
+    method: str  # ours = mean(method) / mean(reference) - 1
+    reference: str | tuple[str, ...]  # a tuple: the best (lowest) of these; for `method`, the worst DT
+    holds_if: str  # "<", "<=", ">" or ">=" against `bound`; "below" and "beats" are strict
+    bound: float
+    primary: bool = False  # one of the paper's headline claims
+
+    def methods(self, present) -> tuple[str, ...]:
+        """The methods on the claim's left side among ``present``: every DT there for
+        ``worst_dt``."""
+        return tuple(m for m in DT_METHODS if m in present) if self.method == "worst_dt" else (self.method,)
+
+    def applies(self, present) -> bool:
+        """Whether a set of scored methods has everything the claim compares."""
+        references = self.reference if isinstance(self.reference, tuple) else (self.reference,)
+        compared = (*self.methods(present), *references)
+        return bool(self.methods(present)) and all(m in present for m in compared)
+
+    def relative(self, means: dict[str, float | None]) -> float | None:
+        values = [means.get(m) for m in self.methods(means)]
+        references = [
+            means.get(r) for r in (self.reference if isinstance(self.reference, tuple) else (self.reference,))
+        ]
+        if not values or any(v is None for v in values + references):
+            return None
+        return max(values) / min(references) - 1.0
+
+    def compare(self, value: float) -> bool:
+        """Whether a relative change ``value`` is on the claim's side of its bound."""
+        return _COMPARE[self.holds_if](value, self.bound)
+
+    def holds(self, relative: float | None) -> bool:
+        return relative is not None and self.compare(relative)
+
+
+_COMPARE = {"<": operator.lt, "<=": operator.le, ">": operator.gt, ">=": operator.ge}
+
+
 
 
 @dataclass(frozen=True)
@@ -52,6 +105,12 @@ class Scenario:
     episode_bytes: Callable | None = None  # (config) -> int
     # the baselines `hodt study` scores beside the DTs (empty: every method)
     study_baselines: tuple[str, ...] = ()
+    # the paper's table of this scenario (method -> mean, p90, p99 delay in ms) and its name there,
+    # and the claims its evaluation makes; a scenario the paper does not have leaves them empty
+    paper_table: dict[str, tuple[float, float, float]] = field(default_factory=dict)
+    paper_table_name: str = ""
+    claims: tuple[Claim, ...] = ()
+    labels: dict[str, str] = field(default_factory=dict)  # how reports name its methods
 
     def layer(self, preset: str) -> dict[str, Any]:
         """This scenario's config layer under ``preset``: its defaults and its datasets."""
@@ -87,6 +146,77 @@ def _beam_env(config: Config, purpose: str, seed: int, episodes, device):
     return BeamEnv(config.beam, purpose, seed, episodes, device)
 
 
+# the paper's Table II (power allocation): mean, 90th and 99th percentile delay (ms)
+POWER_TABLE = {
+    "full_power": (96.4, 273.2, 1029.2),
+    "random_power": (468.2, 1984.5, 5362.8),
+    "itlinq": (104.1, 210.2, 1501.6),
+    "wmmse": (30.5, 72.4, 151.7),
+    "delayed_wmmse": (44.1, 109.7, 252.3),
+    "dt_pretrained_expert": (31.8, 77.3, 182.6),
+    "dt_finetuned_expert": (31.8, 77.3, 182.6),
+    "dt_pretrained_medium": (44.8, 110.3, 252.0),
+    "dt_finetuned_medium": (37.0, 84.1, 221.7),
+}
+
+POWER_CLAIMS = (
+    Claim("DT pretrained (Expert) within 10% of ideal WMMSE", "dt_pretrained_expert", "wmmse", "<=", 0.10,
+          primary=True),
+    Claim("DT pretrained (Medium) within 10% of delayed WMMSE", "dt_pretrained_medium", "delayed_wmmse",
+          "<=", 0.10),
+    Claim("fine-tuning does not degrade the expert policy (within 3%)", "dt_finetuned_expert",
+          "dt_pretrained_expert", "<=", 0.03),
+    Claim("fine-tuning improves the medium policy beyond its teacher (at least 10% below delayed WMMSE)",
+          "dt_finetuned_medium", "delayed_wmmse", "<=", -0.10, primary=True),
+    Claim("fine-tuned (Medium) below pretrained (Medium)", "dt_finetuned_medium", "dt_pretrained_medium",
+          "<", 0.0, primary=True),
+    # ITLinQ on the previous slot's gains: the information the medium chain acts on
+    Claim("every DT variant beats full power, delayed ITLinQ and random power", "worst_dt",
+          ("full_power", "delayed_itlinq", "random_power"), "<", 0.0),
+    Claim("every DT variant beats the genie ITLinQ (current global gains)", "worst_dt", "itlinq", "<", 0.0),
+)
+
+POWER_LABELS = {
+    "full_power": "full power",
+    "random_power": "random power",
+    "itlinq": "ITLinQ",
+    "delayed_itlinq": "delayed ITLinQ",
+    "itlinq_own_snr": "ITLinQ (own SNR)",
+    "wmmse": "ideal WMMSE (Expert)",
+    "delayed_wmmse": "delayed WMMSE (Medium)",
+}
+
+# the paper's Table III (beamforming); its "ideal WMMSE (Expert)" row is the coordinate-descent expert
+BEAM_TABLE = {
+    "random": (3097.8, 6241.9, 7324.9),
+    "max_gain": (76.2, 186.4, 344.3),
+    "coordinate_descent": (17.6, 53.8, 121.5),
+    "dt_pretrained_expert": (31.6, 86.1, 184.4),
+    "dt_finetuned_expert": (31.6, 86.1, 184.4),
+    "dt_pretrained_medium": (82.7, 204.2, 363.3),
+    "dt_finetuned_medium": (49.5, 113.4, 291.4),
+}
+
+BEAM_CLAIMS = (
+    Claim("DT pretrained (Medium) within 15% of max-gain", "dt_pretrained_medium", "max_gain", "<=", 0.15),
+    Claim("fine-tuning improves the medium policy beyond its teacher (at least 25% below max-gain)",
+          "dt_finetuned_medium", "max_gain", "<=", -0.25, primary=True),
+    Claim("fine-tuning does not degrade the expert policy (within 3%)", "dt_finetuned_expert",
+          "dt_pretrained_expert", "<=", 0.03),
+    Claim("fine-tuned (Medium) below pretrained (Medium)", "dt_finetuned_medium", "dt_pretrained_medium",
+          "<", 0.0, primary=True),
+    Claim("DT pretrained (Expert) stays above the centralized expert (the partial-information gap)",
+          "dt_pretrained_expert", "coordinate_descent", ">", 0.0),
+)
+
+BEAM_LABELS = {
+    "random": "random",
+    "max_gain": "max-gain (Medium)",
+    "coordinate_descent": "coordinate descent (Expert)",
+    "exhaustive": "exhaustive search",
+}
+
+
 SCENARIOS = {
     "power": Scenario(
         name="power",
@@ -111,6 +241,10 @@ SCENARIOS = {
         episode_bytes=lambda config: simulator_bytes(config.power, 1),
         # random power and the original's own-SNR ITLinQ add nothing to a study
         study_baselines=("full_power", "itlinq", "delayed_itlinq", "wmmse", "delayed_wmmse"),
+        paper_table=POWER_TABLE,
+        paper_table_name="Table II",
+        claims=POWER_CLAIMS,
+        labels=POWER_LABELS,
     ),
     "beam": Scenario(
         name="beam",
@@ -140,6 +274,10 @@ SCENARIOS = {
         dataset_episodes={"paper": 10, "quick": 4},
         condition_fields=("traffic.arrival_rate_pps",),
         study_baselines=("max_gain", "coordinate_descent"),  # exhaustive search and random add nothing
+        paper_table=BEAM_TABLE,
+        paper_table_name="Table III",
+        claims=BEAM_CLAIMS,
+        labels=BEAM_LABELS,
     ),
 }
 
@@ -149,6 +287,14 @@ def get(name: str) -> Scenario:
     if name not in SCENARIOS:
         raise UserError(f"unknown scenario {name!r}; expected one of {', '.join(SCENARIOS)}")
     return SCENARIOS[name]
+
+
+def label(method: str) -> str:
+    """How reports name ``method``: a DT stage's label, a registered scenario's, else the name."""
+    for labels in (DT_LABELS, *(scenario.labels for scenario in SCENARIOS.values())):
+        if method in labels:
+            return labels[method]
+    return method
 
 
 def config_layers(preset: str = "paper", overrides: dict[str, Any] | None = None,

@@ -12,7 +12,6 @@ import torch
 
 from hodt.baselines.policy import LocalPolicy
 from hodt.config import ModelConfig
-from hodt.envs.base import Observation
 from hodt.errors import UserError
 from hodt.files import check_memory
 from hodt.models.decision_transformer import DecisionTransformer, DTConfig, context_start
@@ -153,17 +152,25 @@ class DecisionTransformerPolicy(LocalPolicy):
         self.previous_action = None
         self.history: dict[str, list] = {"returns": [], "x": [], "actions": []}
 
-    def act(self, observation: Observation) -> torch.Tensor:
+    def act(self, observation) -> torch.Tensor:
+        """The ``LocalPolicy`` interface: the actions (E, K) for a simulator's observation."""
+        o = observation
+        return self.act_on(o.own, o.neighbors, o.neighbor_mask, o.slot)
+
+    def act_on(self, own: torch.Tensor, neighbors: torch.Tensor, neighbor_mask: torch.Tensor,
+               slot: int) -> torch.Tensor:
+        """The actions (E, K) for every agent's O_k (E, K, F), what its neighbors share (E, K, N, F_s)
+        and which neighbor slots are real (E, K, N), at ``slot`` of the episode (0 starts one)."""
         # Inference mode skips autograd's bookkeeping (measured 9% per slot with the cache); the
         # action is cloned out of it so that callers may use it in training (e.g. embed it).
         with torch.inference_mode():
-            action = self._decide(observation)
+            action = self._decide(own, neighbors, neighbor_mask, slot)
         return action.clone()
 
-    def _decide(self, observation: Observation) -> torch.Tensor:
-        E, K, _ = observation.own.shape
-        device = observation.own.device
-        if observation.slot == 0:
+    def _decide(self, own, neighbors, neighbor_mask, slot: int) -> torch.Tensor:
+        E, K, _ = own.shape
+        device = own.device
+        if slot == 0:
             self._reset()
             check_memory(rollout_bytes(self.model.config, E * K, self.use_cache),
                          f"the decision transformer's rollout of {E} x {K} agents", "use fewer episodes")
@@ -174,9 +181,8 @@ class DecisionTransformerPolicy(LocalPolicy):
             if device.type == "cpu":
                 self.blocks = agent_blocks(E * K, self.workers or rollout_workers())
         model = self.model
-        x = model.scaler(observation.own, observation.neighbors, observation.neighbor_mask).reshape(E * K, -1)
+        x = model.scaler(own, neighbors, neighbor_mask).reshape(E * K, -1)
         returns = model.scaler.returns(self.remaining).reshape(E * K)
-        slot = observation.slot
         restart = slot == context_start(slot, model.config.context)
         if self.use_cache:
             if restart:

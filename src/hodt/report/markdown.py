@@ -11,8 +11,8 @@ import numpy as np
 from hodt import config as configuration
 from hodt.figures import delay_distribution
 from hodt.files import write_json, write_text
-from hodt.report.claims import LABELS, PAPER_TABLES, percent
-from hodt.scenarios import SCENARIOS
+from hodt.report.claims import percent
+from hodt.scenarios import SCENARIOS, label
 
 
 def _ms(value) -> str:
@@ -28,19 +28,18 @@ INFORMATION_NOTE = (
 
 
 def _table(results: dict) -> list[str]:
-    paper = PAPER_TABLES[results["scenario"]]
-    lines = [
-        "| method | information | mean (ms) | p90 (ms) | p99 (ms) | delivered-only mean | undelivered "
-        "| paper mean | paper p90 | paper p99 |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
-    ]
+    """Every method on the common episode, beside the paper's numbers where it has a table."""
+    paper = SCENARIOS[results["scenario"]].paper_table
+    header = ("| method | information | mean (ms) | p90 (ms) | p99 (ms) | delivered-only mean | undelivered |"
+              + (" paper mean | paper p90 | paper p99 |" if paper else ""))
+    lines = [header, "|---|---|---:|---:|---:|---:|---:|" + ("---:|---:|---:|" if paper else "")]
     for name, stats in results["methods"].items():
         row = paper.get(name)
-        theirs = [f"{v:.1f}" for v in row] if row else ["—"] * 3
+        theirs = ([f"{v:.1f}" for v in row] if row else ["—"] * 3) if paper else []
         lines.append(
-            f"| {LABELS.get(name, name)} | {stats.get('information', '—')} | {_ms(stats['mean_ms'])} | "
+            f"| {label(name)} | {stats.get('information', '—')} | {_ms(stats['mean_ms'])} | "
             f"{_ms(stats['p90_ms'])} | {_ms(stats['p99_ms'])} | {_ms(stats.get('delivered_mean_ms'))} | "
-            f"{stats.get('undelivered', '—')} | " + " | ".join(theirs) + " |"
+            f"{stats.get('undelivered', '—')} |" + "".join(f" {cell} |" for cell in theirs)
         )
     return lines + ["", INFORMATION_NOTE]
 
@@ -68,10 +67,17 @@ def _primary(claim: dict) -> str:
     return "**primary**" if claim.get("primary") else "secondary"
 
 
-def _claims(claims: list[dict]) -> list[str]:
-    if claims and "held_out" in claims[0]:
-        lines = ["| claim | primary | ours | holds | ours, held-out episodes | holds there | paper |",
-                 "|---|:---:|---:|:---:|---:|:---:|---:|"]
+def _claims(results: dict) -> list[str]:
+    """The scenario's claims on the common episode (and on the held-out episodes, where scored)."""
+    claims = results["claims"]
+    if not claims:
+        return ["The scenario declares no claims (`Scenario.claims`): the tables are the comparison."]
+    lines = ["Relative changes of mean delay, ours beside the paper's"
+             + (" (ours on the common episode, then pooled over the held-out episodes below)."
+                if results.get("held_out") else "."), ""]
+    if "held_out" in claims[0]:
+        lines += ["| claim | primary | ours | holds | ours, held-out episodes | holds there | paper |",
+                  "|---|:---:|---:|:---:|---:|:---:|---:|"]
         for claim in claims:
             lines.append(
                 f"| {claim['text']} | {_primary(claim)} | {percent(claim['ours'])} | "
@@ -79,7 +85,7 @@ def _claims(claims: list[dict]) -> list[str]:
                 f"{percent(claim['paper'])} |"
             )
         return lines
-    lines = ["| claim | primary | ours | paper | holds |", "|---|:---:|---:|---:|:---:|"]
+    lines += ["| claim | primary | ours | paper | holds |", "|---|:---:|---:|---:|:---:|"]
     for claim in claims:
         lines.append(
             f"| {claim['text']} | {_primary(claim)} | {percent(claim['ours'])} | {percent(claim['paper'])} | "
@@ -97,12 +103,15 @@ def _test_claims(results: dict) -> list[str]:
     test = results.get("test")
     if not test:
         return []
+    played = (f"{test['episodes']} episodes of their own seed purpose (`test`, seed {test['seed']}, "
+              f"{test['slots']} slots each), played by every method once every policy was final; no "
+              "default and no model was chosen on them.")
+    if not results["claims"]:
+        return ["## The sealed test set", "", played, ""]
     lines = [
         "## Claims on the sealed test set",
         "",
-        f"{test['episodes']} episodes of their own seed purpose (`test`, seed {test['seed']}, "
-        f"{test['slots']} slots each), played by every method once every policy was final; no default "
-        "and no model was chosen on them. Each claim is judged episode by episode on the log-ratio of "
+        played + " Each claim is judged episode by episode on the log-ratio of "
         "its two sides' mean delays on the same episode: the geometric-mean change exp(mean log-ratio) "
         "− 1, with a 95% bootstrap interval over episodes; the mean of the ratios − 1 and their "
         "median − 1 beside it. It holds on the geometric change and is robust when the whole "
@@ -146,11 +155,11 @@ def _held_out(held_out: dict | None) -> list[str]:
         if reference is None:
             versus = ["—", "—", "—"]
         else:
-            versus = [LABELS.get(reference, reference), percent(row["median_change"]),
+            versus = [label(reference), percent(row["median_change"]),
                       f"{row['episodes_better']}/{row['episodes_compared']}"]
         transmits = row.get("transmit_fraction")
         lines.append(
-            f"| {LABELS.get(name, name)} | {row.get('information', '—')} | {_ms(row['mean_ms'])} | "
+            f"| {label(name)} | {row.get('information', '—')} | {_ms(row['mean_ms'])} | "
             f"{_ms(row['p90_ms'])} | {_ms(row['p99_ms'])} | {_ms(row.get('delivered_mean_ms'))} | "
             f"{row.get('undelivered', '—')} | "
             f"{'—' if transmits is None else f'{100 * transmits:.0f}%'} | " + " | ".join(versus) + " |"
@@ -167,7 +176,7 @@ def _test_methods(results: dict) -> list[str]:
     lines = ["| method | information | mean (ms) | p90 (ms) | p99 (ms) | delivered-only mean | undelivered |",
              "|---|---|---:|---:|---:|---:|---:|"]
     for name, row in test["methods"].items():
-        lines.append(f"| {LABELS.get(name, name)} | {row.get('information', '—')} | {_ms(row['mean_ms'])} | "
+        lines.append(f"| {label(name)} | {row.get('information', '—')} | {_ms(row['mean_ms'])} | "
                      f"{_ms(row['p90_ms'])} | {_ms(row['p99_ms'])} | {_ms(row.get('delivered_mean_ms'))} | "
                      f"{row.get('undelivered', '—')} |")
     line = test.get("ledger")
@@ -208,7 +217,7 @@ def _imitation(imitation: dict | None) -> list[str]:
         distance = m["level_error_distance"]
         cells = ["—" if v is None else f"{100 * v:.1f}%" for v in shares]
         cells.append("—" if distance is None else f"{distance:.2f}")
-        teacher = LABELS.get(m["teacher"], m["teacher"])
+        teacher = label(m["teacher"])
         lines.append(f"| {quality} | {teacher} | {m['queued_slots']} | " + " | ".join(cells) + " |")
     return lines + [""]
 
@@ -255,10 +264,11 @@ def _preset_note(results: dict) -> list[str]:
     if results["preset"] != "quick":
         return [f"Fine-tuning algorithm: `{results.get('algorithm', 'hodt')}`.", ""]
     scenario = results["scenario"]
+    episodes = SCENARIOS[scenario].layer("quick")["reproduce.dataset_episodes"]
     return [
         "> **This is the `quick` preset: a check that the whole pipeline runs, not a reproduction.** "
         "It shortens episodes to 200 slots, shrinks the transformer (width 64, 2 blocks), pretrains "
-        "4 × 40 steps on 8 (power) or 4 (beam) episodes and fine-tunes 20 iterations. At that scale "
+        f"4 × 40 steps on {episodes} episodes and fine-tunes 20 iterations. At that scale "
         "the pretrained DTs stay well above their teachers, they need not beat full power, and the "
         "fine-tuned medium policy need not pass its teacher; with 20 iterations even fine-tuning's "
         "claims on its own starts can go either way. The paper-preset report is "
@@ -273,7 +283,7 @@ def write_report(results: dict, config, stages: dict, delays: dict[str, np.ndarr
     figures = out / "figures"
     figures.mkdir(parents=True, exist_ok=True)
     kind = "ccdf" if scenario.complementary_delay_plot else "cdf"
-    named = {LABELS.get(name, name): delays[name] for name in results["methods"] if name in delays}
+    named = {label(name): delays[name] for name in results["methods"] if name in delays}
     delay_distribution(
         named,
         figures / f"delay_{kind}.png",
@@ -294,8 +304,9 @@ def write_report(results: dict, config, stages: dict, delays: dict[str, np.ndarr
         f"Preset `{results['preset']}`, training seed {results['seed']}, evaluation seed "
         f"{config.evaluation.seed} ({config.evaluation.episodes} episode(s) of "
         f"{getattr(config, scenario.section).traffic.slots} slots). Every method is scored on the same "
-        "held-out evaluation episode; the paper's numbers (its Table "
-        f"{'II' if scenario.name == 'power' else 'III'}) come from its own preset and episode.",
+        "held-out evaluation episode"
+        + (f"; the paper's numbers (its {scenario.paper_table_name}) come from its own preset and episode."
+           if scenario.paper_table else "; the paper has no table of this scenario."),
         "",
         *_command(results, config, stages),
         *_preset_note(results),
@@ -308,11 +319,7 @@ def write_report(results: dict, config, stages: dict, delays: dict[str, np.ndarr
         "",
         "## Claims",
         "",
-        "Relative changes of mean delay, ours beside the paper's"
-        + (" (ours on the common episode, then pooled over the held-out episodes below)."
-           if results.get("held_out") else "."),
-        "",
-        *_claims(results["claims"]),
+        *_claims(results),
         "",
         *_test_claims(results),
         *_test_methods(results),
@@ -347,7 +354,7 @@ def _stage_note(stage: str, results: dict) -> str:
 
 def write_sweep_report(summary: dict, out: Path) -> None:
     scenario = summary["scenario"]
-    paper = PAPER_TABLES[scenario]
+    paper = SCENARIOS[scenario].paper_table
     lines = [
         f"# hodt sweep: {scenario}",
         "",
@@ -364,7 +371,7 @@ def write_sweep_report(summary: dict, out: Path) -> None:
     for name, stats in summary["methods"].items():
         cells = [_interval(stats[key]) for key in ("mean_ms", "p90_ms", "p99_ms")]
         theirs = f"{paper[name][0]:.1f}" if name in paper else "—"
-        lines.append(f"| {LABELS.get(name, name)} | {' | '.join(cells)} | {theirs} |")
+        lines.append(f"| {label(name)} | {' | '.join(cells)} | {theirs} |")
     lines += _sweep_test_methods(summary)
     lines += [
         "",
@@ -454,7 +461,7 @@ def _sweep_test_methods(summary: dict) -> list[str]:
         return []
     lines = ["", f"## The sealed test set ({summary.get('test_episodes')} episodes, scored once at the end)",
              "", "| method | mean (ms) |", "|---|---:|"]
-    lines += [f"| {LABELS.get(name, name)} | {_interval(stats['mean_ms'])} |"
+    lines += [f"| {label(name)} | {_interval(stats['mean_ms'])} |"
               for name, stats in methods.items()]
     return lines
 

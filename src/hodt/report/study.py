@@ -7,7 +7,8 @@ from pathlib import Path
 
 from hodt.figures import condition_curves
 from hodt.files import write_text
-from hodt.report.claims import LABELS, percent
+from hodt.report.claims import percent
+from hodt.scenarios import label
 
 
 def _ms(stats: dict) -> str:
@@ -37,7 +38,7 @@ def _names(summary: dict) -> list[str]:
 def _label(name: str) -> str:
     if name.startswith("dt_adapted_"):
         return f"DT fine-tuned here ({name.rpartition('_')[2].capitalize()})"
-    return LABELS.get(name, name)
+    return label(name)
 
 
 def _delays(summary: dict) -> list[str]:
@@ -74,7 +75,7 @@ def _adapted(summary: dict) -> list[str]:
         episodes = "—" if run["online_episodes"] is None else str(run["online_episodes"])
         delay = _ms(row["methods"][run["name"]])
         lines.append(f"| {_label(run['name'])} | {_shown(row['axis'])} | {episodes} | {delay} | "
-                     f"{_interval(run['versus_teacher'])} vs {LABELS.get(run['teacher'], run['teacher'])} | "
+                     f"{_interval(run['versus_teacher'])} vs {label(run['teacher'])} | "
                      f"{_interval(run['versus_finetuned'])} | {_interval(run['versus_pretrained'])} |")
     return lines + [""]
 
@@ -85,8 +86,8 @@ def _versus(summary: dict) -> list[str]:
         cells = []
         for row in summary["conditions"]:
             cells.append(_interval(row["versus_teacher"][name]))
-        label = f"{LABELS.get(name, name)} vs {LABELS.get(first['reference'], first['reference'])}"
-        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+        compared = f"{label(name)} vs {label(first['reference'])}"
+        lines.append(f"| {compared} | " + " | ".join(cells) + " |")
     return lines + [""]
 
 

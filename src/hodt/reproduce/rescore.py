@@ -23,9 +23,9 @@ from hodt.errors import UserError
 from hodt.evaluate.ledger import scoring_test
 from hodt.files import file_sha256, write_json, write_text
 from hodt.progress import stage_progress
-from hodt.report.claims import LABELS, check_claims, check_claims_paired, percent
+from hodt.report.claims import check_claims, check_claims_paired, percent
 from hodt.reproduce.pipeline import ROW_KEYS, information, protocol_record, score_methods, with_references
-from hodt.scenarios import SCENARIOS, load_config
+from hodt.scenarios import SCENARIOS, label, load_config
 
 # the protocol's fields: taken from the current defaults, whatever the report ran with
 PROTOCOL_FIELDS = ("evaluation.seed", "evaluation.episodes", "reproduce.held_out_seed",
@@ -186,7 +186,7 @@ def rescored_markdown(results: dict) -> str:
     for name, row in test["methods"].items():
         mean = "—" if row["mean_ms"] is None else f"{row['mean_ms']:.1f}"
         delivered = "—" if row.get("delivered_mean_ms") is None else f"{row['delivered_mean_ms']:.1f}"
-        lines.append(f"| {LABELS.get(name, name)} | {row['information']} | {mean} | {delivered} | "
+        lines.append(f"| {label(name)} | {row['information']} | {mean} | {delivered} | "
                      f"{row['undelivered']} |")
     lines += ["", "| claim | primary | geometric-mean change | 95% interval | holds |",
               "|---|:---:|---:|---:|:---:|"]

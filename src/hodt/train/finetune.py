@@ -150,21 +150,15 @@ class OnlineRun:
         )
         torch.manual_seed(f.seed)  # critic initialization
         self.tuner = FineTuner(self.model, config)
-        self.replay = ReplayBuffer(
-            self.model.config.context,
-            f.replay_episodes,
-            f.anchor_fraction,
-            f.return_weighted,
-            f.return_temperature,
-        )
+        self.replay = ReplayBuffer(self.model.config.context, f.replay_episodes, f.anchor_fraction,
+                                   f.return_weighted, f.return_temperature)
         if source.dataset is not None:
             for episode in _anchors(source.dataset, self.model, f.anchor_episodes, self.critic_view):
                 self.replay.add_anchor(episode)
         self.generator = torch.Generator().manual_seed(stream_seed("exploration", f.seed, 0, "actions"))
         self.state = LoopState(source.initial_target)
-        self.evaluation_keys = [
-            ("evaluation", config.evaluation.seed, j) for j in range(config.evaluation.episodes)
-        ]
+        evaluation = config.evaluation
+        self.evaluation_keys = [("evaluation", evaluation.seed, j) for j in range(evaluation.episodes)]
         self.validation_keys = [("validation", f.seed, j) for j in range(f.validation_episodes)]
         self.eval_rows = list(range(1, 1 + len(self.evaluation_keys)))
         self.replay_checked = False  # the full buffer's memory, checked once a process

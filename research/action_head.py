@@ -1,7 +1,7 @@
 """A pretrained DT against a reproduction's DT of the same chain, on the same episodes.
 
 Meant for a pretraining run that differs from the reproduction's in its head, loss or dataset (e.g.
-``--set model.action_head=factorized --set pretrain.mask_forced_silent=true``): the run is scored
+``--set pretrain.loss_weighting=backlog``): the run is scored
 greedy and with hierarchical decoding at each tau on the development episodes (the reproduction's
 held-out set, or the first ``--development-episodes`` of its seed), episode by episode against
 the reproduction's DT and against the chain's teacher (their episodes come from the reproduction's

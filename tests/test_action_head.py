@@ -1,5 +1,5 @@
-"""Learning when to transmit: the factorized action head, the masked imitation loss, hierarchical
-decoding and the imitation measures, each against a hand computation on a toy input."""
+"""Learning when to transmit: the weighted imitation loss, hierarchical decoding and the imitation
+measures, each against a hand computation on a toy input."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ import torch.nn.functional as F
 from hodt.cli import main
 from hodt.data.dataset import collect, save
 from hodt.evaluate.imitation import imitation_metrics
-from hodt.models.decision_transformer import DecisionTransformer, DTConfig, context_start
+from hodt.models.decision_transformer import DecisionTransformer, DTConfig
 from hodt.models.dt_policy import decide
 from hodt.scenarios import SCENARIOS
 from hodt.train.losses import imitation_loss
@@ -22,12 +22,12 @@ from hodt.train.pretrain import Pretrainer, WindowSampler, build_model, dataset_
 from scripts import run_as_main
 
 
-def tiny(action_head: str, num_actions: int = 7, n_layer: int = 2, std: float = 0.3) -> DecisionTransformer:
+def tiny(num_actions: int = 7, n_layer: int = 2, std: float = 0.3) -> DecisionTransformer:
     """A tiny DT, every weight re-drawn with spread ``std`` so that outputs depend on the inputs."""
     torch.manual_seed(0)
     model = DecisionTransformer(DTConfig(num_actions=num_actions, own_features=3, shared_features=2,
                                          max_neighbors=3, context=4, max_slots=40, d_model=16,
-                                         n_layer=n_layer, n_head=2, dropout=0.0, action_head=action_head))
+                                         n_layer=n_layer, n_head=2, dropout=0.0))
     generator = torch.Generator().manual_seed(1)
     with torch.no_grad():
         for parameter in model.parameters():
@@ -58,69 +58,14 @@ def head_scores(model: DecisionTransformer, *batch) -> tuple[torch.Tensor, torch
 # --- the head ------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("num_actions", [7, 9])
-def test_factorized_head_is_transmit_times_action_given_transmit(num_actions):
-    model = tiny("factorized", num_actions)
-    log_probs, scores = head_scores(model, *inputs(model, 3, 4))
-    assert log_probs.shape == (3, 4, num_actions)
-    torch.testing.assert_close(log_probs.logsumexp(-1), torch.zeros(3, 4), atol=1e-6, rtol=0)
-    silent = torch.sigmoid(-scores[..., 0])  # unit 0 is the logit of transmitting
-    torch.testing.assert_close(log_probs[..., 0].exp(), silent)
-    given_transmit = log_probs[..., 1:].exp() / (1 - silent[..., None])
-    torch.testing.assert_close(given_transmit, torch.softmax(scores[..., 1:], -1))
-    # a normalized categorical is its own log-softmax: every consumer of logits reads it unchanged
-    torch.testing.assert_close(F.log_softmax(log_probs, -1), log_probs, atol=1e-6, rtol=0)
-
-
-def test_flat_head_returns_the_linear_head_unchanged():
-    model = tiny("flat")
+def test_the_head_returns_the_linear_head_unchanged():
+    model = tiny()
     logits, scores = head_scores(model, *inputs(model, 3, 4))
     assert torch.equal(logits, scores)
     assert not torch.allclose(logits.logsumexp(-1), torch.zeros(3, 4), atol=1e-3)  # not normalized
 
 
-@pytest.mark.parametrize("n_layer", [1, 2])
-def test_factorized_kv_cache_equals_full_context(n_layer):
-    model = tiny("factorized", n_layer=n_layer)
-    L, T, B = model.config.context, 10, 3
-    returns, x, actions, slots = inputs(model, B, T)
-    with torch.no_grad():
-        for t in range(T):
-            start = context_start(t, L)
-            if t == start:
-                cache = model.new_cache()
-            previous = None if t == start else actions[:, t - 1]
-            step = model.step(cache, returns[:, t], x[:, t], t, previous_action=previous)
-            full = model(returns[:, start:t + 1], x[:, start:t + 1], actions[:, start:t + 1],
-                         slots[:, start:t + 1])[:, -1]
-            torch.testing.assert_close(step, full, atol=1e-5, rtol=0)
-            torch.testing.assert_close(step.logsumexp(-1), torch.zeros(B), atol=1e-6, rtol=0)
-
-
-def test_factorized_head_learns_a_rule_with_silence():
-    """a_t = bucket of feature 0 of X_t (bucket 0: silent); the loss halves, accuracy > 90%."""
-    model = tiny("factorized", num_actions=5, n_layer=1, std=0.0).train()
-    B, L = 128, model.config.context
-    generator = torch.Generator().manual_seed(1)
-    returns = torch.randn(B, L, generator=generator)
-    x = torch.randn(B, L, model.config.x_dim, generator=generator)
-    actions = torch.bucketize(x[..., 0].contiguous(), torch.tensor([-0.5, 0.0, 0.5, 1.0]))
-    slots = torch.arange(L).expand(B, -1)
-    optimizer = torch.optim.AdamW(model.parameters(), lr=1e-2, weight_decay=0.0)
-    losses = []
-    for _ in range(150):
-        loss = imitation_loss(model(returns, x, actions, slots), actions)
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
-        losses.append(loss.item())
-    with torch.no_grad():
-        accuracy = (model(returns, x, actions, slots).argmax(-1) == actions).float().mean().item()
-    assert losses[-1] < 0.5 * losses[0]
-    assert accuracy > 0.9, accuracy
-
-
-# --- the masked loss --------------------------------------------------------------------------------
+# --- the weighted loss --------------------------------------------------------------------------------
 
 
 def test_masked_loss_is_the_mean_over_kept_slots_by_hand():
@@ -146,7 +91,7 @@ def power_data(tiny_config):
     return config, collect(config, SCENARIOS["power"], "wmmse", 2, 0, "cpu")
 
 
-def test_sampler_marks_empty_queues_and_the_mask_changes_the_loss(power_data, tiny_config):
+def test_sampler_marks_empty_queues(power_data):
     config, dataset = power_data
     queued = dataset.queued()
     backlog = dataset.own[..., list(dataset.own_features).index("backlog_bits")]
@@ -155,14 +100,6 @@ def test_sampler_marks_empty_queues_and_the_mask_changes_the_loss(power_data, ti
     sampler = WindowSampler(build_model(config, dataset), dataset, "cpu")
     N, T, K = dataset.shape
     assert torch.equal(sampler.queued, torch.from_numpy(queued).permute(0, 2, 1).reshape(N * K, T))
-    *_, sampled, _ = sampler.sample(64, torch.Generator().manual_seed(0))
-    assert sampled.any() and (~sampled).any()
-    losses = {}
-    for mask in (False, True):
-        masked = tiny_config(**{"pretrain.mask_forced_silent": mask})
-        trainer = Pretrainer(build_model(masked, dataset), masked)
-        losses[mask] = trainer.step(WindowSampler(trainer.model, dataset, "cpu"))
-    assert losses[True] != losses[False]
 
 
 def test_backlog_weighted_loss_by_hand():
@@ -180,10 +117,11 @@ def test_backlog_weighting_weighs_each_sampled_slot_by_its_backlog(power_data, t
     trainer = Pretrainer(build_model(weighted, dataset), weighted)
     sampler = WindowSampler(trainer.model, dataset, "cpu")
     state = trainer.generator.get_state()
-    returns, x, actions, targets, slots, queued, backlog = sampler.sample(weighted.pretrain.batch_size,
-                                                                          trainer.generator)
+    returns, x, actions, targets, slots, backlog = sampler.sample(weighted.pretrain.batch_size,
+                                                                  trainer.generator)
     trainer.generator.set_state(state)
-    assert torch.equal(backlog > 0, queued) and backlog.max() > backlog[queued].min()  # weights differ
+    queued = backlog > 0
+    assert queued.any() and backlog.max() > backlog[queued].min()  # weights differ
     with torch.no_grad():
         logits = trainer.model(returns, x, actions, slots)
     nll = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), targets.reshape(-1), reduction="none")
@@ -280,22 +218,20 @@ def test_dataset_imitation_covers_the_first_episodes_in_context_blocks(power_dat
 
 
 @pytest.fixture(scope="module")
-def factorized_run(power_data, tmp_path_factory, tiny_config):
-    """A tiny power pretraining with the factorized head and the masked loss, through the CLI."""
+def pretrained_run(power_data, tmp_path_factory, tiny_config):
+    """A tiny power pretraining through the CLI."""
     _, dataset = power_data
-    folder = tmp_path_factory.mktemp("factorized")
+    folder = tmp_path_factory.mktemp("pretrained")
     save(dataset, folder / "pa.h5")
-    sets = [*tiny_config.sets(), "--set", "model.action_head=factorized",
-            "--set", "pretrain.mask_forced_silent=true"]
-    assert main(["pretrain", "--dataset", str(folder / "pa.h5"), "--out", str(folder / "run"), *sets]) == 0
+    assert main(["pretrain", "--dataset", str(folder / "pa.h5"), "--out", str(folder / "run"),
+                 *tiny_config.sets()]) == 0
     return folder / "run"
 
 
-def test_cli_factorized_masked_pretrain_then_hierarchical_evaluate(factorized_run, tmp_path, capsys):
-    run = factorized_run
+def test_cli_pretrain_then_hierarchical_evaluate(pretrained_run, tmp_path, capsys):
+    run = pretrained_run
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert all(0 <= row["imitation_queued_accuracy"] <= 1 for row in rows)
-    assert json.loads((run / "config.json").read_text())["config"]["model"]["action_head"] == "factorized"
     delivered = {}
     # tau 1: P(silent) < 1, so every queued agent transmits; tau 0: P(silent) >= 0, none ever does
     for tau in (1, 0):
@@ -308,16 +244,16 @@ def test_cli_factorized_masked_pretrain_then_hierarchical_evaluate(factorized_ru
 
 
 @pytest.mark.slow
-def test_counterfactual_repair_study(factorized_run, tmp_path, capsys, monkeypatch):
+def test_counterfactual_repair_study(pretrained_run, tmp_path, capsys, monkeypatch):
     import sys
     from pathlib import Path
 
     script = Path(__file__).parents[1] / "research" / "counterfactual_repair.py"
     transmitting = ["--set", "model.decoding=hierarchical", "--set", "model.silence_threshold=1"]
-    assert main(["evaluate", "--run", str(factorized_run), "--out", str(tmp_path), *transmitting]) == 0
+    assert main(["evaluate", "--run", str(pretrained_run), "--out", str(tmp_path), *transmitting]) == 0
     (evaluated,) = json.loads((tmp_path / "evaluation.json").read_text())["methods"].values()
     capsys.readouterr()
-    monkeypatch.setattr(sys, "argv", [str(script), "--run", str(factorized_run), *transmitting])
+    monkeypatch.setattr(sys, "argv", [str(script), "--run", str(pretrained_run), *transmitting])
     run_as_main(script)
     result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert result["teacher"] == "wmmse" and result["episodes"] == 1

@@ -169,55 +169,6 @@ def test_resume_ignores_settings_of_later_stages(datasets, finished_run, tiny_co
     assert again["final"] == summary["final"]
 
 
-DECAY = 0.7  # an average that differs visibly from the last step's weights in a few steps
-
-
-@pytest.fixture(scope="module")
-def averaged_run(datasets, tmp_path_factory, tiny_config):
-    """Run A's training with the moving average of the weights, and the weights after every step."""
-    run = tmp_path_factory.mktemp("runs") / "averaged"
-    steps, real_step = [], pretrain_module.Pretrainer.step
-
-    def recording(self, sampler):
-        loss = real_step(self, sampler)
-        steps.append({name: value.detach().clone() for name, value in self.model.named_parameters()})
-        return loss
-
-    with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(pretrain_module.Pretrainer, "step", recording)
-        config = tiny_config(**{"pretrain.weight_average_decay": DECAY})
-        summary = pretrain(config, datasets["power"], run, "cpu")
-    return run, summary, steps
-
-
-def test_weight_average_is_the_moving_average_of_the_same_training(finished_run, averaged_run, tiny_config):
-    (run_a, _), (run, summary, steps) = finished_run, averaged_run
-    plain = torch.load(run_a / "checkpoint.pt", weights_only=True)["model"]
-    trained = torch.load(run / "checkpoint.pt", weights_only=True)["model"]
-    assert all(torch.equal(plain[name], trained[name]) for name in plain)  # training is unchanged
-    average = steps[0]
-    for weights in steps[1:]:
-        average = {name: DECAY * average[name] + (1 - DECAY) * weights[name] for name in average}
-    saved = torch.load(run / "model.pt", weights_only=True)["state_dict"]
-    for name, value in average.items():
-        assert torch.allclose(saved[name], value, atol=1e-6), name
-    assert not torch.equal(saved["head.weight"], trained["head.weight"])
-    model, meta = load_policy(run / "model.pt")
-    config = played_config(run, tiny_config)
-    evaluation = evaluate_model(model, config, "power", meta["target_return"], "cpu")
-    assert evaluation["return"] == pytest.approx(summary["final"]["eval_return"])  # the average is evaluated
-
-
-def test_weight_average_resumes_exactly(datasets, averaged_run, tmp_path, tiny_config):
-    run_a, _, _ = averaged_run
-    config = tiny_config(**{"pretrain.weight_average_decay": DECAY})
-    run_b = tmp_path / "b"
-    interrupted_in_epoch_2(config, datasets["power"], run_b)
-    pretrain(config, datasets["power"], run_b, "cpu", resume=True)
-    a = torch.load(run_a / "model.pt", weights_only=True)["state_dict"]
-    b = torch.load(run_b / "model.pt", weights_only=True)["state_dict"]
-    assert a.keys() == b.keys() and all(torch.equal(a[name], b[name]) for name in a)
-    assert without_wall_clock(metrics_of(run_a)) == without_wall_clock(metrics_of(run_b))
 
 
 def test_beam_pretraining(datasets, tmp_path, tiny_config):

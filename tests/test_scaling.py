@@ -258,11 +258,10 @@ def test_scoring_batches_episodes_by_memory_with_the_same_scores(tmp_path):
         evaluate_model(model, five, "power", -1e3, "cpu")
 
 
-@pytest.mark.parametrize("n_layer,action_head", [(1, "flat"), (3, "flat"), (2, "factorized")])
-def test_the_training_memory_check_counts_every_parameter(n_layer, action_head):
+@pytest.mark.parametrize("n_layer", [1, 2, 3])
+def test_the_training_memory_check_counts_every_parameter(n_layer):
     from hodt.models.io import parameter_count
 
     shape = DTConfig(num_actions=7, own_features=5, shared_features=5, max_neighbors=6, context=4,
-                     max_slots=64, d_model=32, n_layer=n_layer, n_head=2, dropout=0.0,
-                     action_head=action_head)
+                     max_slots=64, d_model=32, n_layer=n_layer, n_head=2, dropout=0.0)
     assert parameter_count(shape) == sum(p.numel() for p in DecisionTransformer(shape).parameters())

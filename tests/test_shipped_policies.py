@@ -46,3 +46,21 @@ def test_a_shipped_policy_scores_its_committed_number_on_the_common_episode():
         assert scored["undelivered"] == committed["undelivered"]
     else:
         assert scored["mean_ms"] == pytest.approx(committed["mean_ms"], rel=0.05)
+
+
+def test_a_policy_saved_with_a_retired_field_loads_at_the_kept_value_and_is_refused_at_another(tmp_path):
+    """The shipped policies record ``action_head=flat``, which hodt no longer has: they load; a
+    policy that used the retired factorized head is refused in one line naming the commit."""
+    from hodt import checkpoint
+    from hodt.errors import UserError
+    from hodt.models.io import load_policy
+
+    path = RESULTS / "reproduce-power-paper" / "policies" / "dt_pretrained_medium" / "model.pt"
+    state = checkpoint.load(path)
+    assert state["model_config"]["action_head"] == "flat"
+    model, _ = load_policy(path)
+    assert not hasattr(model.config, "action_head")
+    state["model_config"]["action_head"] = "factorized"
+    checkpoint.save(state, tmp_path / "model.pt")
+    with pytest.raises(UserError, match="model.action_head=factorized is retired .* commit 86abdd1"):
+        load_policy(tmp_path / "model.pt")

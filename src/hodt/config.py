@@ -150,10 +150,6 @@ class ModelConfig:
     n_head: int = param(4, "attention heads (must divide d_model)", low=1)
     # 0: dropout doubles the CPU step time and the data leave little to overfit (docs/model.md)
     dropout: float = param(0.0, "dropout probability in training", low=0.0, high=0.9)
-    # factorized: P(transmit) x P(action | transmit), still one categorical (docs/model.md)
-    action_head: str = param("flat", "action head: one logit per action, the paper's (flat), or "
-                             "P(transmit) x P(nonzero action | transmit) (factorized)",
-                             choices=("flat", "factorized"))
     decoding: str = param("greedy", "greedy action choice: the most likely action (greedy), or silent iff "
                           "P(silent) >= silence_threshold, else the most likely nonzero action "
                           "(hierarchical)", choices=("greedy", "hierarchical"))
@@ -180,17 +176,10 @@ class PretrainConfig:
     warmup_steps: int = param(300, "linear warmup steps, then cosine decay to 10%", low=0)
     grad_clip: float = param(1.0, "gradient-norm clip", low=0.0, low_open=True)
     seed: int = param(0, "seed of initialization, window sampling and dropout", low=0, high=MAX_SEED)
-    mask_forced_silent: bool = param(False, "slots with an empty queue (silent whatever the action) carry "
-                                     "no cross-entropy; they stay in the context")
     # a missed transmission delays every queued bit a slot (docs/experiments/backlog-weighting/README.md)
     loss_weighting: str = param("uniform", "each slot's weight in the cross-entropy: the same (uniform), or "
                                 "its agent's backlog after arrivals, so an empty queue weighs nothing "
                                 "(backlog)", choices=("uniform", "backlog"), neutral="uniform")
-    # the average smooths the last epochs' step-to-step noise (docs/experiments/imitation-gap/README.md)
-    weight_average_decay: float = param(0.0, "decay of an exponential moving average of the weights, "
-                                        "updated every step; each epoch evaluates it and model.pt holds "
-                                        "it (0: the last step's weights, the paper's)", low=0.0, high=0.9999,
-                                        neutral=0.0)
     metric_episodes: int = param(1, "dataset episodes (the first ones, also trained on) on which each "
                                  "epoch measures imitation: accuracy on queued slots, transmit/silent "
                                  "and level errors (0: none)", low=0)
@@ -514,8 +503,31 @@ def _coerce(path: str, target_type, raw):
     return raw
 
 
+# fields that lost their experiment: their value then (what hodt does now) and the last commit that
+# had them (docs/experiments/README.md)
+RETIRED = {
+    "model.action_head": ("flat", "86abdd1"),
+    "pretrain.mask_forced_silent": (False, "86abdd1"),
+    "pretrain.weight_average_decay": (0.0, "86abdd1"),
+}
+
+
+def check_retired(values: dict, what: str) -> None:
+    """Refuse a saved or given config (dotted path -> value) that sets a retired field to anything but
+    what hodt does now; one line naming the commit that had the field."""
+    for path, value in values.items():
+        if path in RETIRED and value != RETIRED[path][0]:
+            kept, commit = RETIRED[path]
+            raise UserError(f"{what}: {path}={value} is retired (hodt now does {path}={kept}); "
+                            f"hodt at commit {commit} has it")
+
+
 def override(node, path: str, raw, _prefix: str = ""):
     """A copy of ``node`` with the dotted field ``path`` set to ``raw`` (a string or a value)."""
+    if not _prefix and path in RETIRED:
+        kept, commit = RETIRED[path]
+        raise UserError(f"config field {path} is retired (hodt does {path}={kept}); hodt at commit {commit} "
+                        "has it")
     head, _, rest = path.partition(".")
     names = {f.name: f for f in dataclasses.fields(node)}
     if head not in names:
@@ -609,15 +621,18 @@ def key_dict(node) -> dict:
     return out
 
 
-def from_dict(cls, values: dict):
-    """Rebuild a (nested) config dataclass from ``dataclasses.asdict`` output, validated."""
+def from_dict(cls, values: dict, _prefix: str = ""):
+    """Rebuild a (nested) config dataclass from ``dataclasses.asdict`` output, validated. A retired
+    field is dropped at the value hodt keeps, and refused at any other (``RETIRED``)."""
+    check_retired({f"{_prefix}{k}": v for k, v in values.items() if not isinstance(v, dict)}, "saved config")
     kwargs = {}
     for f in dataclasses.fields(cls):
         if f.name not in values:
             continue
         value = values[f.name]
         default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
-        kwargs[f.name] = from_dict(type(default), value) if dataclasses.is_dataclass(default) else value
+        kwargs[f.name] = (from_dict(type(default), value, f"{_prefix}{f.name}.")
+                          if dataclasses.is_dataclass(default) else value)
     node = cls(**kwargs)
     validate(node)
     return node

@@ -313,7 +313,7 @@ def load_config(preset: str = "paper", overrides: dict[str, Any] | None = None,
 
 # the fields of a decision transformer's DTConfig that a trained policy's weights fix
 SHAPE_FIELDS = ("num_actions", "own_features", "shared_features", "max_neighbors", "context", "d_model",
-                "n_layer", "n_head", "action_head")
+                "n_layer", "n_head")
 
 
 def policy_shape(config: Config, scenario_name: str) -> dict[str, Any]:
@@ -329,4 +329,4 @@ def policy_shape(config: Config, scenario_name: str) -> dict[str, Any]:
     return {"num_actions": env.num_actions,
             "own_features": observation.own.shape[-1], "shared_features": shared, "max_neighbors": neighbors,
             "context": model.context, "d_model": model.d_model, "n_layer": model.n_layer,
-            "n_head": model.n_head, "action_head": model.action_head, "max_slots": section.traffic.slots}
+            "n_head": model.n_head, "max_slots": section.traffic.slots}

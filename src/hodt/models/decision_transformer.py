@@ -8,11 +8,7 @@ each from its own embedding, plus a learned embedding of the within-episode slot
 the slot's three tokens. A causal GPT reads the interleaved sequence and the action head reads the
 output at X_t, so a_t is predicted from R_{<=t}, X_{<=t} and a_{<t}.
 
-Action head. ``flat`` (the paper's): one logit per action. ``factorized``: action 0 is silence,
-and the head's first output is the logit of transmitting, the others the logits of the nonzero
-actions given a transmission, so P(a) = P(silent) for a = 0 and P(transmit) P(a | transmit)
-otherwise. It returns those log-probabilities: a normalized categorical over the same actions,
-which every loss and decoder reads as logits.
+The action head, as the paper's, gives one logit per action.
 
 Context. The policy conditions on at most L slots. Its context restarts every L slots (slot t sees
 slots L floor(t / L) .. t): training windows contain every such prefix, and a restart makes the
@@ -43,18 +39,10 @@ class DTConfig:
     n_layer: int  # transformer blocks
     n_head: int  # attention heads
     dropout: float  # dropout probability in training
-    action_head: str = "flat"  # flat or factorized (module docstring)
 
     @property
     def x_dim(self) -> int:
         return self.own_features + self.max_neighbors * (self.shared_features + 1)
-
-
-def factorized_log_probs(scores: torch.Tensor) -> torch.Tensor:
-    """scores (..., A): the logit of transmitting, then the logits of actions 1..A-1 given a
-    transmission -> log P (..., A) of the factorized head (module docstring)."""
-    transmit, nonzero = scores[..., :1], scores[..., 1:]
-    return torch.cat([F.logsigmoid(-transmit), F.logsigmoid(transmit) + F.log_softmax(nonzero, dim=-1)], -1)
 
 
 def context_start(slot: int, context: int) -> int:
@@ -290,11 +278,7 @@ class DecisionTransformer(nn.Module):
         h = self.drop(self._tokens(returns, x, actions, slots))
         for block in self.blocks:
             h = block(h)
-        return self._actions(self.head(self.ln_f(h[:, 1::3])))  # outputs at the X_t tokens
-
-    def _actions(self, scores: torch.Tensor) -> torch.Tensor:
-        """The head's outputs as the logits of the action distribution (the flat head's are)."""
-        return factorized_log_probs(scores) if self.config.action_head == "factorized" else scores
+        return self.head(self.ln_f(h[:, 1::3]))  # outputs at the X_t tokens
 
     def new_cache(self) -> list[LayerCache]:
         """An empty key/value cache for one context (every layer, up to 3 L tokens)."""
@@ -331,7 +315,7 @@ class DecisionTransformer(nn.Module):
 
     def step_head(self, hidden: torch.Tensor) -> torch.Tensor:
         """The last block's outputs (B, d) -> logits (B, A): final layer norm and action head."""
-        return self._actions(incremental_linear(self.head, _layer_norm(self.ln_f, hidden)))
+        return incremental_linear(self.head, _layer_norm(self.ln_f, hidden))
 
     def _causal_bias(self, new: int, past: int, device) -> torch.Tensor:
         """(new, past + new) additive mask: 0 where a new token may attend, -inf elsewhere; built

@@ -26,7 +26,7 @@ def dt_config(model: ModelConfig, num_actions: int, own_features: int, shared_fe
     return DTConfig(
         num_actions=num_actions, own_features=own_features, shared_features=shared_features,
         max_neighbors=max_neighbors, context=model.context, max_slots=max_slots, d_model=model.d_model,
-        n_layer=model.n_layer, n_head=model.n_head, dropout=model.dropout, action_head=model.action_head,
+        n_layer=model.n_layer, n_head=model.n_head, dropout=model.dropout,
     )
 
 
@@ -91,9 +91,18 @@ def policy_info(path: Path) -> dict:
     return state
 
 
+def _shape(saved: dict, path: Path) -> DTConfig:
+    """The network shape a model.pt records; a retired field at the value hodt keeps is dropped."""
+    saved = dict(saved)
+    configuration.check_retired({f"model.{key}": saved.get(key) for key in ("action_head",) if key in saved},
+                                str(path))
+    saved.pop("action_head", None)
+    return DTConfig(**saved)
+
+
 def load_policy(path: Path) -> tuple[DecisionTransformer, dict]:
     """The actor of a ``model.pt`` (in eval mode) and the rest of the file."""
     state = load(path)
-    model = DecisionTransformer(DTConfig(**state["model_config"]))
+    model = DecisionTransformer(_shape(state["model_config"], path))
     model.load_state_dict(state["state_dict"])
     return model.eval(), state

@@ -2,10 +2,8 @@
 
 Cross-entropy of the dataset's actions (its teacher's labels where a perturbed teacher played,
 ``Dataset.targets``) on random windows of L slots drawn from every agent's
-trajectory (with ``pretrain.mask_forced_silent``, over the slots with packets queued only; with
-``pretrain.loss_weighting=backlog``, each slot weighted by its agent's backlog); AdamW with linear
-warmup and cosine decay, gradient clipping, and with ``pretrain.weight_average_decay`` a moving
-average of the weights, which is what the run evaluates and saves. Each epoch ends with a greedy evaluation on
+trajectory (with ``pretrain.loss_weighting=backlog``, each slot weighted by its agent's backlog);
+AdamW with linear warmup and cosine decay, gradient clipping. Each epoch ends with a greedy evaluation on
 the common evaluation episode, the target return set to the mean of the dataset's top-quartile
 episode returns and decremented by the realized reward, and with the imitation measures of
 ``hodt.evaluate.imitation`` on the dataset's first ``pretrain.metric_episodes`` episodes:
@@ -14,7 +12,7 @@ as ``model.decoding`` decodes. Those episodes are also trained on: the measures 
 model fits its teacher's decisions; the evaluation says how well it plays.
 
 Run folder: config.json (resolved config + dataset identity), metrics.jsonl (one line per
-epoch), checkpoint.pt (model, optimizer, scheduler, RNG states, the average; the latest epoch),
+epoch), checkpoint.pt (model, optimizer, scheduler, RNG states; the latest epoch),
 model.pt (the final policy), learning_curve.png, summary.json.
 """
 
@@ -30,7 +28,6 @@ import numpy as np
 import torch
 from rich.console import Console
 from rich.progress import Progress
-from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 from hodt import checkpoint
 from hodt import config as configuration
@@ -94,7 +91,7 @@ class WindowSampler:
         rows = sequence[:, None].to(self.device)
         backlog = None if self.backlog is None else self.backlog[rows, slots]
         return (self.returns[rows, slots], self.x[rows, slots], self.actions[rows, slots],
-                self.targets[rows, slots], slots, self.queued[rows, slots], backlog)
+                self.targets[rows, slots], slots, backlog)
 
     def blocks(self, episodes: int):
         """Every slot of every agent of the first ``episodes`` episodes, one context block at a
@@ -180,8 +177,7 @@ def _resumable_part(identity: dict, scenario_name: str) -> dict:
 
 
 class Pretrainer:
-    """The model, its AdamW optimizer, the warmup-cosine schedule, the window-sampling RNG and,
-    with ``pretrain.weight_average_decay``, the moving average of the weights."""
+    """The model, its AdamW optimizer, the warmup-cosine schedule and the window-sampling RNG."""
 
     def __init__(self, model: DecisionTransformer, config: Config):
         p = config.pretrain
@@ -192,40 +188,24 @@ class Pretrainer:
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, _schedule(config))
         self.generator = torch.Generator().manual_seed(p.seed)
         torch.manual_seed(p.seed)
-        self.average = (AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(p.weight_average_decay))
-                        if p.weight_average_decay > 0 else None)
-
-    @property
-    def policy(self) -> DecisionTransformer:
-        """The weights the run evaluates and saves: the moving average, or the last step's."""
-        return self.model if self.average is None else self.average.module
 
     def step(self, sampler: WindowSampler) -> float:
         """One cross-entropy step (Eq. offline loss) on a batch of windows."""
         batch = sampler.sample(self.p.batch_size, self.generator)
-        returns, x, actions, targets, slots, queued, backlog = batch
+        returns, x, actions, targets, slots, backlog = batch
         logits = self.model(returns, x, actions, slots)
-        loss = imitation_loss(logits, targets, self.slot_weights(queued, backlog))
+        loss = imitation_loss(logits, targets, backlog if self.p.loss_weighting == "backlog" else None)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.p.grad_clip)
         self.optimizer.step()
         self.scheduler.step()
-        if self.average is not None:
-            self.average.update_parameters(self.model)
         return loss.item()
-
-    def slot_weights(self, queued: torch.Tensor, backlog: torch.Tensor | None) -> torch.Tensor | None:
-        """Each slot's weight in the cross-entropy (None: all the same)."""
-        if self.p.loss_weighting == "backlog":
-            return backlog
-        return queued if self.p.mask_forced_silent else None
 
     def state_dict(self, epoch: int) -> dict:
         return {"model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
                 "scheduler": self.scheduler.state_dict(), "sampler_rng": self.generator.get_state(),
-                "torch_rng": torch.get_rng_state(), "epoch": epoch,
-                **({} if self.average is None else {"average": self.average.state_dict()})}
+                "torch_rng": torch.get_rng_state(), "epoch": epoch}
 
     def load_state_dict(self, state: dict) -> int:
         """Restores a checkpoint; returns the epoch it ended."""
@@ -234,8 +214,6 @@ class Pretrainer:
         self.scheduler.load_state_dict(state["scheduler"])
         self.generator.set_state(state["sampler_rng"])
         torch.set_rng_state(state["torch_rng"])
-        if self.average is not None:
-            self.average.load_state_dict(state["average"])
         return state["epoch"]
 
 
@@ -280,7 +258,7 @@ def _pretrain(config: Config, dataset_path: Path, run_dir: Path, device, resume:
     if config.pretrain.loss_weighting == "backlog" and dataset.backlog() is None:
         raise UserError(f"pretrain.loss_weighting=backlog: dataset {dataset_path} records no backlog_bits")
     check_training_memory(model_shape(config, dataset), config.pretrain.batch_size, "pretrain.batch_size",
-                          weight_copies=1 + (config.pretrain.weight_average_decay > 0))
+                          weight_copies=1)
     run_dir = Path(run_dir)
     saved = open_run(run_dir, _identity(config, dataset_path, dataset), resume, console,
                      resumable=lambda identity: _resumable_part(identity, dataset.scenario),
@@ -303,14 +281,14 @@ def _pretrain(config: Config, dataset_path: Path, run_dir: Path, device, resume:
             for _ in range(p.steps_per_epoch):
                 losses.append(trainer.step(sampler))
                 progress.update(steps, advance=1, status=f"loss {losses[-1]:.4f}")
-            evaluation = evaluate_model(trainer.policy, config, dataset.scenario, target_return, device)
-            imitation = dataset_imitation(trainer.policy, sampler, config) if p.metric_episodes else {}
+            evaluation = evaluate_model(trainer.model, config, dataset.scenario, target_return, device)
+            imitation = dataset_imitation(trainer.model, sampler, config) if p.metric_episodes else {}
             metrics.append(_epoch_row(epoch, p, losses, trainer.scheduler.get_last_lr()[0], evaluation,
                                       imitation, time.perf_counter() - started))
             log.append(metrics[-1])
             checkpoint.save(trainer.state_dict(epoch), run_dir / "checkpoint.pt")
             progress.update(epochs, advance=1, status=_epoch_status(evaluation, imitation))
-    return _finish(trainer.policy, run_dir, config, dataset, target_return, metrics)
+    return _finish(trainer.model, run_dir, config, dataset, target_return, metrics)
 
 
 def _finish(model: DecisionTransformer, run_dir: Path, config: Config, dataset: Dataset,

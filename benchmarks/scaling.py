@@ -11,9 +11,9 @@ full power) is played for L slots (one context of the DT) and timed three ways:
   mean over the L slots (a context's slots see 0 to 3 L - 1 cached tokens, so the mean is the cost
   per slot of a long rollout). The model is the power ``ModelConfig`` (by default d_model 128, 3
   blocks, 4 heads, L = 20; ``--set model.d_model=64 --set model.n_layer=2`` times another size)
-  with PyTorch's default layer
-  initialization and a scaler fitted on the recorded observations; timings do not depend on trained
-  weights;
+  with PyTorch's default layer initialization and a scaler fitted on the recorded observations;
+  timings do not depend on trained weights. It is timed again in the rollout setting with bfloat16
+  weights (``model.inference_precision=bfloat16``);
 - WMMSE: one ``IdealWMMSE.act`` (the baselines' iterations and tolerance, quantized) on the global
   state of the recorded episode's last slot;
 - simulator: the mean ``PowerEnv.step`` over the L slots (channel, queues, rewards, observations;
@@ -108,11 +108,12 @@ def record(rings: int, slots: int, overrides: dict):
     return config, env, observations, seconds / slots
 
 
-def time_decisions(model, observations, threads: int | None) -> float:
+def time_decisions(model, observations, threads: int | None, precision: str = "float32") -> float:
     """Mean seconds per slot of ``policy.act`` over the recorded slots (``threads`` None: as the
     package rolls out, blocks of agents on ``rollout_workers`` threads; else all agents in one
-    block on ``threads`` intra-op threads)."""
-    policy = DecisionTransformerPolicy(model, -1e6, workers=None if threads is None else 1)
+    block on ``threads`` intra-op threads), computing in ``precision``."""
+    policy = DecisionTransformerPolicy(model, -1e6, workers=None if threads is None else 1,
+                                       precision=precision)
     total = 0.0
     with rollout_threads("cpu"):
         if threads is not None:
@@ -200,12 +201,16 @@ def measure(cells: int, repeats: int, threads: list[int], overrides: dict) -> di
     config, env, observations, _ = record(rings_of(cells), context, overrides)
     model = make_model(config, env, observations)
     time_decisions(model, observations, None)  # warm-up
-    dt = {t: [] for t in ["package", *threads]}
+    time_decisions(model, observations, None, "bfloat16")
+    dt = {t: [] for t in ["package", *threads, "bfloat16"]}
     wmmse, steps = [], []
     solver, state = IdealWMMSE(env, config.baselines), env.global_state()
     for _ in range(repeats):
         for t in dt:
-            dt[t].append(time_decisions(model, observations, None if t == "package" else t))
+            if t == "bfloat16":  # model.inference_precision=bfloat16, in the rollout setting
+                dt[t].append(time_decisions(model, observations, None, "bfloat16"))
+            else:
+                dt[t].append(time_decisions(model, observations, None if t == "package" else t))
         started = time.perf_counter()
         solver.act(state)
         wmmse.append(time.perf_counter() - started)
@@ -269,6 +274,10 @@ def main() -> None:
         print(f"{r['cells']:>5} {dt:>8.2f} {1e3 * dt / r['cells']:>9.1f} {others} {r['wmmse_ms']:>9.1f} "
               f"{r['step_ms']:>8.2f} {r['flops'] / 1e9:>6.3f} {r['flops'] / dt / 1e6:>8.1f}")
     largest = rows[-1]
+    for r in rows:
+        print(f"bfloat16 (model.inference_precision=bfloat16), rollout setting, K = {r['cells']}: "
+              f"{r['dt_ms']['bfloat16']:.2f} ms, {r['dt_ms']['bfloat16'] / r['dt_ms']['package']:.2f}x "
+              "float32's time")
     for t in ["package", *threads]:
         per_agent = [r["dt_ms"][t] / r["cells"] for r in rows if r["cells"] >= 127]
         if per_agent:

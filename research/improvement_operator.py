@@ -137,9 +137,13 @@ def main() -> None:
 
 
 def _earlier(path: Path, args) -> dict:
-    """An earlier output of this script, refused when it scored other episodes or another teacher."""
-    lines = path.read_text().strip().splitlines()
-    earlier = json.loads(lines[-1]) if lines else {}
+    """An earlier output of this script (its JSON, or the whole output), refused when it scored other
+    episodes or another teacher."""
+    text = path.read_text().strip()
+    try:
+        earlier = json.loads(text)  # the JSON file
+    except json.JSONDecodeError:
+        earlier = json.loads(text.splitlines()[-1])  # or a saved output, whose last line it is
     for key in ("seed", "episodes", "teacher"):
         if earlier.get(key) != getattr(args, key):
             raise SystemExit(f"--merge {path}: its {key} is {earlier.get(key)!r}, not {getattr(args, key)!r}")

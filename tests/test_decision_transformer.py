@@ -180,6 +180,25 @@ def test_policy_cache_and_full_recompute_choose_identical_actions(scenario):
     assert torch.equal(rollout(env, policy).actions, first)
 
 
+def test_bfloat16_decisions_are_close_to_float32s_and_float32_is_the_model_itself():
+    """The reduced-precision option computes the decisions with a bfloat16 copy of the weights: its
+    cached and full-context paths agree, it picks the float32 policy's action on almost every
+    agent-slot, and the float32 policy is the trained model itself (the reference path)."""
+    config, env = tiny_power_env(episodes=(0, 1, 2, 3))
+    model = model_for(config, "power", "itlinq")
+    reference = DecisionTransformerPolicy(model, -1e6)
+    assert reference.network is model
+    played = {}
+    for precision, use_cache in (("float32", True), ("bfloat16", True), ("bfloat16", False)):
+        policy = DecisionTransformerPolicy(model, -1e6, use_cache=use_cache, precision=precision)
+        played[precision, use_cache] = rollout(env, policy).actions
+    assert all(p.dtype == torch.float32 for p in model.parameters())  # the trained weights are untouched
+    low = played["bfloat16", True]
+    agree = (low == played["float32", True]).double().mean().item()
+    assert 0.9 < agree < 1.0, agree  # close, and not the float32 path under another name
+    assert (low == played["bfloat16", False]).double().mean().item() > 0.9
+
+
 def test_build_model_records_the_largest_return_to_go_of_its_dataset():
     config, _ = tiny_power_env()
     dataset = collect(config, SCENARIOS["power"], "itlinq", 1, 0, "cpu")

@@ -155,6 +155,10 @@ class ModelConfig:
                           "(hierarchical)", choices=("greedy", "hierarchical"))
     silence_threshold: float = param(0.5, "tau of hierarchical decoding: transmit iff P(silent) < tau",
                                      low=0.0, high=1.0)
+    # bfloat16 matmuls run several times faster where the CPU has them (docs/scaling.md)
+    inference_precision: str = param("float32", "precision of the transformer when it acts (every rollout: "
+                                     "evaluation, exploration, validation); training stays float32",
+                                     choices=("float32", "bfloat16"), neutral="float32")
     # a target above every return-to-go of the data asks for what no episode did (docs/model.md)
     cap_return_to_go: bool = param(False, "cap the target still to collect at the training data's largest "
                                    "return-to-go (false: the paper's plain decrement)", neutral=False)

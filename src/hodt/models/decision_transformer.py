@@ -114,30 +114,42 @@ class LayerCache:
     """One layer's keys and values for one context, preallocated for its 3 L tokens.
 
     Appending writes in place; a growing ``torch.cat`` would copy the whole cache at every slot.
+    In reduced precision the keys are stored transposed, (B, H, hd, capacity), so that the scores
+    are a plain batched matmul: against a transposed view, bfloat16's matmul copies the keys first
+    (measured 3.3x slower at 1,027 agents). float32 keeps (B, H, capacity, hd), whose matmul gives
+    the bits every committed result was computed with.
     """
 
     def __init__(self, capacity: int):
         self.capacity = capacity
-        self.keys: torch.Tensor | None = None  # (B, H, capacity, hd)
-        self.values: torch.Tensor | None = None
+        self.keys: torch.Tensor | None = None  # (B, H, capacity, hd), or (B, H, hd, capacity) transposed
+        self.values: torch.Tensor | None = None  # (B, H, capacity, hd)
+        self.transposed = False
         self.length = 0
 
     def append(self, k: torch.Tensor, v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """k, v (B, H, S, hd) -> every cached key and value so far, as (B H, length, hd) views."""
+        """k, v (B, H, S, hd) -> the scores' right operand, every cached key so far transposed
+        (B H, hd, length), and every value so far (B H, length, hd), as views."""
         B, H, S, hd = k.shape
         if self.keys is None:
-            self.keys = k.new_empty(B, H, self.capacity, hd)
+            self.transposed = k.dtype != torch.float32
+            keys_shape = (B, H, hd, self.capacity) if self.transposed else (B, H, self.capacity, hd)
+            self.keys = k.new_empty(keys_shape)
             self.values = v.new_empty(B, H, self.capacity, hd)
-            # the same memory as (B H, capacity, hd): the attention's batched matmuls read these
-            self._heads = tuple(t.view(B * H, self.capacity, hd) for t in (self.keys, self.values))
+            # the same memory as (B H, ...): the attention's batched matmuls read these
+            self._heads = (self.keys.view(B * H, *keys_shape[2:]), self.values.view(B * H, self.capacity, hd))
         end = self.length + S
         if end > self.capacity:
             raise RuntimeError(f"the context holds {self.capacity} tokens; restart it (context_start)")
-        self.keys.narrow(2, self.length, S).copy_(k)
+        if self.transposed:
+            self.keys.narrow(3, self.length, S).copy_(k.transpose(2, 3))
+        else:
+            self.keys.narrow(2, self.length, S).copy_(k)
         self.values.narrow(2, self.length, S).copy_(v)
         self.length = end
         keys, values = self._heads
-        return keys[:, :end], values[:, :end]
+        keys_t = keys[:, :, :end] if self.transposed else keys[:, :end].transpose(1, 2)
+        return keys_t, values[:, :end]
 
 
 class CausalSelfAttention(nn.Module):
@@ -169,16 +181,16 @@ class CausalSelfAttention(nn.Module):
         hd = C // self.n_head
         q, k, v = incremental_linear(self.qkv, x).split(C, dim=2)
         k, v = (t.view(B, S, self.n_head, hd).transpose(1, 2) for t in (k, v))
-        keys, values = cache.append(k, v)
+        keys_t, values = cache.append(k, v)
         if last_only:
             q, S, bias = q[:, -1:], 1, None  # the last token may attend to everything
         q = q.view(B, S, self.n_head, hd).transpose(1, 2).reshape(B * self.n_head, S, hd)
         # Explicit softmax attention, scale and mask fused into one baddbmm: for a handful of
         # queries this is cheaper than the fused attention kernel (measured).
         if bias is None:
-            scores = torch.bmm(q, keys.transpose(1, 2)).mul_(hd**-0.5)
+            scores = torch.bmm(q, keys_t).mul_(hd**-0.5)
         else:
-            scores = torch.baddbmm(bias, q, keys.transpose(1, 2), alpha=hd**-0.5)
+            scores = torch.baddbmm(bias, q, keys_t, alpha=hd**-0.5)
         y = torch.bmm(torch.softmax(scores, dim=-1), values).view(B, self.n_head, S, hd)
         return incremental_linear(self.proj, y.transpose(1, 2).reshape(B, S, C))
 
@@ -307,7 +319,7 @@ class DecisionTransformer(nn.Module):
             a = a + self.embed_slot.weight[slot - 1]
             tokens.insert(0, a)
         h = torch.cat(tokens, dim=1)  # (B, 2 or 3, d)
-        bias = self._causal_bias(h.shape[1], cache[0].length, x.device)
+        bias = self._causal_bias(h.shape[1], cache[0].length, x.device, h.dtype)
         last = len(self.blocks) - 1
         for depth, (block, layer_cache) in enumerate(zip(self.blocks, cache, strict=True)):
             h = block.incremental(h, layer_cache, bias, last_only=depth == last)
@@ -317,14 +329,15 @@ class DecisionTransformer(nn.Module):
         """The last block's outputs (B, d) -> logits (B, A): final layer norm and action head."""
         return incremental_linear(self.head, _layer_norm(self.ln_f, hidden))
 
-    def _causal_bias(self, new: int, past: int, device) -> torch.Tensor:
+    def _causal_bias(self, new: int, past: int, device, dtype=torch.float32) -> torch.Tensor:
         """(new, past + new) additive mask: 0 where a new token may attend, -inf elsewhere; built
         once per shape (a context has 3 L of them) instead of at every slot."""
-        key = (new, past, str(device))
+        key = (new, past, str(device), dtype)
         bias = self._biases.get(key)
         if bias is None:
             allowed = torch.ones(new, past + new, dtype=torch.bool, device=device).tril(diagonal=past)
-            bias = torch.zeros(new, past + new, device=device).masked_fill_(~allowed, float("-inf"))
+            bias = torch.zeros(new, past + new, device=device, dtype=dtype)
+            bias.masked_fill_(~allowed, float("-inf"))
             self._biases[key] = bias
         return bias
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import os
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
@@ -85,6 +86,19 @@ def rollout_bytes(config: DTConfig, rows: int, use_cache: bool) -> int:
     return cache + work
 
 
+PRECISIONS = {"float32": torch.float32, "bfloat16": torch.bfloat16}
+
+
+def _in_precision(model: DecisionTransformer, precision: str) -> DecisionTransformer:
+    """``model`` itself in float32; in bfloat16, a copy whose transformer weights are bfloat16 (its
+    feature scaler keeps full precision: the inputs are scaled first, then rounded)."""
+    if precision == "float32":
+        return model
+    network = copy.deepcopy(model).to(PRECISIONS[precision])
+    network.scaler = model.scaler
+    return network.eval()
+
+
 def decide(logits: torch.Tensor, decoding: str = "greedy", silence_threshold: float = 0.5) -> torch.Tensor:
     """Greedy actions from logits (..., A): the most likely action (``greedy``), or, with
     ``hierarchical``, silence (action 0) where P(silent) >= ``silence_threshold`` and the most likely
@@ -118,13 +132,14 @@ class DecisionTransformerPolicy(LocalPolicy):
     def __init__(self, model: DecisionTransformer, target_return: float, greedy: bool = True,
                  use_cache: bool = True, generator: torch.Generator | None = None,
                  decoding: str = "greedy", silence_threshold: float = 0.5, workers: int | None = None,
-                 cap_return: bool = False, extrapolate_return: bool = False):
+                 cap_return: bool = False, extrapolate_return: bool = False, precision: str = "float32"):
         # read once: a per-slot read of a device buffer would synchronize with the device every slot
         self.ceiling = float(model.scaler.return_ceiling) if cap_return else None
         if self.ceiling == float("inf"):
             raise UserError("this model has no return ceiling (saved before hodt recorded one): pretrain it "
                             "again, or set model.cap_return_to_go=false")
         self.model = model.eval()
+        self.network = _in_precision(self.model, precision)  # what computes the decisions
         self.extrapolate_return = extrapolate_return
         self.workers = workers
         self.target_return = float(target_return)
@@ -140,7 +155,7 @@ class DecisionTransformerPolicy(LocalPolicy):
         """The policy decoding and conditioning as ``config`` (``Config.model``) says."""
         return cls(model, target_return, decoding=config.decoding, silence_threshold=config.silence_threshold,
                    cap_return=config.cap_return_to_go, extrapolate_return=config.extrapolate_return_to_go,
-                   **kwargs)
+                   precision=config.inference_precision, **kwargs)
 
     def _reset(self):
         self.target = None  # (E, K) the target still to collect: the start minus the rewards received
@@ -180,9 +195,10 @@ class DecisionTransformerPolicy(LocalPolicy):
             self.remaining = self.target
             if device.type == "cpu":
                 self.blocks = agent_blocks(E * K, self.workers or rollout_workers())
-        model = self.model
-        x = model.scaler(own, neighbors, neighbor_mask).reshape(E * K, -1)
-        returns = model.scaler.returns(self.remaining).reshape(E * K)
+        model = self.network
+        dtype = model.embed_return.weight.dtype
+        x = self.model.scaler(own, neighbors, neighbor_mask).reshape(E * K, -1).to(dtype)
+        returns = self.model.scaler.returns(self.remaining).reshape(E * K).to(dtype)
         restart = slot == context_start(slot, model.config.context)
         if self.use_cache:
             if restart:
@@ -199,6 +215,7 @@ class DecisionTransformerPolicy(LocalPolicy):
             slots = torch.arange(start, slot + 1, device=device).expand(E * K, -1)
             logits = model(torch.stack(self.history["returns"], 1), torch.stack(self.history["x"], 1),
                            torch.stack(self.history["actions"], 1), slots)[:, -1]
+        logits = logits.float()
         if self.greedy:
             action = decide(logits, self.decoding, self.silence_threshold)
         else:
@@ -214,7 +231,7 @@ class DecisionTransformerPolicy(LocalPolicy):
         matmul may round differently for fewer rows)."""
         def block(cache, rows):
             with torch.inference_mode():  # a per-thread mode: the worker needs its own
-                return self.model.step_hidden(cache, returns[rows], x[rows], slot,
+                return self.network.step_hidden(cache, returns[rows], x[rows], slot,
                                               None if previous is None else previous[rows])
 
         if len(self.blocks) == 1:
@@ -222,7 +239,7 @@ class DecisionTransformerPolicy(LocalPolicy):
         else:
             pool = _block_pool(len(self.blocks), os.getpid())
             hidden = torch.cat(list(pool.map(block, self.cache, self.blocks)))
-        return self.model.step_head(hidden)
+        return self.network.step_head(hidden)
 
     def played(self, actions: torch.Tensor) -> None:
         """The actions (E, K) actually played this slot, when a wrapper (exploration) replaced some:

@@ -432,8 +432,7 @@ def _check_run_scenario(run: Path, scenario: str) -> None:
 
 # what scoring a trained policy reads besides its scenario's section and evaluation.*
 _SCORING_MODEL_FIELDS = ("model.decoding", "model.silence_threshold", "model.inference_precision",
-                         "model.cap_return_to_go",
-                         "model.extrapolate_return_to_go")
+                         "model.cap_return_to_go", "model.extrapolate_return_to_go")
 
 
 def _changes(config, overrides: dict) -> dict:

@@ -93,11 +93,9 @@ def policy_info(path: Path) -> dict:
 
 def _shape(saved: dict, path: Path) -> DTConfig:
     """The network shape a model.pt records; a retired field at the value hodt keeps is dropped."""
-    saved = dict(saved)
-    configuration.check_retired({f"model.{key}": saved.get(key) for key in ("action_head",) if key in saved},
-                                str(path))
-    saved.pop("action_head", None)
-    return DTConfig(**saved)
+    retired = {key: value for key, value in saved.items() if f"model.{key}" in configuration.RETIRED}
+    configuration.check_retired({f"model.{key}": value for key, value in retired.items()}, str(path))
+    return DTConfig(**{key: value for key, value in saved.items() if key not in retired})
 
 
 def load_policy(path: Path) -> tuple[DecisionTransformer, dict]:

@@ -478,6 +478,30 @@ def test_validation_every_n_iterations_scores_only_those_policies_and_counts_the
     assert summary["online_episodes"] == {"exploratory": 5, "validation": 8, "total": 13}
 
 
+def test_validation_on_delay_scores_minus_each_validation_episodes_mean_delay(tmp_path, tiny_config,
+                                                                              pretrained):
+    """With validation_cost = delay the batched rollout's validation rows give minus the mean delay
+    the same policy has on the same validation episodes played alone."""
+    from hodt.evaluate.delays import per_episode_ms
+    from hodt.evaluate.scoring import play_model
+
+    config = tiny_config(**{"finetune.iterations": 3, "finetune.validate_every": 2,
+                            "finetune.validation_episodes": 3, "finetune.select_on_validation": True,
+                            "finetune.validation_cost": "delay", "finetune.selection_rule": "paired"})
+    summary = finetune(config, tmp_path / "run", "cpu", pretrained=pretrained["power"])
+    first = rows(tmp_path / "run")[0]
+    start, state = load_policy(pretrained["power"] / "model.pt")
+    keys = [("validation", config.finetune.seed, j) for j in range(3)]
+    alone = play_model(start, state["target_return"], SCENARIOS["power"], config, "validation",
+                       config.finetune.seed, keys, "cpu")
+    delays = per_episode_ms(alone.delays, 3)
+    assert first["validation_returns"] == pytest.approx([-d for d in delays], rel=1e-9)
+    assert all(d > 0 for d in delays) and len(set(delays)) == 3  # three different episodes
+    assert first["validation_score"] == pytest.approx(-1.0)  # relative to itself
+    last = summary["last"]["validation_returns"]
+    assert len(last) == 3 and all(v < 0 for v in last)  # the last policy is scored in delay too
+
+
 def test_the_default_budget_is_the_papers_200_episodes():
     from hodt.config import online_episodes
     from hodt.scenarios import load_config

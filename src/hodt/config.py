@@ -273,6 +273,11 @@ class FinetuneConfig:
                                       "(mean), or mean over episodes of return / |return of the run's "
                                       "first policy| (relative: every episode weighs alike)",
                                       choices=("mean", "relative"))
+    # the return weighs each link by its neighborhood, the metric is delay (docs/finetuning.md)
+    validation_cost: str = param("return", "what a validation episode measures: the per-agent mean return "
+                                 "(return), or minus the mean packet delay in ms, every packet counted, "
+                                 "an undelivered one at its age (delay)", choices=("return", "delay"),
+                                 neutral="return")
     # one noisy draw must not replace a good start (docs/finetuning.md, the deciding experiment)
     selection_rule: str = param("best", "how validation replaces the kept policy: a higher validation score "
                                 "(best), or a one-sided paired t-test on the per-episode log cost ratio "

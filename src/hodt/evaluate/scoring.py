@@ -139,10 +139,19 @@ def score_run(model_path: Path, config: Config, seed: int, episodes: int, device
 
 def validation_returns(model: DecisionTransformer, config: Config, scenario_name: str, target_return: float,
                        keys: Sequence, device) -> list[float]:
-    """Per-agent mean return of the greedy policy on each validation episode (``keys``)."""
+    """The greedy policy's value on each validation episode (``keys``), as ``validation_values``."""
     played = play_model(model, target_return, SCENARIOS[scenario_name], config, "validation",
                         config.finetune.seed, keys, device)
-    return played.returns.double().mean(dim=-1).tolist()
+    return validation_values(played.returns, played.delays, config.finetune.validation_cost)
+
+
+def validation_values(returns: torch.Tensor, delays: PacketDelays, cost: str) -> list[float]:
+    """Per episode (``returns``: (episodes, agents); ``delays``: theirs, numbered alike), higher is
+    better: the per-agent mean return (``cost = return``), or minus the mean packet delay in ms,
+    every packet counted (``delay``; 0 for an episode where no packet arrived)."""
+    if cost == "return":
+        return returns.double().mean(dim=-1).tolist()
+    return [-(ms or 0.0) for ms in per_episode_ms(delays, returns.shape[0])]
 
 
 def compare(row: dict, reference: dict) -> dict:

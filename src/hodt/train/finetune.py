@@ -31,8 +31,9 @@ exploration by construction). With ``select_on_validation``, model.pt is the pol
 kept among the validated policies (the pretrained one first, then every ``validate_every``
 iterations) and the last one: the best score, or with ``selection_rule = paired`` each candidate
 against the policy kept so far by a paired test (``hodt.train.selection``).
-``validation_criterion`` scores the mean return, or the per-episode return relative to the run's
-first policy, averaged. summary.json holds the scores of the kept policy ("final"), of the last
+Each validation episode's value is its mean return, or minus its mean packet delay
+(``validation_cost``); ``validation_criterion`` scores their mean, or each relative to the run's
+first policy's, averaged. summary.json holds the scores of the kept policy ("final"), of the last
 policy ("last"), which was kept ("selected"), and every episode played in the network
 ("online_episodes": validation episodes count, since they steer the selection).
 """
@@ -59,7 +60,7 @@ from hodt.envs.seeding import stream_seed
 from hodt.envs.traffic import PacketDelays
 from hodt.errors import UserError
 from hodt.evaluate.delays import delay_stats
-from hodt.evaluate.scoring import evaluate_model, validation_returns
+from hodt.evaluate.scoring import evaluate_model, validation_returns, validation_values
 from hodt.metrics import MetricsLog
 from hodt.models.decision_transformer import DecisionTransformer
 from hodt.models.dt_policy import DecisionTransformerPolicy, rollout_threads
@@ -224,7 +225,8 @@ class OnlineRun:
         best so far. It runs before the updates, so the weights kept are those that played."""
         state, f = self.state, self.f
         rows = self.validation_rows(iteration)
-        returns = played.returns[rows].double().mean(dim=-1).tolist()
+        returns = (validation_values(played.returns[rows], played.delays.episodes(rows), f.validation_cost)
+                   if rows else [])
         score = None
         if rows:
             state.validation_reference = state.validation_reference or returns

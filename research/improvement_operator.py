@@ -8,22 +8,27 @@ their 95% bootstrap intervals, the one-sided paired t-test that it is worse than
 worst episode against the teacher. Per arm (the part of a run's name before ``/``): whether it meets
 the rule's conditions 1-3 (not significantly worse than any start, no mean loss over seeds in a
 chain, no episode above 2x the teacher). Every delay counts every packet, an undelivered one at its
-age at the episode's end.
+age at the episode's end. Every policy plays under the config it was trained with (its decoding and
+return-to-go conditioning); the teacher plays under the first run's config with the paper's
+baselines (the global defaults), or with ``--teacher-set FIELD=VALUE`` (for example a polished
+teacher).
 
 Run:  uv run python research/improvement_operator.py --seed 100 --episodes 32 \\
           --run A0/medium-s0=runs/a0-medium-s0 --run A1/medium-s0=runs/a1-medium-s0 \\
-          [--teacher delayed_wmmse] [--snapshot-of A0/medium-s0 --snapshots 40,80,120] \\
-          [--merge improvement_operator.json]
+          [--teacher delayed_wmmse] [--teacher-set baselines.wmmse_polish_sweeps=10] \\
+          [--snapshot-of A0/medium-s0 --snapshots 40,80,120] [--merge improvement_operator.json]
 A name's second part starts with its chain (``medium``, ``expert``). ``--snapshots`` scores a run's
 snapshots (``RUN/snapshots/iteration_NNNN``) as well, each as a run of its own, for replaying a
-selection rule. ``--merge`` adds the runs of an earlier output (same episodes and teacher) and
-reuses its scores of the policies it played, so that the arms are judged over every run so far.
+selection rule. ``--merge`` adds the runs of an earlier output (same episodes) and reuses its
+scores of the policies and, when it names the same teacher, of the teacher; every run is judged
+again against this invocation's teacher, so that the arms are judged over every run so far.
 The last line printed is one JSON object with every number.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -85,6 +90,8 @@ def main() -> None:
     parser.add_argument("--run", action="append", required=True, metavar="ARM/START=FOLDER",
                         help="a finished fine-tuning run; repeat")
     parser.add_argument("--teacher", default="delayed_wmmse", help="the baseline every run is judged against")
+    parser.add_argument("--teacher-set", action="append", default=[], metavar="FIELD=VALUE",
+                        help="a baselines.* field the teacher plays with; repeat")
     parser.add_argument("--seed", type=int, default=100, help="evaluation seed of the development episodes")
     parser.add_argument("--episodes", type=int, default=32)
     parser.add_argument("--snapshot-of", default=None, metavar="ARM/START",
@@ -105,24 +112,25 @@ def main() -> None:
             parser.error("--snapshots needs --snapshot-of naming one of the --run names")
         folder = runs[args.snapshot_of] / "snapshots" / f"iteration_{int(iteration):04d}"
         runs[f"{args.snapshot_of}@{int(iteration)}"] = folder
-    _, state = load_policy(next(iter(runs.values())) / "model.pt")
-    config = configuration.from_dict(configuration.Config, json.loads(state["config"]))
-    scenario = SCENARIOS[state["scenario"]]
     scored: dict[str, list] = dict(earlier["scored"])
 
     def delays(model_path: Path) -> list:
         key = str(model_path.resolve())
         if key not in scored:
-            scored[key] = score_run(model_path, config, args.seed, args.episodes, "cpu")["episodes"]
+            played = score_run(model_path, trained_config(model_path), args.seed, args.episodes, "cpu")
+            scored[key] = played["episodes"]
         return scored[key]
 
-    teacher = earlier.get("teacher_episodes") or score_baseline(config, scenario, args.teacher, args.seed,
-                                                                args.episodes, "cpu")["episodes"]
-    table = {name: row for name, row in earlier["runs"].items() if name not in runs}
-    for name, folder in runs.items():
-        start = start_of(runs[name.partition("@")[0]])
-        table[name] = {"folder": str(folder), "start": str(start),
-                       **judged(delays(folder / "model.pt"), delays(start / "model.pt"), teacher)}
+    first = next(iter(runs.values())) / "model.pt"
+    teacher_config = teacher_config_of(trained_config(first), args.teacher_set)
+    teacher = earlier.get("teacher_episodes") if _same_teacher(earlier, args) else score_baseline(
+        teacher_config, SCENARIOS[load_policy(first)[1]["scenario"]], args.teacher, args.seed, args.episodes,
+        "cpu")["episodes"]
+    pairs = {name: (Path(row["folder"]), Path(row["start"])) for name, row in earlier["runs"].items()}
+    pairs |= {name: (folder, start_of(runs[name.partition("@")[0]])) for name, folder in runs.items()}
+    table = {name: {"folder": str(folder), "start": str(start),
+                    **judged(delays(folder / "model.pt"), delays(start / "model.pt"), teacher)}
+             for name, (folder, start) in pairs.items()}
     print(f"| run | vs start | p(worse than start) | vs {args.teacher} | worst episode vs {args.teacher} |")
     print("|---|---:|---:|---:|---:|")
     for name, row in table.items():
@@ -132,23 +140,47 @@ def main() -> None:
               f"{row['worst_vs_teacher']:.2f}x |")
     verdicts = eligibility({name: row for name, row in table.items() if "@" not in name})
     print(json.dumps({"seed": args.seed, "episodes": args.episodes, "teacher": args.teacher,
-                      "teacher_episodes": teacher, "runs": table, "arms": verdicts,
-                      "scored": scored}))
+                      "teacher_set": sorted(args.teacher_set), "teacher_episodes": teacher, "runs": table,
+                      "arms": verdicts, "scored": scored}))
 
 
 def _earlier(path: Path, args) -> dict:
     """An earlier output of this script (its JSON, or the whole output), refused when it scored other
-    episodes or another teacher."""
+    episodes."""
     text = path.read_text().strip()
     try:
         earlier = json.loads(text)  # the JSON file
     except json.JSONDecodeError:
         earlier = json.loads(text.splitlines()[-1])  # or a saved output, whose last line it is
-    for key in ("seed", "episodes", "teacher"):
+    for key in ("seed", "episodes"):
         if earlier.get(key) != getattr(args, key):
             raise SystemExit(f"--merge {path}: its {key} is {earlier.get(key)!r}, not {getattr(args, key)!r}")
     return earlier
 
+
+
+def _same_teacher(earlier: dict, args) -> bool:
+    """Whether an earlier output's teacher episodes are this invocation's teacher's."""
+    return ("teacher_episodes" in earlier and earlier.get("teacher") == args.teacher
+            and earlier.get("teacher_set", []) == sorted(args.teacher_set))
+
+
+def trained_config(model_path: Path) -> configuration.Config:
+    """The config a policy was trained with (its decoding and conditioning are part of it)."""
+    _, state = load_policy(model_path)
+    return configuration.from_dict(configuration.Config, json.loads(state["config"]))
+
+
+def teacher_config_of(config: configuration.Config, settings: list[str]) -> configuration.Config:
+    """``config`` with the paper's baselines (the global defaults, whatever the scenario's), then each
+    ``baselines.FIELD=VALUE`` of ``settings``."""
+    config = dataclasses.replace(config, baselines=type(config.baselines)())
+    for setting in settings:
+        path, sep, value = setting.partition("=")
+        if not sep or not path.startswith("baselines."):
+            raise SystemExit(f"--teacher-set {setting}: expected baselines.FIELD=VALUE")
+        config = configuration.override(config, path, value)
+    return config
 
 if __name__ == "__main__":
     sys.exit(run_script(main))

@@ -158,7 +158,6 @@ def _earlier(path: Path, args) -> dict:
     return earlier
 
 
-
 def _same_teacher(earlier: dict, args) -> bool:
     """Whether an earlier output's teacher episodes are this invocation's teacher's."""
     return ("teacher_episodes" in earlier and earlier.get("teacher") == args.teacher
@@ -181,6 +180,7 @@ def teacher_config_of(config: configuration.Config, settings: list[str]) -> conf
             raise SystemExit(f"--teacher-set {setting}: expected baselines.FIELD=VALUE")
         config = configuration.override(config, path, value)
     return config
+
 
 if __name__ == "__main__":
     sys.exit(run_script(main))

@@ -394,3 +394,12 @@ def test_sweep_on_a_local_ray(tmp_path, tiny):
     assert judged and all(len(c["test"]["per_seed"]) == 2 for c in judged)
     first = judged[0]["test"]["per_seed"][0]["geometric"]
     assert f"{100 * first:+.1f}%" in report
+    # a second sweep into the same folder reads the finished seeds: nothing trains, no test set is
+    # scored again; a folder of another configuration is refused
+    from hodt.evaluate.ledger import default_ledger
+
+    scored = default_ledger(tmp_path).read_text()
+    assert sweep("power", 2, "quick", tiny.overrides, tmp_path, "cpu") == summary
+    assert default_ledger(tmp_path).read_text() == scored
+    with pytest.raises(UserError, match="another configuration"):
+        sweep("power", 2, "quick", {**tiny.overrides, "finetune.lambda_kl": 0.5}, tmp_path, "cpu")

@@ -1,6 +1,7 @@
 """``hodt sweep``: independent reproductions as Ray tasks, aggregated over seeds.
 
-Each seed is one ``reproduce`` in ``OUT/seed_<s>/`` (cached and resumable like any reproduction),
+Each seed is one ``reproduce`` in ``OUT/seed_<s>/`` (cached and resumable like any reproduction; a
+seed whose ``results.json`` is there is read, not run again, so its test set is scored once),
 run as a Ray task on a local Ray (started here) or an existing cluster (``address``; every node
 needs hodt installed and OUT on a shared file system). The driver aggregates the returned
 results: every table entry as mean ± the 95% Student-t half-width over seeds, and every claim's
@@ -13,6 +14,7 @@ A claim holds when its estimate satisfies it and is robust when the whole interv
 
 from __future__ import annotations
 
+import json
 import math
 import os
 from pathlib import Path
@@ -20,10 +22,12 @@ from pathlib import Path
 import numpy as np
 from scipy import stats as scipy_stats
 
+from hodt import config as configuration
 from hodt.errors import UserError
 from hodt.evaluate.ledger import default_ledger
 from hodt.report.claims import check_claims, claims_for, paired_change, paired_change_seeds
 from hodt.report.markdown import write_sweep_report
+from hodt.reproduce.pipeline import seeded
 from hodt.scenarios import load_config
 
 
@@ -137,6 +141,23 @@ def _task(scenario: str, preset: str, overrides: dict, seed: int, out: str, devi
                      algorithm=algorithm, ledger=Path(ledger) if ledger else None, command=command)
 
 
+def finished_seed(folder: Path, scenario: str, preset: str, overrides: dict, seed: int,
+                  algorithm: str) -> dict | None:
+    """The results of a finished reproduction in ``folder`` (its ``results.json``), so that a sweep
+    spanning sessions neither trains a seed again nor scores its test set twice; None when there
+    is none. A folder holding another configuration's reproduction is refused in one line."""
+    path = folder / "results.json"
+    if not path.is_file():
+        return None
+    saved = json.loads(path.read_text())
+    wanted = json.loads(json.dumps(configuration.to_dict(seeded(load_config(preset, overrides, scenario,
+                                                                       algorithm), seed))))
+    if (saved.get("scenario"), saved.get("algorithm"), saved.get("config")) != (scenario, algorithm, wanted):
+        raise UserError(f"{folder} holds a finished reproduction of another configuration than this "
+                        "sweep's seed; choose another --out or remove the folder")
+    return saved
+
+
 def task_options(device: str) -> dict:
     """Ray resources of one seed's task: one CPU, and one GPU when it trains on CUDA."""
     return {"num_cpus": 1, "num_gpus": 1 if device.startswith("cuda") else 0}
@@ -194,12 +215,13 @@ def sweep(
     try:
         task = ray.remote(**task_options(device))(_task)
         seed_list = list(range(seeds))
+        results = {s: saved for s in seed_list
+                   if (saved := finished_seed(out / f"seed_{s}", scenario, preset, overrides, s, algorithm))}
         pending = {
             task.remote(scenario, preset, overrides, s, str(out / f"seed_{s}"), device, algorithm,
                         str(ledger or default_ledger(out)), command): s
-            for s in seed_list
+            for s in seed_list if s not in results
         }
-        results = {}
         while pending:
             done, _ = ray.wait(list(pending), num_returns=1)
             seed = pending.pop(done[0])

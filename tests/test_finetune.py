@@ -157,41 +157,16 @@ def test_team_critic_reward_by_hand():
     assert scoped_rewards(rewards, "own") is rewards
 
 
-def test_advantage_weighted_cross_entropy_by_hand():
-    logits = torch.tensor([[0.0, math.log(3.0)], [0.0, 0.0]])  # pi = (1/4, 3/4), (1/2, 1/2)
-    actions = torch.tensor([1, 0])
-    q = torch.tensor([[1.0, 3.0], [2.0, 0.0]])
-    # A(played) = 3 - 2.5 = 0.5 and 2 - 1 = 1; -log pi(played) = -log 3/4 and log 2
-    _, info = hybrid_actor_loss(logits, actions, q, 1.0, 0.0, rl_objective="played")
-    assert info["rl_loss"] == pytest.approx((0.5 * -math.log(0.75) + 1.0 * math.log(2.0)) / 2, rel=1e-6)
-
-
-def test_the_played_objective_vanishes_with_the_advantage_the_expected_one_does_not():
-    def rl_gradient(objective, scale):
+def test_the_expected_advantage_term_keeps_its_scale_whatever_the_rewards():
+    def rl_gradient(scale):
         logits = torch.tensor([[0.3, -0.2, 0.1]], requires_grad=True)
         q = scale * torch.tensor([[0.0, 1.0, -2.0]])
-        with_rl, _ = hybrid_actor_loss(logits, torch.tensor([1]), q, 1.0, 0.0, rl_objective=objective)
+        with_rl, _ = hybrid_actor_loss(logits, torch.tensor([1]), q, 1.0, 0.0)
         without, _ = hybrid_actor_loss(logits, torch.tensor([1]), None, 1.0, 0.0)
         return torch.autograd.grad(with_rl - without, logits)[0]
 
-    assert torch.allclose(rl_gradient("played", 1e-3), 1e-3 * rl_gradient("played", 1.0), rtol=1e-4)
-    assert torch.allclose(rl_gradient("expected", 1e-3), rl_gradient("expected", 1.0), rtol=1e-4)
-    assert rl_gradient("played", 1.0)[0, 1] < 0  # the played action had a positive advantage
-
-
-def test_unweighted_team_backlog_by_hand():
-    from hodt.train.episodes import critic_rewards, scoped_rewards
-
-    own = torch.zeros(3, 2, 4)
-    own[..., 2] = torch.tensor([[4.0, 0.0], [2.0, 6.0], [1.0, 1.0]])  # bits queued after arrivals
-    rewards = torch.full((3, 2), -99.0, dtype=torch.float64)  # not read
-    backlog = scoped_rewards(rewards, "team_backlog", own, backlog_feature=2)
-    # the next slot's mean queue, every link once; the last slot repeats the one before
-    assert torch.equal(backlog, torch.tensor([[-4.0] * 2, [-1.0] * 2, [-1.0] * 2], dtype=torch.float64))
-    mask = torch.tensor([[True, False], [True, True]])  # neighborhoods of 2 and 3 links: mean 2.5
-    linear = critic_rewards(rewards, own, mask, scale=5.0, transform="linear", scope="team_backlog",
-                            backlog_feature=2)
-    assert torch.allclose(linear, backlog.float() / 2.0)
+    # divided by sigma_A, the step does not shrink with the advantages (docs/finetuning.md)
+    assert torch.allclose(rl_gradient(1e-3), rl_gradient(1.0), rtol=1e-4)
 
 
 def test_polyak_moves_targets_by_exactly_kappa():
@@ -691,8 +666,16 @@ def test_scenario_defaults_sit_between_the_preset_and_the_user():
     assert (beam.critic_reward_scope, beam.kl_reference) == ("own", "initial") == (
         plain.critic_reward_scope, plain.kl_reference)
     assert beam.lambda_kl == 0.0 == plain.lambda_kl
-    assert (beam.validation_episodes, power.validation_episodes, plain.validation_episodes) == (8, 2, 2)
-    assert (beam.iterations, power.iterations) == (160, 180)  # the paper preset's budget
+    assert (beam.validation_episodes, power.validation_episodes, plain.validation_episodes) == (8, 16, 2)
+    assert (beam.iterations, power.iterations) == (160, 136)  # the paper preset's budget
+    assert (power.selection_rule, power.validation_cost) == ("paired", "delay")
+    quick = scenario_config("quick", scenario="power")
+    assert (quick.finetune.selection_rule, quick.model.decoding) == ("best", "greedy")  # the quick preset's
+    paper_power = scenario_config("paper", scenario="power")
+    assert (paper_power.model.decoding, paper_power.model.silence_threshold) == ("hierarchical", 0.8)
+    assert paper_power.pretrain.loss_weighting == "backlog" and paper_power.model.cap_return_to_go
+    assert paper_power.reproduce.dataset_polish_sweeps == 10
+    assert paper_power.baselines.wmmse_polish_sweeps == 0  # the scored WMMSE stays the paper's
     assert scenario_config("quick", scenario="beam").finetune.iterations == 20  # the quick preset's
     assert scenario_config("paper", {"finetune.lambda_kl": 0.0}, scenario="power").finetune.lambda_kl == 0.0
     # a value the user sets wins, the global default included

@@ -13,7 +13,7 @@ import hodt.reproduce.pipeline as pipeline
 from hodt import config as configuration
 from hodt.cli import main
 from hodt.errors import UserError
-from hodt.reproduce.pipeline import plan, reproduce
+from hodt.reproduce.pipeline import plan, reproduce, teacher_config
 
 # the shared tiny config, a few episodes per dataset, short baselines, no held-out or test scoring
 REPRODUCE = {
@@ -137,3 +137,14 @@ def test_the_cli_passes_the_flag_to_a_reproduction(monkeypatch, tmp_path, tiny):
     args = ["reproduce", "power", "--only", "medium", "--out", str(tmp_path / "out")]
     assert main([*args, "--allow-thread-change"]) == 0 and seen["allow_thread_change"] is True
     assert main(args) == 0 and seen["allow_thread_change"] is False
+
+
+def test_the_datasets_polish_enters_the_collect_keys_and_the_teacher_alone(tiny, tmp_path):
+    plain = plan(tiny(), "power", 0, tmp_path)
+    polished = plan(tiny(**{"reproduce.dataset_polish_sweeps": 3}), "power", 0, tmp_path)
+    changed = {name for name in plain if plain[name].key != polished[name].key}
+    assert {"collect-medium", "collect-expert"} <= changed and "baselines" not in changed
+    assert teacher_config(tiny(), plain["collect-medium"].inputs) == tiny()
+    teacher = teacher_config(tiny(), polished["collect-medium"].inputs)
+    assert teacher.baselines.wmmse_polish_sweeps == 3
+    assert polished["baselines"].inputs["baselines"].get("wmmse_polish_sweeps", 0) == 0  # the scored WMMSE

@@ -212,12 +212,6 @@ class FinetuneConfig:
     grad_clip: float = param(1.0, "gradient-norm clip (actor and critics)", low=0.0, low_open=True)
     lambda_rl: float = param(1.0, "weight of the critic-guided RL term (0: supervised only, ODT); "
                              "scenario defaults: power 6, beam 5", low=0.0)
-    # "played" vanishes with the advantage, so near a good policy the update stops (docs/finetuning.md)
-    rl_objective: str = param("expected", "the RL term: the policy's expected advantage over all actions "
-                              "over the batch's advantage standard deviation (expected, the paper's), "
-                              "or the advantage-weighted cross-entropy of the played actions, in the "
-                              "critic's reward units (played)", choices=("expected", "played"),
-                              neutral="expected")
     lambda_entropy: float = param(0.01, "weight of the entropy bonus", low=0.0)
     critic_gamma: float = param(0.9, "bootstrapping discount gamma_c of the critic", low=0.0, high=0.999)
     polyak: float = param(0.005, "kappa: target networks move this fraction per step (1: no targets)",
@@ -225,11 +219,9 @@ class FinetuneConfig:
     critic_reward: str = param("log", "critic's reward: r / s (linear) or sign(r) log1p(|r| / s) (log), "
                                "s the offline data's mean per-slot |r|", choices=("linear", "log"))
     # Not in the paper (its critic learns r_k); the team reward helps power only (docs/finetuning.md)
-    critic_reward_scope: str = param("own", "reward the critics learn for agent k: its own r_k (own), "
-                                     "the mean over all agents of r_m (team), or minus the mean over "
-                                     "all agents of the bits queued, every link counted once "
-                                     "(team_backlog); scenario default: power team",
-                                     choices=("own", "team", "team_backlog"))
+    critic_reward_scope: str = param("own", "reward the critics learn for agent k: its own r_k (own) or "
+                                     "the mean over all agents of r_m (team); scenario default: power team",
+                                     choices=("own", "team"))
     critic_hidden: int = param(256, "hidden width of the two-layer critic MLPs", low=1)
     twin_critics: bool = param(True, "bootstrap on the minimum of two critics (False: one critic)")
     neighbor_actions: bool = param(True, "critic conditioned on the neighbors' concurrent actions")
@@ -314,6 +306,9 @@ class ReproduceConfig:
                                         "policy plays a uniformly random action while its own choice is "
                                         "recorded as the label (0: none, the paper's datasets)",
                                         low=0.0, high=1.0, neutral=0.0)
+    dataset_polish_sweeps: int = param(0, "baselines.wmmse_polish_sweeps of the teacher that collects the "
+                                       "datasets only; the baselines scored keep baselines' own (0: none, "
+                                       "the paper's datasets)", low=0, neutral=0)
     # Here, not in ``evaluation``: they feed no training stage, so changing them reruns only this
     # scoring; why one common episode is not enough: docs/model.md.
     held_out_seed: int = param(100, "evaluation seed of the report's further held-out episodes", low=0,
@@ -367,7 +362,9 @@ def online_episodes(f: FinetuneConfig, from_scratch: bool = False) -> dict[str, 
 # defaults (the paper's mechanisms and hodt's additions, docs/finetuning.md); ``paper`` switches
 # every addition off: the critic learns the agent's own r_k on a linear scale, no KL trust region,
 # no validation episodes (the online budget is one episode per iteration) and the last policy is
-# kept, and the cross-entropy imitates every action of the batch. It spends the same online budget
+# kept, and the cross-entropy imitates every action of the batch; its datasets and pretraining are
+# the paper's too (no polished or perturbed teacher, greedy decoding, the uncapped target, uniform
+# imitation weights), where a scenario's layer sets hodt's. It spends the same online budget
 # as hodt, every episode exploratory (``layers`` sets its iterations). lambda_RL keeps the scenario's
 # value: the paper has the term and gives no value (docs/model.md).
 ALGORITHMS: dict[str, dict[str, Any]] = {
@@ -380,6 +377,15 @@ ALGORITHMS: dict[str, dict[str, Any]] = {
         "finetune.select_on_validation": False,
         "finetune.validation_episodes": 0,
         "finetune.imitate_exploration": True,
+        "finetune.selection_rule": "best",
+        "finetune.validation_cost": "return",
+        "reproduce.dataset_polish_sweeps": 0,
+        "reproduce.dataset_action_noise": 0.0,
+        "model.decoding": "greedy",
+        "model.silence_threshold": 0.5,
+        "model.cap_return_to_go": False,
+        "model.extrapolate_return_to_go": False,
+        "pretrain.loss_weighting": "uniform",
     },
 }
 
@@ -518,6 +524,7 @@ RETIRED = {
     "model.action_head": ("flat", "86abdd1"),
     "pretrain.mask_forced_silent": (False, "86abdd1"),
     "pretrain.weight_average_decay": (0.0, "86abdd1"),
+    "finetune.rl_objective": ("expected", "e5651e6"),
 }
 
 

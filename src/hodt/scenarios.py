@@ -235,6 +235,24 @@ SCENARIOS = {
             "finetune.critic_reward_scope": "team",
             "finetune.kl_reference": "selected",
         },
+        # at the paper preset, the best start and the fine-tuning that keeps it (docs/finetuning.md,
+        # the second experiment): a polished, perturbed teacher's data, a capped and extrapolated
+        # target, backlog-weighted imitation, hierarchical decoding; a paired test on delay over
+        # 4 validations x 16 episodes inside the 200
+        preset_defaults={"paper": {
+            "reproduce.dataset_polish_sweeps": 10,
+            "reproduce.dataset_action_noise": 0.2,
+            "model.decoding": "hierarchical",
+            "model.silence_threshold": 0.8,
+            "model.cap_return_to_go": True,
+            "model.extrapolate_return_to_go": True,
+            "pretrain.loss_weighting": "backlog",
+            "finetune.selection_rule": "paired",
+            "finetune.validation_cost": "delay",
+            "finetune.iterations": 136,
+            "finetune.validate_every": 46,
+            "finetune.validation_episodes": 16,
+        }},
         datasets={"expert": "wmmse", "medium": "delayed_wmmse"},
         dataset_episodes={"paper": 40, "quick": 8},
         condition_fields=("rings", "traffic.arrival_rate_pps", "channel"),

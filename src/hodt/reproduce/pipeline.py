@@ -149,6 +149,7 @@ def plan(config: Config, scenario_name: str, seed: int, root: Path) -> dict[str,
                 "episodes": r.dataset_episodes or scenario.dataset_episodes["paper"],
                 "seed": seed,
                 **({"action_noise": r.dataset_action_noise} if r.dataset_action_noise else {}),
+                **({"polish_sweeps": r.dataset_polish_sweeps} if r.dataset_polish_sweeps else {}),
             },
         ).place(root)
         pretrain_stage = Stage(
@@ -496,12 +497,21 @@ def _baselines(stage: Stage, c: _Runner) -> None:
                   progress=c.progress)
 
 
+def teacher_config(config: Config, collect_inputs: dict) -> Config:
+    """The config a collect stage's teacher plays under: ``config`` with the datasets' own WMMSE
+    polish (``reproduce.dataset_polish_sweeps``) when the stage has one."""
+    if "polish_sweeps" not in collect_inputs:
+        return config
+    return configuration.override(config, "baselines.wmmse_polish_sweeps", collect_inputs["polish_sweeps"])
+
+
 def _collect(stage: Stage, c: _Runner) -> None:
     quality, policy = stage.name.partition("-")[2], stage.inputs["policy"]
     stage.folder.mkdir(parents=True, exist_ok=True)
     slots = getattr(c.config, c.scenario.section).traffic.slots
     task = c.progress.add_task(f"collect {quality}", total=slots, status=policy)
-    dataset = collect(c.config, c.scenario, policy, stage.inputs["episodes"], c.seed, c.device,
+    dataset = collect(teacher_config(c.config, stage.inputs), c.scenario, policy, stage.inputs["episodes"],
+                      c.seed, c.device,
                       on_slot=lambda slot: c.progress.update(task, completed=slot),
                       action_noise=stage.inputs.get("action_noise", 0.0))
     save(dataset, stage.folder / "dataset.h5")

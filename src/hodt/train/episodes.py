@@ -31,8 +31,7 @@ def make_episode(
     explored=None,
 ) -> Episode:
     """own (T, K, F), neighbors (T, K, N, F_s), neighbor_mask/index (K, N), actions/rewards (T, K);
-    ``critic_view`` maps the float64 rewards, own and the mask to what the critics regress on
-    (``critic_rewards``);
+    ``critic_view`` maps the float64 rewards to what the critics regress on (``critic_rewards``);
     ``explored`` (T, K) marks exploratory actions (in offline data, a perturbed teacher's random ones)."""
     own, neighbors = torch.as_tensor(own), torch.as_tensor(neighbors)
     mask = torch.as_tensor(neighbor_mask).bool()
@@ -46,7 +45,7 @@ def make_episode(
         x=x,
         returns=returns,
         actions=torch.as_tensor(actions).long(),
-        rewards=critic_view(rewards, own, mask),
+        rewards=critic_view(rewards),
         neighbor_index=torch.as_tensor(neighbor_index).long(),
         neighbor_mask=mask,
         episode_return=float(rtg[0].mean()),
@@ -56,38 +55,18 @@ def make_episode(
     )
 
 
-def team_backlog(own: torch.Tensor, backlog_feature: int) -> torch.Tensor:
-    """-(1/K) sum_i q_i (T, K): the mean over all agents of the bits queued at the start of the next
-    slot, every link counted once (the reported delay is proportional to it, by Little's law). The
-    next slot's arrivals are in it, but no action changes them; the last slot repeats the one
-    before, having no next slot."""
-    queued = own[..., backlog_feature].to(torch.float64).mean(dim=1)  # (T,) after each slot's arrivals
-    following = torch.cat([queued[1:], queued[-1:]])
-    return (-following)[:, None].expand(own.shape[0], own.shape[1])
-
-
-def scoped_rewards(rewards: torch.Tensor, scope: str, own: torch.Tensor | None = None,
-                   backlog_feature: int | None = None) -> torch.Tensor:
-    """The per-slot reward (T, K) the critics learn for each agent: its own r_k (own, the paper's),
-    the mean over all agents of r_m (team: sum_m r_m / K, which weighs each link by 1 + the agents
-    that count it as a neighbor), or the unweighted team backlog of ``own``'s ``backlog_feature``
-    (team_backlog, ``team_backlog``); team and team_backlog are the same for every agent."""
+def scoped_rewards(rewards: torch.Tensor, scope: str) -> torch.Tensor:
+    """The per-slot reward (T, K) the critics learn for each agent: its own r_k (own, the paper's) or
+    the mean over all agents of r_m (team: sum_m r_m / K, the same for every agent)."""
     if scope == "own":
         return rewards
-    if scope == "team_backlog":
-        return team_backlog(torch.as_tensor(own), backlog_feature)
     return rewards.mean(dim=1, keepdim=True).expand_as(rewards)
 
 
-def critic_rewards(rewards: torch.Tensor, own: torch.Tensor, neighbor_mask: torch.Tensor, *, scale: float,
-                   transform: str, scope: str, backlog_feature: int | None = None) -> torch.Tensor:
+def critic_rewards(rewards: torch.Tensor, *, scale: float, transform: str, scope: str) -> torch.Tensor:
     """What the critics regress on: the ``scope``d reward r over s, or sign(r) log1p(|r| / s) to
-    tame the heavy tail of episodes whose queues explode (s: the dataset's mean per-slot |r|; for
-    team_backlog, s over the mean neighborhood size 1 + |N(k)| from ``neighbor_mask`` (K, N), since
-    r_k sums that many queues)."""
-    if scope == "team_backlog":
-        scale = scale / (1.0 + float(torch.as_tensor(neighbor_mask).float().sum(-1).mean()))
-    scaled = scoped_rewards(rewards, scope, own, backlog_feature) / scale
+    tame the heavy tail of episodes whose queues explode (s: the dataset's mean per-slot |r|)."""
+    scaled = scoped_rewards(rewards, scope) / scale
     if transform == "log":
         scaled = torch.sign(scaled) * torch.log1p(scaled.abs())
     return scaled.float()

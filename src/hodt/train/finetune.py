@@ -58,7 +58,6 @@ from hodt.data.dataset import Dataset
 from hodt.data.replay import Episode, ReplayBuffer
 from hodt.envs.seeding import stream_seed
 from hodt.envs.traffic import PacketDelays
-from hodt.errors import UserError
 from hodt.evaluate.delays import delay_stats
 from hodt.evaluate.scoring import evaluate_model, validation_returns, validation_values
 from hodt.metrics import MetricsLog
@@ -99,9 +98,6 @@ def finetune(
     run_dir = Path(run_dir)
     with checkpoint.training_threads(config.finetune.threads):
         source = load_source(config, pretrained, scratch_scenario, dataset_path, moved or {})
-        # a refusal of the critic reward comes before the run folder is written
-        scenario, c = SCENARIOS[source.scenario_name], source.config
-        _backlog_feature(scenario, getattr(c, scenario.section), c.finetune.critic_reward_scope)
         saved_state = open_finetune_run(run_dir, source, resume, console, allow_thread_change)
         run = OnlineRun(source, FinetuneFolder(run_dir, source), device)
         if saved_state is not None:
@@ -147,7 +143,6 @@ class OnlineRun:
             scale=float(self.model.scaler.return_scale) / section.traffic.slots,
             transform=f.critic_reward,
             scope=f.critic_reward_scope,
-            backlog_feature=_backlog_feature(self.scenario, section, f.critic_reward_scope),
         )
         torch.manual_seed(f.seed)  # critic initialization
         self.tuner = FineTuner(self.model, config)
@@ -406,17 +401,6 @@ class Collected:
     delays: PacketDelays
     explored_fraction: float
     validation: dict = field(default_factory=dict)  # validation_return(s) and score, once validated
-
-
-def _backlog_feature(scenario, section, scope: str) -> int | None:
-    """Where O_k holds the agent's queued bits, which the team_backlog critic reward reads."""
-    names = scenario.own_features(section)
-    if scope != "team_backlog":
-        return None
-    if "backlog_bits" not in names:
-        raise UserError(f"finetune.critic_reward_scope=team_backlog reads the queued bits, and "
-                        f"{scenario.name}'s observations have no backlog_bits")
-    return names.index("backlog_bits")
 
 
 def lambda_rl_at(f, iteration: int) -> float:

@@ -31,7 +31,6 @@ def hybrid_actor_loss(
     imitate: torch.Tensor | None = None,
     reference_logits: torch.Tensor | None = None,
     lambda_kl: float = 0.0,
-    rl_objective: str = "expected",
 ) -> tuple[torch.Tensor, dict]:
     """L_online = L_CE + lambda_RL L_RL - lambda_ent H (Eq. online loss), plus lambda_KL times
     KL(pi_ref || pi) when ``reference_logits`` (..., A) of a frozen reference policy are given.
@@ -45,10 +44,6 @@ def hybrid_actor_loss(
     also reports ``max_advantage``: the mean over samples of max_a A(a) / sigma_A, the improvement
     the critic still sees over the current policy. ``imitate`` (...) bool restricts L_CE to the
     marked samples (the others still enter L_RL and the entropy).
-
-    ``rl_objective = "played"`` replaces L_RL by the advantage-weighted cross-entropy of the played
-    actions, -mean A(a_t) log pi(a_t), A in the critic's reward units and not divided by sigma_A:
-    its gradient vanishes with the advantages instead of staying unit-sized.
     """
     log_probs = F.log_softmax(logits, dim=-1)
     probs = log_probs.exp()
@@ -71,11 +66,7 @@ def hybrid_actor_loss(
         q = q_values.detach()
         advantage = q - (probs.detach() * q).sum(-1, keepdim=True)
         sigma = advantage.std().clamp(min=1e-8)
-        if rl_objective == "played":
-            played = advantage.gather(-1, actions.unsqueeze(-1)).squeeze(-1)
-            rl = (played.reshape(-1) * nll).mean()
-        else:
-            rl = -(probs * advantage).sum(-1).mean() / sigma
+        rl = -(probs * advantage).sum(-1).mean() / sigma
         loss = loss + lambda_rl * rl
         info.update(
             rl_loss=rl.item(), sigma_a=sigma.item(), max_advantage=(advantage.amax(-1) / sigma).mean().item()

@@ -107,7 +107,6 @@ class FineTuner:
             imitate,
             reference_logits,
             self.f.lambda_kl,
-            self.f.rl_objective,
         )
         self.actor_optimizer.zero_grad(set_to_none=True)
         loss.backward()

@@ -25,15 +25,7 @@ def test_paper_switches_off_every_addition_and_keeps_the_rest(scenario):
     # and the iterations, so that the same budget is all exploratory
     assert changed <= {path.removeprefix("finetune.") for path in ALGORITHMS["paper"]} | {"iterations"}
     assert f.iterations == online_episodes(hodt.finetune)["total"] == 200
-    # elsewhere only the datasets and pretraining hodt's layers change, back to the paper's
-    for section in ("model", "pretrain", "reproduce"):
-        ours, theirs = dataclasses.asdict(getattr(hodt, section)), dataclasses.asdict(getattr(paper, section))
-        assert {k for k in ours if ours[k] != theirs[k]} <= {
-            path.removeprefix(f"{section}.") for path in ALGORITHMS["paper"]}
-    assert (paper.model.decoding, paper.pretrain.loss_weighting) == ("greedy", "uniform")
-    assert paper.reproduce.dataset_polish_sweeps == 0 == paper.reproduce.dataset_action_noise
-    assert dataclasses.replace(paper, finetune=hodt.finetune, model=hodt.model, pretrain=hodt.pretrain,
-                               reproduce=hodt.reproduce) == hodt
+    assert dataclasses.replace(paper, finetune=hodt.finetune) == hodt  # only fine-tuning: the same starts
 
 
 def test_set_comes_after_the_algorithm_and_an_unknown_one_is_refused():

@@ -362,9 +362,8 @@ def online_episodes(f: FinetuneConfig, from_scratch: bool = False) -> dict[str, 
 # defaults (the paper's mechanisms and hodt's additions, docs/finetuning.md); ``paper`` switches
 # every addition off: the critic learns the agent's own r_k on a linear scale, no KL trust region,
 # no validation episodes (the online budget is one episode per iteration) and the last policy is
-# kept, and the cross-entropy imitates every action of the batch; its datasets and pretraining are
-# the paper's too (no polished or perturbed teacher, greedy decoding, the uncapped target, uniform
-# imitation weights), where a scenario's layer sets hodt's. It spends the same online budget
+# kept, and the cross-entropy imitates every action of the batch. It fine-tunes the same starts as
+# hodt (the datasets and pretraining are the scenario's), and spends the same online budget
 # as hodt, every episode exploratory (``layers`` sets its iterations). lambda_RL keeps the scenario's
 # value: the paper has the term and gives no value (docs/model.md).
 ALGORITHMS: dict[str, dict[str, Any]] = {
@@ -379,13 +378,6 @@ ALGORITHMS: dict[str, dict[str, Any]] = {
         "finetune.imitate_exploration": True,
         "finetune.selection_rule": "best",
         "finetune.validation_cost": "return",
-        "reproduce.dataset_polish_sweeps": 0,
-        "reproduce.dataset_action_noise": 0.0,
-        "model.decoding": "greedy",
-        "model.silence_threshold": 0.5,
-        "model.cap_return_to_go": False,
-        "model.extrapolate_return_to_go": False,
-        "pretrain.loss_weighting": "uniform",
     },
 }
 

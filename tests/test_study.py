@@ -250,10 +250,11 @@ def test_a_cached_config_matches_as_stage_keys_compare():
 
     condition = load_config("paper", {}, "power")
     saved = configuration.to_dict(condition)
-    assert study._scored_under(saved, condition)
+    assert configuration.computed_under(saved, condition)
     older = {**saved, "evaluation": {k: v for k, v in saved["evaluation"].items() if k != "batch_gib"},
              "baselines": {k: v for k, v in saved["baselines"].items() if k != "wmmse_polish_sweeps"}}
-    assert study._scored_under(older, condition)
+    assert configuration.computed_under(older, condition)
     polished = load_config("paper", {"baselines.wmmse_polish_sweeps": 10}, "power")
-    assert not study._scored_under(saved, polished) and not study._scored_under(None, condition)
-    assert not study._scored_under({"power": {"rings": -1}}, condition)
+    assert not configuration.computed_under(saved, polished)
+    assert not configuration.computed_under(None, condition)
+    assert not configuration.computed_under({"power": {"rings": -1}}, condition)

@@ -644,3 +644,16 @@ def from_dict(cls, values: dict, _prefix: str = ""):
     node = cls(**kwargs)
     validate(node)
     return node
+
+
+def computed_under(saved: dict | None, config: Config) -> bool:
+    """Whether results computed under the config ``saved`` (``to_dict`` output) are ``config``'s:
+    equal but for fields at their neutral value, as stage keys compare (``key_dict``); a field
+    added since then takes its default."""
+    if saved is None:
+        return False
+    try:
+        cached = from_dict(Config, saved)
+    except (UserError, TypeError, ValueError):
+        return False
+    return key_dict(cached) == key_dict(config)

@@ -180,26 +180,14 @@ def adapted_runs(config: Config, scenario: str, train_seed: int, reproduction: P
     return found
 
 
-def _scored_under(saved: dict | None, condition: Config) -> bool:
-    """Whether scores cached under the config ``saved`` (``to_dict`` output) are this condition's:
-    equal but for fields at their neutral value, as stage keys compare (``key_dict``); a field
-    added since then takes its default."""
-    if saved is None:
-        return False
-    try:
-        cached = configuration.from_dict(Config, saved)
-    except (UserError, TypeError, ValueError):
-        return False
-    return configuration.key_dict(cached) == configuration.key_dict(condition)
-
-
 def _adapted_scores(condition: Config, scenario: str, run: Adapted, out: Path, device,
                     console: Console | None, ledger: Path) -> dict:
     """The adapted DT on the condition's test episodes, cached by its model and the config."""
     path = out / "conditions" / f"{run.name}.json"
     key = {"model_sha256": file_sha256(run.model), "config": configuration.to_dict(condition)}
     saved = json.loads(path.read_text()) if path.is_file() else {}
-    if saved.get("model_sha256") == key["model_sha256"] and _scored_under(saved.get("config"), condition):
+    same_model = saved.get("model_sha256") == key["model_sha256"]
+    if same_model and configuration.computed_under(saved.get("config"), condition):
         return saved["scores"]
     scores = _score_condition(condition, scenario, {run.name: run.model}, run.name, device, console,
                               ledger, baselines=())[run.name]
@@ -240,7 +228,7 @@ def _update_condition(path: Path, value, condition: Config, scenario: str, model
     scores (the trained condition), taken instead of scoring when there."""
     resolved = configuration.to_dict(condition)
     saved = json.loads(path.read_text()) if path.is_file() else {}
-    if not _scored_under(saved.get("config"), condition):
+    if not configuration.computed_under(saved.get("config"), condition):
         saved = {}
     stale = [name for name in models if saved.get("models", {}).get(name) != digests[name]]
     if saved and not stale:

@@ -150,9 +150,9 @@ def finished_seed(folder: Path, scenario: str, preset: str, overrides: dict, see
     if not path.is_file():
         return None
     saved = json.loads(path.read_text())
-    wanted = json.loads(json.dumps(configuration.to_dict(seeded(load_config(preset, overrides, scenario,
-                                                                       algorithm), seed))))
-    if (saved.get("scenario"), saved.get("algorithm"), saved.get("config")) != (scenario, algorithm, wanted):
+    wanted = seeded(load_config(preset, overrides, scenario, algorithm), seed)
+    same = (saved.get("scenario"), saved.get("algorithm")) == (scenario, algorithm)
+    if not (same and configuration.computed_under(saved.get("config"), wanted)):
         raise UserError(f"{folder} holds a finished reproduction of another configuration than this "
                         "sweep's seed; choose another --out or remove the folder")
     return saved
@@ -209,14 +209,14 @@ def sweep(
     load_config(preset, overrides, scenario, algorithm)  # fail here, not inside a worker
     out = Path(out).resolve()
     out.mkdir(parents=True, exist_ok=True)
-    started_here = not ray.is_initialized()
+    seed_list = list(range(seeds))
+    results = {s: saved for s in seed_list
+               if (saved := finished_seed(out / f"seed_{s}", scenario, preset, overrides, s, algorithm))}
+    started_here = len(results) < seeds and not ray.is_initialized()
     if started_here:
         _start_ray(address)
     try:
         task = ray.remote(**task_options(device))(_task)
-        seed_list = list(range(seeds))
-        results = {s: saved for s in seed_list
-                   if (saved := finished_seed(out / f"seed_{s}", scenario, preset, overrides, s, algorithm))}
         pending = {
             task.remote(scenario, preset, overrides, s, str(out / f"seed_{s}"), device, algorithm,
                         str(ledger or default_ledger(out)), command): s

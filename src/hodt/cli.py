@@ -214,7 +214,8 @@ def _collect_config(scenario: str, policy: str, episodes: int, slots, dataset_se
 
 
 Algorithm = Annotated[
-    str, typer.Option(help="fine-tuning algorithm: hodt (the defaults) or paper (every addition off)")
+    str, typer.Option(help="fine-tuning algorithm: hodt (the defaults) or paper (the paper's fine-tuning "
+                           "of the same starts)")
 ]
 TensorBoard = Annotated[
     bool, typer.Option(help="also write TensorBoard event files beside metrics.jsonl (extra: tensorboard)")

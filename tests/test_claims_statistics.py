@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from hodt.errors import UserError
 from hodt.report.claims import (
     check_claims,
     judge,
@@ -21,6 +22,7 @@ from hodt.report.claims import (
     paired_interval_seeds,
 )
 from hodt.report.markdown import write_sweep_report
+from hodt.reproduce.rescore import read_report
 from hodt.reproduce.sweep import aggregate
 from hodt.scenarios import SCENARIOS, Claim
 
@@ -205,11 +207,16 @@ def test_a_sweep_judges_every_claim_on_the_test_set_over_seeds_and_episodes(tmp_
     rng = np.random.default_rng(5)
     base = rng.lognormal(3.5, 0.8, 12)  # the test episodes, shared by the seeds
     results = [_seed_result(rng, 12, base) for _ in range(3)]
+    results[1]["policies"] = {"dt_finetuned_medium": {"folder": "policies/dt_finetuned_medium",
+                                                      "model_sha256": "ab"}}
     summary = aggregate("power", "quick", [0, 1, 2], results)
-    judged = [c for c in summary["claims"] if "test" in c]
+    # the layout of a report's: name -> its folder, here relative to the sweep's
+    shipped = {"folder": "seed_1/policies/dt_finetuned_medium", "model_sha256": "ab"}
+    assert summary["policies"] == {"seed_1/dt_finetuned_medium": shipped}
+    judged = [c for c in summary["claims"] if "over_seeds" in c]
     assert len(judged) == len(summary["claims"]) == 4  # no expert chain; no delayed ITLinQ scored
     for claim in judged:
-        test = claim["test"]
+        test = claim["over_seeds"]
         assert {"geometric", "ci95", "mean_ratio", "median", "holds", "robust", "primary", "seeds",
                 "episodes"} <= set(test)
         assert test["seeds"] == 3 and test["episodes"] == 12 and len(test["per_seed"]) == 3
@@ -218,13 +225,15 @@ def test_a_sweep_judges_every_claim_on_the_test_set_over_seeds_and_episodes(tmp_
         assert test == {**paired_change_seeds(source, episodes), "per_seed": test["per_seed"]}
         assert test["per_seed"][0]["geometric"] == paired_change(source, episodes[0])["geometric"]
     below = next(c for c in judged if c["text"] == "fine-tuned (Medium) below pretrained (Medium)")
-    assert below["primary"] and below["test"]["primary"]
-    assert below["test"]["holds"] and below["test"]["robust"]
+    assert below["primary"] and below["over_seeds"]["primary"]
+    assert below["over_seeds"]["holds"] and below["over_seeds"]["robust"]
     write_sweep_report(summary, tmp_path)
     report = (tmp_path / "sweep.md").read_text()
     assert "two-stage bootstrap" in report and "**primary**" in report
-    assert f"{100 * below['test']['geometric']:+.1f}%" in report
-    assert json.loads((tmp_path / "sweep.json").read_text()) == json.loads(json.dumps(summary))
+    assert f"{100 * below['over_seeds']['geometric']:+.1f}%" in report
+    assert json.loads((tmp_path / "results.json").read_text()) == json.loads(json.dumps(summary))
+    with pytest.raises(UserError, match="sweep's summary; give one of its seeds' folders"):
+        read_report(tmp_path)
     results[1]["test"]["episodes"] = 11
     with pytest.raises(ValueError, match="test sets differ"):
         aggregate("power", "quick", [0, 1, 2], results)

@@ -716,7 +716,7 @@ def sweep(
         command=current_command(),
     )
     Console().print((out / "sweep.md").read_text())
-    console.print(f"wrote {out / 'sweep.md'} and {out / 'sweep.json'} ({summary['seeds']} seeds)")
+    console.print(f"wrote {out / 'sweep.md'} and {out / 'results.json'} ({summary['seeds']} seeds)")
 
 
 study_app = typer.Typer(no_args_is_help=True,

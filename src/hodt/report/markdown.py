@@ -394,13 +394,13 @@ def write_sweep_report(summary: dict, out: Path) -> None:
     lines += _sweep_test_claims(summary)
     lines += _sweep_provenance(summary)
     write_text("\n".join(lines) + "\n", out / "sweep.md")
-    write_json(summary, out / "sweep.json")
+    write_json(summary, out / "results.json")
 
 
 def _sweep_test_claims(summary: dict) -> list[str]:
     """Each claim on the sealed test set: every seed's geometric change, then the log-ratio statistic
     over every seed and episode with its two-stage bootstrap interval."""
-    claims = [c for c in summary["claims"] if "test" in c]
+    claims = [c for c in summary["claims"] if "over_seeds" in c]
     if not claims:
         return []
     seeds = summary["seed_list"]
@@ -416,7 +416,7 @@ def _sweep_test_claims(summary: dict) -> list[str]:
              "95% interval | mean of ratios | median ratio | holds | robust |",
              f"|---|:---:|{'---:|' * len(seeds)}---:|---:|---:|---:|:---:|:---:|"]
     for claim in claims:
-        t = claim["test"]
+        t = claim["over_seeds"]
         per_seed = [_seed_change(one) for one in t.get("per_seed", [{}] * len(seeds))]
         lines.append(f"| {claim['text']} | {_primary(t)} | {' | '.join(per_seed)} | "
                      f"{percent(t['geometric'])} | {_ci95(t['ci95'])} | {percent(t['mean_ratio'])} | "
@@ -432,7 +432,7 @@ def _sweep_provenance(summary: dict) -> list[str]:
     if registered:
         entries = "; ".join(f"seed {s}, {line['date']} (key `{line['key']}`)" for s, line in registered)
         lines += ["", f"Each seed's test scoring was registered in the test ledger before it ran: {entries}."]
-    if any(summary.get("policies", {}).values()):
+    if summary.get("policies"):
         lines += ["", "Each seed's report (`seed_<s>/report.md`, `results.json`) ships the DTs it scored in "
                   "`seed_<s>/policies/`; `hodt rescore seed_<s>` scores one again without training."]
     return lines

@@ -41,6 +41,9 @@ def read_report(report: Path) -> dict:
         saved = json.loads(path.read_text())
     except ValueError:
         raise UserError(f"{path} is not readable JSON; the report folder is damaged") from None
+    if "seed_list" in saved:
+        raise UserError(f"{report} holds a sweep's summary; give one of its seeds' folders "
+                        f"({Path(report) / 'seed_0'}, ...)")
     if "policies" not in saved or "config" not in saved:
         raise UserError(f"{report}: the report ships no policies (results.json has no 'policies'); "
                         "regenerate it with `hodt reproduce`")

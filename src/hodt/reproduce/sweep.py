@@ -5,10 +5,12 @@ seed whose ``results.json`` is there is read, not run again, so its test set is 
 run as a Ray task on a local Ray (started here) or an existing cluster (``address``; every node
 needs hodt installed and OUT on a shared file system). The driver aggregates the returned
 results: every table entry as mean ± the 95% Student-t half-width over seeds, and every claim's
-relative change on the common episode likewise. On the sealed test set every seed's policies play
+relative change on the common episode likewise (``OUT/results.json``, ``OUT/sweep.md``). On the
+sealed test set every seed's policies play
 the same episodes, so the seeds are not independent there: each claim is judged on the per-episode
 log-ratio over every seed and episode (geometric-mean change), with a two-stage bootstrap interval
-that resamples seeds and, shared by the seeds, episodes (``hodt.report.claims.paired_change_seeds``).
+that resamples seeds and, shared by the seeds, episodes (``hodt.report.claims.paired_change_seeds``;
+each claim's ``over_seeds``).
 A claim holds when its estimate satisfies it and is robust when the whole interval does.
 """
 
@@ -61,7 +63,7 @@ def _on_test(claim, results: list[dict]) -> dict:
     _same_test_episodes(results)
     seeds = [paired_change(claim, episodes) for episodes in per_seed]
     per_seed_summary = [{key: one[key] for key in ("geometric", "ci95", "robust")} for one in seeds]
-    return {"test": {**paired_change_seeds(claim, per_seed), "per_seed": per_seed_summary}}
+    return {"over_seeds": {**paired_change_seeds(claim, per_seed), "per_seed": per_seed_summary}}
 
 
 def _test_methods(results: list[dict]) -> dict:
@@ -112,9 +114,9 @@ def aggregate(scenario: str, preset: str, seeds: list[int], results: list[dict])
         "online_episodes": [r.get("online_episodes", {}) for r in results],
         "ledger": [r.get("test", {}).get("ledger") for r in results],
         # each seed's report ships the DTs it scored (``OUT/seed_<s>/policies/``)
-        "policies": {str(s): {name: {**entry, "folder": f"seed_{s}/{entry['folder']}"}
-                              for name, entry in r.get("policies", {}).items()}
-                     for s, r in zip(seeds, results, strict=True)},
+        "policies": {f"seed_{s}/{name}": {**entry, "folder": f"seed_{s}/{entry['folder']}"}
+                     for s, r in zip(seeds, results, strict=True)
+                     for name, entry in r.get("policies", {}).items()},
     }
 
 

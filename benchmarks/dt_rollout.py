@@ -16,7 +16,13 @@ visibly on the inputs: with near-constant, near-tied logits, "identical actions"
 Timed: each ``policy.act`` call (features, scaler, transformer, argmax), not the simulator's step;
 the whole-rollout rate is printed too. ``--repeats`` repeats per mode after a warm-up, median.
 
-Run:  uv run python benchmarks/dt_rollout.py [--slots 200 --episodes 1 --repeats 5 --device cpu]
+``--profile`` (CPU) then replays one cached episode's recorded observations (no simulator) under
+``torch.profiler`` and splits the decisions' operator time into the linear layers (``addmm``/``mm``,
+with their FLOPs from ``FlopCounterMode`` and their achieved rate beside a single-thread (3 E K) x
+128 by 128 x 512 product), the attention's batched matmuls (``bmm``/``baddbmm``) and every other
+operator.
+
+Run:  uv run python benchmarks/dt_rollout.py [--slots 200 --episodes 1 --repeats 5 --device cpu --profile]
 The last line printed is one JSON object {name, value, unit, reference, ratio}.
 """
 
@@ -97,6 +103,72 @@ def run(env: PowerEnv, model, target: float, use_cache: bool, device) -> tuple[f
     return deciding, time.perf_counter() - started, torch.stack(actions).cpu()
 
 
+LINEAR_OPS = {"aten::addmm", "aten::mm"}
+ATTENTION_OPS = {"aten::bmm", "aten::baddbmm"}
+
+
+def matmul_gflops(rows: int, repeats: int = 200) -> float:
+    """Single-thread float32 rate of a (rows x 128) by (128 x 512) product, median of 5."""
+    a, b = torch.randn(rows, 128), torch.randn(128, 512)
+    rates = []
+    for _ in range(5):
+        started = time.perf_counter()
+        for _ in range(repeats):
+            torch.mm(a, b)
+        rates.append(2 * rows * 128 * 512 * repeats / (time.perf_counter() - started) / 1e9)
+    return statistics.median(rates)
+
+
+def recorded_episode(env: PowerEnv, model, target: float) -> list[tuple]:
+    """One cached episode's inputs to the policy, slot by slot: (own, neighbors, mask, slot, reward)."""
+    policy = DecisionTransformerPolicy(model, target)
+    observation, done, inputs = env.reset(), False, []
+    while not done:
+        o = observation
+        seen = (o.own.clone(), o.neighbors.clone(), o.neighbor_mask.clone(), o.slot)
+        step = env.step(policy.act(observation))
+        policy.record(step.reward)
+        inputs.append((*seen, step.reward.clone()))
+        observation, done = step.observation, step.done
+    return inputs
+
+
+def profile_decisions(env: PowerEnv, model, target: float, slots: int) -> None:
+    """The decisions of one recorded episode (no simulator) under the profiler, by kind of operator."""
+    from torch.profiler import ProfilerActivity, profile
+    from torch.utils.flop_counter import FlopCounterMode
+
+    inputs = recorded_episode(env, model, target)
+
+    def decide_all():
+        policy = DecisionTransformerPolicy(model, target)
+        for own, neighbors, mask, slot, reward in inputs:
+            policy.act_on(own, neighbors, mask, slot)
+            policy.record(reward)
+
+    counter = FlopCounterMode(display=False)
+    with counter:
+        decide_all()
+    linear_flops = sum(counter.get_flop_counts()["Global"].get(op, 0)
+                       for op in (torch.ops.aten.addmm, torch.ops.aten.mm))
+    with profile(activities=[ProfilerActivity.CPU]) as profiler:
+        decide_all()
+    seconds = {"linear layers": 0.0, "attention matmuls": 0.0, "other operators": 0.0}
+    for event in profiler.key_averages():
+        kind = ("linear layers" if event.key in LINEAR_OPS else
+                "attention matmuls" if event.key in ATTENTION_OPS else "other operators")
+        seconds[kind] += event.self_cpu_time_total / 1e6
+    total = sum(seconds.values())
+    for kind, spent in seconds.items():
+        print(f"profile: {kind}: {1e3 * spent / slots:.3f} ms per slot ({100 * spent / total:.0f}%)")
+    rows = 3 * env.num_agents * env.num_episodes
+    reference = matmul_gflops(rows)
+    achieved = linear_flops / seconds["linear layers"] / 1e9
+    print(f"profile: the linear layers run at {achieved:.1f} GFLOP/s, {100 * achieved / reference:.0f}% of "
+          f"a {rows} x 128 by 128 x 512 product's {reference:.1f}; operator time under the profiler "
+          "(which adds its own per-operator cost) without the simulator")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--slots", type=int, default=200, help="slots of the episode")
@@ -104,6 +176,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5, help="timed episodes per mode (median reported)")
     parser.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
     parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's)")
+    parser.add_argument("--profile", action="store_true", help="split one cached episode's operator time")
     args = parser.parse_args()
     if min(args.slots, args.episodes, args.repeats) < 1:
         raise SystemExit("--slots, --episodes and --repeats must be >= 1")
@@ -156,6 +229,8 @@ def main() -> None:
     print(f"full  median: {full:,.1f} slots/s ({1e3 / full:.3f} ms per slot); rollout with the simulator "
           f"{statistics.median(totals[False]):,.1f} slots/s")
     print(f"speedup of the cache: {cached / full:.2f}x")
+    if args.profile and device.type == "cpu":
+        profile_decisions(env, model, target, args.slots)
     print(json.dumps({"name": "dt_rollout_decisions", "value": cached, "unit": "slots/s",
                       "reference": full, "ratio": cached / full}))
 

@@ -222,7 +222,8 @@ def test_a_sweep_judges_every_claim_on_the_test_set_over_seeds_and_episodes(tmp_
         assert test["seeds"] == 3 and test["episodes"] == 12 and len(test["per_seed"]) == 3
         episodes = [{n: r["test"]["methods"][n]["episodes"] for n in r["test"]["methods"]} for r in results]
         source = next(c for c in SCENARIOS["power"].claims if c.text == claim["text"])
-        assert test == {**paired_change_seeds(source, episodes), "per_seed": test["per_seed"]}
+        assert test == {**paired_change_seeds(source, episodes), "per_seed": test["per_seed"],
+                        "seed_spread": test["seed_spread"]}
         assert test["per_seed"][0]["geometric"] == paired_change(source, episodes[0])["geometric"]
     below = next(c for c in judged if c["text"] == "fine-tuned (Medium) below pretrained (Medium)")
     assert below["primary"] and below["over_seeds"]["primary"]
@@ -237,6 +238,37 @@ def test_a_sweep_judges_every_claim_on_the_test_set_over_seeds_and_episodes(tmp_
     results[1]["test"]["episodes"] = 11
     with pytest.raises(ValueError, match="test sets differ"):
         aggregate("power", "quick", [0, 1, 2], results)
+
+
+def test_a_sweep_reports_each_seed_against_its_start_and_the_runaways(tmp_path):
+    rng = np.random.default_rng(6)
+    base = rng.lognormal(3.5, 0.8, 12)
+    results = [_seed_result(rng, 12, base) for _ in range(3)]
+    methods = [r["test"]["methods"] for r in results]
+    # seed 1 kept its start
+    methods[1]["dt_finetuned_medium"]["episodes"] = list(methods[1]["dt_pretrained_medium"]["episodes"])
+    worse = np.array(methods[2]["dt_pretrained_medium"]["episodes"]) * rng.lognormal(0.2, 0.05, 12)
+    worse[3] = 2.5 * methods[2]["delayed_wmmse"]["episodes"][3]  # one runaway episode
+    methods[2]["dt_finetuned_medium"]["episodes"] = list(worse)
+    summary = aggregate("power", "quick", [0, 1, 2], results)
+    medium = summary["against_start"]["medium"]
+    assert list(summary["against_start"]) == ["medium"] and medium["teacher"] == "delayed_wmmse"
+    first, kept, third = medium["per_seed"]
+    assert first["geometric"] < 0 and first["p_worse"] > 0.5 and not first["worse"] and not first["runaway"]
+    assert kept["geometric"] == 0.0 and kept["p_worse"] is None and not kept["worse"]
+    assert third["worse"] and third["p_worse"] < 0.05 and third["runaway"]
+    assert third["worst_vs_teacher"] == pytest.approx(2.5)
+    assert not medium["never_worse"] and not medium["no_runaway"]
+    ratio = np.log(np.array(worse) / np.array(methods[2]["dt_pretrained_medium"]["episodes"]))
+    assert third["geometric"] == pytest.approx(np.expm1(ratio.mean()))
+    headline = next(c for c in summary["claims"] if "beyond its teacher" in c["text"])["over_seeds"]
+    changes = [one["geometric"] for one in headline["per_seed"]]
+    assert headline["seed_spread"] == pytest.approx(max(changes) - min(changes))
+    write_sweep_report(summary, tmp_path)
+    report = (tmp_path / "sweep.md").read_text()
+    assert "## Fine-tuning against its start (sealed test set)" in report
+    assert "never worse than its start: no; no runaway episode: no" in report
+    assert "| medium | 1 | +0.0% |" in report and "| none |" in report
 
 
 def test_the_coverage_study_runs_and_the_two_stage_interval_covers_best(capsys, monkeypatch):

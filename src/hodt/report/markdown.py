@@ -392,6 +392,7 @@ def write_sweep_report(summary: dict, out: Path) -> None:
             f"{'yes' if claim['holds'] else 'no'} | {'yes' if claim['robust'] else 'no'} |"
         )
     lines += _sweep_test_claims(summary)
+    lines += _sweep_against_start(summary)
     lines += _sweep_provenance(summary)
     write_text("\n".join(lines) + "\n", out / "sweep.md")
     write_json(summary, out / "results.json")
@@ -410,17 +411,49 @@ def _sweep_test_claims(summary: dict) -> list[str]:
              "seeds: the geometric change over every seed and episode, its 95% interval from a "
              "two-stage bootstrap (seeds resampled, and episodes resampled once per draw for every "
              "seed, since all seeds play the same episodes), the mean of the ratios − 1 and their "
-             "median − 1. A claim holds on the geometric change and is robust when that whole "
-             "interval agrees with it. Primary claims are the paper's headline ones.", "",
+             "median − 1; the spread is the largest seed's change minus the smallest's. A claim holds "
+             "on the geometric change and is robust when that whole interval agrees with it. Primary "
+             "claims are the paper's headline ones.", "",
              f"| claim | primary | {' | '.join(f'seed {s}' for s in seeds)} | geometric change | "
-             "95% interval | mean of ratios | median ratio | holds | robust |",
-             f"|---|:---:|{'---:|' * len(seeds)}---:|---:|---:|---:|:---:|:---:|"]
+             "95% interval | mean of ratios | median ratio | spread | holds | robust |",
+             f"|---|:---:|{'---:|' * len(seeds)}---:|---:|---:|---:|---:|:---:|:---:|"]
     for claim in claims:
         t = claim["over_seeds"]
         per_seed = [_seed_change(one) for one in t.get("per_seed", [{}] * len(seeds))]
         lines.append(f"| {claim['text']} | {_primary(t)} | {' | '.join(per_seed)} | "
                      f"{percent(t['geometric'])} | {_ci95(t['ci95'])} | {percent(t['mean_ratio'])} | "
-                     f"{percent(t['median'])} | {_yes(t['holds'])} | {_yes(t['robust'])} |")
+                     f"{percent(t['median'])} | {_points(t.get('seed_spread'))} | {_yes(t['holds'])} | "
+                     f"{_yes(t['robust'])} |")
+    return lines
+
+
+def _points(spread: float | None) -> str:
+    return "n/a" if spread is None else f"{100 * spread:.1f} pts"
+
+
+def _sweep_against_start(summary: dict) -> list[str]:
+    """Each chain's fine-tuned DT against its own pretrained start on the sealed test set."""
+    chains = summary.get("against_start") or {}
+    if not chains:
+        return []
+    lines = ["", "## Fine-tuning against its start (sealed test set)", "",
+             "Per seed: the fine-tuned DT's geometric-mean change against the pretrained DT it started "
+             "from, with its 95% interval over episodes; p: a one-sided paired t-test on the episodes' "
+             "log delay ratios that it delays more (worse when p < 0.05; none when the run kept its "
+             "start, every ratio 1); its worst episode as a multiple of the chain's teacher on that "
+             "episode (a runaway above 2×). Over seeds: the two-stage change.", "",
+             "| chain | seed | change vs start | 95% interval | p (worse) | worst episode vs teacher |",
+             "|---|---:|---:|---:|---:|---:|"]
+    for quality, chain in chains.items():
+        for seed, one in zip(summary["seed_list"], chain["per_seed"], strict=True):
+            p = "none" if one["p_worse"] is None else f"{one['p_worse']:.3f}"
+            lines.append(f"| {quality} | {seed} | {percent(one['geometric'])} | {_ci95(one['ci95'])} | {p} | "
+                         f"{one['worst_vs_teacher']:.2f}× {label(chain['teacher'])} |")
+    for quality, chain in chains.items():
+        over = chain["over_seeds"]
+        lines += ["", f"{quality.capitalize()} over seeds: {percent(over['geometric'])} "
+                      f"{_ci95(over['ci95'])} against its start; never worse than its start: "
+                      f"{_yes(chain['never_worse'])}; no runaway episode: {_yes(chain['no_runaway'])}."]
     return lines
 
 

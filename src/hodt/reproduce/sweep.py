@@ -27,10 +27,22 @@ from scipy import stats as scipy_stats
 from hodt import config as configuration
 from hodt.errors import UserError
 from hodt.evaluate.ledger import default_ledger
-from hodt.report.claims import check_claims, claims_for, paired_change, paired_change_seeds
+from hodt.report.claims import (
+    check_claims,
+    claims_for,
+    paired_change,
+    paired_change_seeds,
+    paired_interval,
+    paired_interval_seeds,
+)
 from hodt.report.markdown import write_sweep_report
 from hodt.reproduce.pipeline import seeded
-from hodt.scenarios import load_config
+from hodt.scenarios import SCENARIOS, load_config
+
+# a fine-tuned policy is worse than its start when a one-sided paired t-test on the test episodes'
+# log delay ratios says so at this level; an episode runs away above this multiple of its teacher's
+WORSE_ALPHA = 0.05
+RUNAWAY_RATIO = 2.0
 
 
 def interval(values: list[float | None]) -> dict:
@@ -63,7 +75,49 @@ def _on_test(claim, results: list[dict]) -> dict:
     _same_test_episodes(results)
     seeds = [paired_change(claim, episodes) for episodes in per_seed]
     per_seed_summary = [{key: one[key] for key in ("geometric", "ci95", "robust")} for one in seeds]
-    return {"over_seeds": {**paired_change_seeds(claim, per_seed), "per_seed": per_seed_summary}}
+    changes = [one["geometric"] for one in seeds]
+    return {"over_seeds": {**paired_change_seeds(claim, per_seed), "per_seed": per_seed_summary,
+                           "seed_spread": float(max(changes) - min(changes))}}
+
+
+def _worse_p(ours: np.ndarray, start: np.ndarray) -> float | None:
+    """One-sided paired t-test that ``ours`` delays more than ``start``; None when every episode's
+    ratio is the same (a run that kept its start)."""
+    log_ratio = np.log(ours / start)
+    if np.ptp(log_ratio) == 0.0:
+        return None
+    return float(scipy_stats.ttest_1samp(log_ratio, 0.0, alternative="greater").pvalue)
+
+
+def against_start(scenario: str, results: list[dict]) -> dict:
+    """Per chain scored on the test set, whether fine-tuning lost its start: each seed's paired
+    change of the fine-tuned DT against its pretrained start, the one-sided p that it is worse, and
+    its worst episode against the chain's teacher; over seeds, the two-stage change."""
+    summary = {}
+    for quality, teacher in SCENARIOS[scenario].datasets.items():
+        names = (f"dt_finetuned_{quality}", f"dt_pretrained_{quality}", teacher)
+        if not all(name in r.get("test", {}).get("methods", {}) for r in results for name in names):
+            continue
+        ours, start, taught = (
+            np.array([r["test"]["methods"][name]["episodes"] for r in results], dtype=float) for name in names
+        )
+        seeds = []
+        for s in range(len(results)):
+            p = _worse_p(ours[s], start[s])
+            worst = float((ours[s] / taught[s]).max())
+            seeds.append({**{key: value for key, value in paired_interval(ours[s], start[s]).items()
+                             if key in ("geometric", "ci95")},
+                          "p_worse": p, "worse": p is not None and p < WORSE_ALPHA,
+                          "worst_vs_teacher": worst, "runaway": worst > RUNAWAY_RATIO})
+        over = paired_interval_seeds(ours, start)
+        summary[quality] = {
+            "teacher": teacher,
+            "per_seed": seeds,
+            "over_seeds": {key: over[key] for key in ("geometric", "ci95", "seeds", "episodes")},
+            "never_worse": not any(one["worse"] for one in seeds) and over["geometric"] <= 0.0,
+            "no_runaway": not any(one["runaway"] for one in seeds),
+        }
+    return summary
 
 
 def _test_methods(results: list[dict]) -> dict:
@@ -111,6 +165,7 @@ def aggregate(scenario: str, preset: str, seeds: list[int], results: list[dict])
         "claims": json_safe[1],
         "test_methods": _finite(_test_methods(results)),
         "test_episodes": results[0].get("test", {}).get("episodes"),
+        "against_start": _finite(against_start(scenario, results)),
         "online_episodes": [r.get("online_episodes", {}) for r in results],
         "ledger": [r.get("test", {}).get("ledger") for r in results],
         # each seed's report ships the DTs it scored (``OUT/seed_<s>/policies/``)

@@ -365,6 +365,15 @@ def test_interval_is_the_student_t_half_width():
     assert interval([None, None])["mean"] is None
 
 
+def test_a_sweep_reports_each_unfinished_seeds_last_progress_line(tmp_path):
+    from hodt.reproduce.sweep import _status, progress_log
+
+    log = progress_log(tmp_path / "seed_0")
+    log.parent.mkdir()
+    log.write_text("pretrain-expert 1/20\nepochs  2/20  delay 41.0 ms  0:01:10\n")
+    assert _status(tmp_path, [0, 3]) == "seed 0: epochs  2/20  delay 41.0 ms  0:01:10; seed 3: queued"
+
+
 @pytest.mark.slow
 def test_sweep_on_a_local_ray(tmp_path, tiny):
     pytest.importorskip("ray")
@@ -378,6 +387,8 @@ def test_sweep_on_a_local_ray(tmp_path, tiny):
         pytest.skip(str(error))
     assert summary["seeds"] == 2 and (tmp_path / "sweep.md").is_file()
     assert {"seed_0", "seed_1"} <= {p.name for p in tmp_path.iterdir()}
+    # each seed's progress went to its log, line by line, for the driver to report
+    assert all("fine-tune" in (tmp_path / f"seed_{s}" / "progress.log").read_text() for s in (0, 1))
     mean = summary["methods"]["dt_finetuned_medium"]["mean_ms"]
     assert mean["n"] == 2 and mean["half_width"] is not None
     seeds = [json.loads((tmp_path / f"seed_{s}" / "results.json").read_text()) for s in (0, 1)]
@@ -390,9 +401,9 @@ def test_sweep_on_a_local_ray(tmp_path, tiny):
     on_test = summary["test_methods"]["dt_finetuned_medium"]["mean_ms"]
     assert on_test["mean"] == pytest.approx(
         sum(s["test"]["methods"]["dt_finetuned_medium"]["mean_ms"] for s in seeds) / 2)
-    judged = [c for c in summary["claims"] if "test" in c]
-    assert judged and all(len(c["test"]["per_seed"]) == 2 for c in judged)
-    first = judged[0]["test"]["per_seed"][0]["geometric"]
+    judged = [c for c in summary["claims"] if "over_seeds" in c]
+    assert judged and all(len(c["over_seeds"]["per_seed"]) == 2 for c in judged)
+    first = judged[0]["over_seeds"]["per_seed"][0]["geometric"]
     assert f"{100 * first:+.1f}%" in report
     # a second sweep into the same folder reads the finished seeds: nothing trains, no test set is
     # scored again; a folder of another configuration is refused

@@ -711,6 +711,7 @@ def sweep(
         device,
         address,
         on_result=lambda seed, done, total: console.print(f"seed {seed} finished ({done}/{total})"),
+        on_progress=lambda line: console.print(line, markup=False, soft_wrap=True),
         algorithm=algorithm,
         ledger=ledger or default_ledger(out),
         command=current_command(),

@@ -31,7 +31,7 @@ from hodt.errors import UserError
 from hodt.files import write_json
 
 
-def _last_line(log: Path) -> str:
+def last_line(log: Path) -> str:
     lines = log.read_text(errors="replace").strip().splitlines() if log.is_file() else []
     return lines[-1].strip() if lines else "starting"
 
@@ -80,13 +80,13 @@ def _wait(running: dict, console: Console, poll_seconds: float) -> None:
             time.sleep(min(1.0, poll_seconds))
             if time.monotonic() - last_report >= poll_seconds:
                 last_report = time.monotonic()
-                status = "; ".join(f"{q}: {_last_line(log)}" for q, (_, log) in running.items())
+                status = "; ".join(f"{q}: {last_line(log)}" for q, (_, log) in running.items())
                 console.print(f"chains: {status}", markup=False, soft_wrap=True)
     finally:
         _stop([process for process, _ in running.values()])
     for quality, (process, log) in running.items():
         if process.returncode != 0:
-            raise UserError(f"the {quality} chain failed (exit {process.returncode}): {_last_line(log)}; "
+            raise UserError(f"the {quality} chain failed (exit {process.returncode}): {last_line(log)}; "
                             f"its log is {log}")
 
 

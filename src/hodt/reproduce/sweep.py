@@ -36,6 +36,7 @@ from hodt.report.claims import (
     paired_interval_seeds,
 )
 from hodt.report.markdown import write_sweep_report
+from hodt.reproduce.chains import last_line
 from hodt.reproduce.pipeline import seeded
 from hodt.scenarios import SCENARIOS, load_config
 
@@ -187,6 +188,7 @@ def _finite(node):
 def _task(scenario: str, preset: str, overrides: dict, seed: int, out: str, device: str,
           algorithm: str = "hodt", ledger: str | None = None, command: str | None = None) -> dict:
     import torch
+    from rich.console import Console
 
     from hodt.reproduce.pipeline import reproduce
 
@@ -194,8 +196,25 @@ def _task(scenario: str, preset: str, overrides: dict, seed: int, out: str, devi
     # training stages compute with pretrain.threads and finetune.threads
     torch.set_num_threads(1)
     config = load_config(preset, overrides, scenario, algorithm)
-    return reproduce(scenario, config, seed, Path(out), device, preset=preset, show_progress=False,
-                     algorithm=algorithm, ledger=Path(ledger) if ledger else None, command=command)
+    log = progress_log(Path(out))
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with log.open("a", encoding="utf-8") as handle:
+        console = Console(file=handle, width=160, force_terminal=False)
+        return reproduce(scenario, config, seed, Path(out), device, preset=preset, console=console,
+                         algorithm=algorithm, ledger=Path(ledger) if ledger else None, command=command)
+
+
+def progress_log(seed_folder: Path) -> Path:
+    """Where a sweep's seed writes its progress lines (the driver reports each seed's last)."""
+    return seed_folder / "progress.log"
+
+
+def _status(out: Path, unfinished: list[int]) -> str:
+    def one(seed: int) -> str:
+        log = progress_log(out / f"seed_{seed}")
+        return last_line(log) if log.is_file() else "queued"
+
+    return "; ".join(f"seed {s}: {one(s)}" for s in unfinished)
 
 
 def finished_seed(folder: Path, scenario: str, preset: str, overrides: dict, seed: int,
@@ -256,9 +275,12 @@ def sweep(
     algorithm: str = "hodt",
     ledger: Path | None = None,
     command: str | None = None,
+    on_progress=None,
+    poll_seconds: float = 60.0,
 ) -> dict:
     """``seeds`` reproductions as Ray tasks, each scoring the test set after a line in ``ledger``
-    (default: the sweep folder's, ``hodt.evaluate.ledger.default_ledger``)."""
+    (default: the sweep folder's, ``hodt.evaluate.ledger.default_ledger``). Every ``poll_seconds``
+    while seeds run, ``on_progress`` gets one line: each unfinished seed's last progress line."""
     import ray
 
     if seeds < 1:
@@ -280,7 +302,11 @@ def sweep(
             for s in seed_list if s not in results
         }
         while pending:
-            done, _ = ray.wait(list(pending), num_returns=1)
+            done, _ = ray.wait(list(pending), num_returns=1, timeout=poll_seconds)
+            if not done:
+                if on_progress is not None:
+                    on_progress(_status(out, sorted(pending.values())))
+                continue
             seed = pending.pop(done[0])
             results[seed] = ray.get(done[0])
             if on_result is not None:

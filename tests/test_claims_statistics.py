@@ -269,6 +269,8 @@ def test_a_sweep_reports_each_seed_against_its_start_and_the_runaways(tmp_path):
     assert "## Fine-tuning against its start (sealed test set)" in report
     assert "never worse than its start: no; no runaway episode: no" in report
     assert "| medium | 1 | +0.0% |" in report and "| none |" in report
+    assert "![every change on the test set" in report
+    assert (tmp_path / "figures" / "changes_over_seeds.png").is_file()
 
 
 def test_the_coverage_study_runs_and_the_two_stage_interval_covers_best(capsys, monkeypatch):

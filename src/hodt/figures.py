@@ -151,3 +151,45 @@ def condition_curves(x: list[float], series: dict[str, list[float | None]], path
     else:
         ax.legend(fontsize=8)
     save_figure(fig, path)
+
+
+def changes_over_seeds(rows: list[dict], path: Path, *, title: str) -> None:
+    """One row per comparison (``rows``: label, per_seed [(change, [low, high])], over (change,
+    [low, high]), bound or None): each seed's geometric-mean change with its 95% interval over
+    episodes, small and offset; the change over every seed and episode with its two-stage interval,
+    large; the claim's bound, a tick. On a log-ratio axis labelled in percent, so that -50% and +100%
+    lie equally far from 0."""
+    fig, ax = plt.subplots(figsize=(7.6, 0.55 * len(rows) + 1.4))
+    for y, row in enumerate(rows):
+        seeds = row["per_seed"]
+        for index, (change, (low, high)) in enumerate(seeds):
+            offset = 0.25 * (index + 1) / (len(seeds) + 1) - 0.125
+            ax.errorbar(change, y + 0.2 + offset, xerr=[[change - low], [high - change]], fmt="o", ms=3,
+                        color=f"C{index}", lw=0.8, label=f"seed {index}" if y == 0 else None)
+        change, (low, high) = row["over"]
+        ax.errorbar(change, y, xerr=[[change - low], [high - change]], fmt="D", ms=6, color="black", lw=2,
+                    label="over seeds" if y == 0 else None)
+        if row.get("bound") is not None:
+            ax.plot([row["bound"]] * 2, [y - 0.35, y + 0.45], color="C3", lw=1.5,
+                    label="claim's bound" if y == 0 else None)
+    ax.axvline(0.0, color="0.5", lw=0.8)
+    ax.set_xscale("function", functions=(lambda x: np.log1p(np.maximum(x, -0.999)), np.expm1))
+    shown = np.log1p([0.0, *(v for row in rows for v in _row_values(row))])
+    pad = 0.08 * (shown.max() - shown.min()) + 0.02
+    low, high = np.expm1(shown.min() - pad), np.expm1(shown.max() + pad)
+    ax.set_xlim(low, high)
+    ticks = [t for t in (-0.9, -0.75, -0.5, -0.25, -0.1, 0.0, 0.1, 0.25, 0.5, 1.0, 2.0, 5.0, 10.0)
+             if low <= t <= high]
+    ax.set_xticks(ticks, [f"{100 * t:+.0f}%" if t else "0%" for t in ticks])
+    ax.set_yticks(range(len(rows)), [row["label"] for row in rows], fontsize=8)
+    ax.invert_yaxis()
+    ax.set_xlabel("geometric-mean change of the mean delay (test episodes)")
+    ax.set_title(title)
+    ax.grid(True, axis="x", alpha=0.3)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0))
+    save_figure(fig, path)
+
+
+def _row_values(row: dict) -> list[float]:
+    values = [v for _, interval in row["per_seed"] for v in interval] + list(row["over"][1])
+    return values + ([row["bound"]] if row.get("bound") is not None else [])

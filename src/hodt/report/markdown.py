@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from hodt import config as configuration
-from hodt.figures import delay_distribution
+from hodt.figures import changes_over_seeds, delay_distribution
 from hodt.files import write_json, write_text
 from hodt.report.claims import percent
 from hodt.scenarios import SCENARIOS, label
@@ -393,6 +393,7 @@ def write_sweep_report(summary: dict, out: Path) -> None:
         )
     lines += _sweep_test_claims(summary)
     lines += _sweep_against_start(summary)
+    lines += _sweep_figure(summary, out)
     lines += _sweep_provenance(summary)
     write_text("\n".join(lines) + "\n", out / "sweep.md")
     write_json(summary, out / "results.json")
@@ -425,6 +426,25 @@ def _sweep_test_claims(summary: dict) -> list[str]:
                      f"{percent(t['median'])} | {_points(t.get('seed_spread'))} | {_yes(t['holds'])} | "
                      f"{_yes(t['robust'])} |")
     return lines
+
+
+def _sweep_figure(summary: dict, out: Path) -> list[str]:
+    """Every comparison judged on the test set over seeds, as one figure."""
+    def row(label_text, over, bound):
+        seeds = [(one["geometric"], one["ci95"] or [one["geometric"]] * 2) for one in over["per_seed"]]
+        return {"label": label_text, "per_seed": seeds, "over": (over["geometric"], over["ci95"]),
+                "bound": bound}
+
+    # each chain's fine-tuned DT against its start is a claim of its own there
+    rows = [row(claim["text"], claim["over_seeds"], claim.get("bound"))
+            for claim in summary["claims"] if "over_seeds" in claim]
+    if not rows:
+        return []
+    name = "changes_over_seeds.png"
+    (out / "figures").mkdir(parents=True, exist_ok=True)
+    changes_over_seeds(rows, out / "figures" / name,
+                       title=f"{summary['scenario']}: {summary['seeds']} seeds on the sealed test set")
+    return ["", f"![every change on the test set, seed by seed and over seeds](figures/{name})"]
 
 
 def _points(spread: float | None) -> str:

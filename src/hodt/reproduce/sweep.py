@@ -153,6 +153,7 @@ def aggregate(scenario: str, preset: str, seeds: list[int], results: list[dict])
                 "holds": claim.holds(ours["mean"]),
                 "robust": robust,
                 "primary": claim.primary,
+                "bound": claim.bound,
                 **_on_test(claim, results),
             }
         )

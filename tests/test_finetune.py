@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import shutil
@@ -15,6 +16,7 @@ import hodt.train.finetune as finetune_module
 from hodt import checkpoint
 from hodt.cli import main
 from hodt.data.dataset import collect, save
+from hodt.data.dataset import load as load_dataset
 from hodt.data.replay import Episode, ReplayBuffer
 from hodt.envs.seeding import generators
 from hodt.errors import UserError
@@ -120,6 +122,20 @@ def test_cross_entropy_skips_unmarked_samples():
     assert everything["ce"] == pytest.approx(-(math.log(0.5) + math.log(0.1)) / 2, rel=1e-6)
     assert imitated["ce"] == pytest.approx(-math.log(0.5), rel=1e-6)
     assert imitated["entropy"] == everything["entropy"]  # the entropy still covers every sample
+
+
+def test_weighted_cross_entropy_by_hand():
+    logits = torch.log(torch.tensor([[0.5, 0.5], [0.9, 0.1], [0.2, 0.8]]))
+    actions = torch.tensor([0, 1, 1])
+    weights = torch.tensor([3.0, 1.0, 0.0])  # an empty queue weighs nothing
+    _, weighted = hybrid_actor_loss(logits, actions, None, 0.0, 0.0, weights=weights)
+    assert weighted["ce"] == pytest.approx(-(3 * math.log(0.5) + math.log(0.1)) / 4, rel=1e-6)
+    marked = torch.tensor([False, True, True])
+    _, both = hybrid_actor_loss(logits, actions, None, 0.0, 0.0, imitate=marked, weights=weights)
+    assert both["ce"] == pytest.approx(-math.log(0.1), rel=1e-6)
+    _, plain = hybrid_actor_loss(logits, actions, None, 0.0, 0.0)
+    _, alike = hybrid_actor_loss(logits, actions, None, 0.0, 0.0, weights=torch.full((3,), 7.0))
+    assert alike["ce"] == pytest.approx(plain["ce"], rel=1e-6)
 
 
 def test_rl_gradient_moves_probability_toward_the_better_action():
@@ -777,6 +793,57 @@ def test_cross_entropy_leaves_exploratory_actions_out_unless_imitate_exploration
     batch = toy_batch(left_out, explored=True)  # every action of the batch is exploratory
     assert left_out.actor_step(batch, 0.0)["ce"] == 0.0
     assert imitated.actor_step(batch, 0.0)["ce"] > 0.0
+
+
+def test_replay_draws_each_blocks_cross_entropy_weights_with_its_actions(tiny_config):
+    g = torch.Generator().manual_seed(3)
+    T, K = 8, 3
+    actions = torch.randint(ACTIONS, (T, K), generator=g)
+    ring = torch.stack([(torch.arange(K) - 1) % K, (torch.arange(K) + 1) % K], dim=-1)
+    common = dict(x=torch.randn(T, K, 5), returns=torch.randn(T, K), rewards=torch.randn(T, K),
+                  neighbor_index=ring, neighbor_mask=torch.ones(K, NEIGHBORS, dtype=torch.bool),
+                  episode_return=0.0)
+    replay = ReplayBuffer(context=4, capacity=2, anchor_fraction=0.0, return_weighted=False, temperature=1.0)
+    replay.add(Episode(actions=actions, weights=actions.float() * 10, **common))  # weight = 10 x action
+    batch = replay.sample(16, g)
+    assert torch.equal(batch.weights, batch.actions.float() * 10)
+    replay.add(Episode(actions=actions, **common))
+    with pytest.raises(ValueError, match="carry cross-entropy weights and others do not"):
+        for _ in range(20):
+            replay.sample(16, g)
+
+
+def test_backlog_weighting_weighs_the_actors_cross_entropy_by_each_agent_slots_backlog(tiny_config):
+    tuner = toy_tuner(tiny_config)
+    batch = toy_batch(tuner)
+    weighted = dataclasses.replace(batch, weights=torch.rand(batch.actions.shape))
+    assert toy_tuner(tiny_config).actor_step(batch, 0.0)["ce"] != tuner.actor_step(weighted, 0.0)["ce"]
+
+
+@pytest.mark.slow
+def test_backlog_weighted_finetuning_replays_the_backlog_of_every_episode(pretrained, tmp_path, monkeypatch,
+                                                                         tiny_config):
+    from hodt.envs.power import OWN_FEATURES
+
+    drawn = []
+    real = ReplayBuffer.sample
+
+    def spy(self, batch, generator):
+        sample = real(self, batch, generator)
+        drawn.append((self, sample))
+        return sample
+
+    monkeypatch.setattr(ReplayBuffer, "sample", spy)
+    config = tiny_config(**{"finetune.loss_weighting": "backlog", "finetune.anchor_episodes": 1})
+    finetune(config, tmp_path / "run", "cpu", pretrained=pretrained["power"])
+    replay = drawn[-1][0]
+    backlog = OWN_FEATURES.index("backlog_bits")
+    dataset = load_dataset(pretrained["power"].parent / "power.h5")
+    best = int(np.argmax(dataset.episode_returns.mean(axis=1)))
+    assert torch.equal(replay.anchors[0].weights, torch.as_tensor(dataset.own[best][..., backlog]).float())
+    played = checkpoint.load(tmp_path / "run" / "replay" / "episode_0004.pt")["own"]
+    assert torch.equal(replay.online[-1].weights, torch.as_tensor(played)[..., backlog].float())
+    assert all(sample.weights is not None for _, sample in drawn)
 
 
 @pytest.mark.parametrize("lambda_rl", [0.0, 1.0])

@@ -242,6 +242,10 @@ class FinetuneConfig:
     exploration_hold_slots: int = param(4, "slots an exploratory action is held (1: no extension)", low=1)
     # False: imitating exploratory actions degrades the policy (docs/finetuning.md)
     imitate_exploration: bool = param(False, "CE also imitates exploratory actions (critics always see them)")
+    # the start learned with pretrain.loss_weighting; the third experiment decides (docs/finetuning.md)
+    loss_weighting: str = param("uniform", "each agent-slot's weight in the actor's cross-entropy: the same "
+                                "(uniform), or its agent's backlog after arrivals (backlog), as "
+                                "pretrain.loss_weighting", choices=("uniform", "backlog"), neutral="uniform")
     exploration_correlated: bool = param(True, "a trigger reaches the centre's whole neighborhood")
     # Not in the paper: a trust region against drift from the pretrained policy (docs/finetuning.md)
     lambda_kl: float = param(0.0, "weight of KL(pi_initial || pi), a trust region around the pretrained "

@@ -32,6 +32,7 @@ class Episode:
     episode_return: float  # mean over agents of the raw return R_k(0)
     neighbor_actions: torch.Tensor | None = None  # (T, K, N) each neighbor's action, 0 where padded
     explored: torch.Tensor | None = None  # (T, K) bool: an exploratory action (never in offline data)
+    weights: torch.Tensor | None = None  # (T, K) float32: each agent-slot's cross-entropy weight
 
     def __post_init__(self):
         if self.explored is None:
@@ -56,6 +57,7 @@ class Batch:
     has_next: torch.Tensor  # (B,) False when the block ends the episode
     anchor: torch.Tensor  # (B,) bool, drawn from the anchor pool
     explored: torch.Tensor  # (B, L) bool, exploratory actions
+    weights: torch.Tensor | None = None  # (B, L) cross-entropy weights, when the episodes carry them
 
 
 class ReplayBuffer:
@@ -142,4 +144,8 @@ class ReplayBuffer:
             fields["has_next"].append(torch.tensor(start + L < T))
             fields["anchor"].append(torch.tensor(is_anchor))
             fields["explored"].append(episode.explored[rows, agent])
-        return Batch(**{name: torch.stack(values) for name, values in fields.items()})
+            if episode.weights is not None:
+                fields["weights"].append(episode.weights[rows, agent])
+        if len(fields["weights"]) not in (0, len(items)):
+            raise ValueError("some replayed episodes carry cross-entropy weights and others do not")
+        return Batch(**{name: torch.stack(values) if values else None for name, values in fields.items()})

@@ -29,10 +29,13 @@ def make_episode(
     rewards,
     critic_view: Callable[[torch.Tensor], torch.Tensor],
     explored=None,
+    weight_feature: int | None = None,
 ) -> Episode:
     """own (T, K, F), neighbors (T, K, N, F_s), neighbor_mask/index (K, N), actions/rewards (T, K);
     ``critic_view`` maps the float64 rewards to what the critics regress on (``critic_rewards``);
-    ``explored`` (T, K) marks exploratory actions (in offline data, a perturbed teacher's random ones)."""
+    ``explored`` (T, K) marks exploratory actions (in offline data, a perturbed teacher's random ones);
+    ``weight_feature``: the entry of O_k whose value weighs each agent-slot in the cross-entropy
+    (None: every one alike)."""
     own, neighbors = torch.as_tensor(own), torch.as_tensor(neighbors)
     mask = torch.as_tensor(neighbor_mask).bool()
     rewards = torch.as_tensor(rewards, dtype=torch.float64)
@@ -52,6 +55,7 @@ def make_episode(
         explored=torch.zeros(T, K, dtype=torch.bool)
         if explored is None
         else torch.as_tensor(explored).bool(),
+        weights=None if weight_feature is None else own[..., weight_feature].float().contiguous(),
     )
 
 
@@ -91,8 +95,9 @@ def check_replay_memory(f: FinetuneConfig, shape: DTConfig, anchored: bool, slot
     """A full replay buffer (online episodes and, when ``anchored``, anchors) must fit in the
     available memory."""
     # per slot and agent: X_k and the return (float32), action and neighbors' actions (int64),
-    # critic reward (float32), exploration flag
-    per_episode = slots * agents * (4 * (shape.x_dim + 2) + 8 * (shape.max_neighbors + 1) + 1)
+    # critic reward (float32), exploration flag, and the cross-entropy weight when there is one
+    weighted = f.loss_weighting != "uniform"
+    per_episode = slots * agents * (4 * (shape.x_dim + 2 + weighted) + 8 * (shape.max_neighbors + 1) + 1)
     episodes = f.replay_episodes + (f.anchor_episodes if anchored else 0)
     files.check_memory(
         episodes * per_episode,

@@ -58,6 +58,7 @@ from hodt.data.dataset import Dataset
 from hodt.data.replay import Episode, ReplayBuffer
 from hodt.envs.seeding import stream_seed
 from hodt.envs.traffic import PacketDelays
+from hodt.errors import UserError
 from hodt.evaluate.delays import delay_stats
 from hodt.evaluate.scoring import evaluate_model, validation_returns, validation_values
 from hodt.metrics import MetricsLog
@@ -138,18 +139,22 @@ class OnlineRun:
         self.model = source.model.to(device)
         self.scenario = SCENARIOS[source.scenario_name]
         section = getattr(config, self.scenario.section)
-        self.critic_view = functools.partial(
+        critic_view = functools.partial(
             critic_rewards,
             scale=float(self.model.scaler.return_scale) / section.traffic.slots,
             transform=f.critic_reward,
             scope=f.critic_reward_scope,
         )
+        # arrays of one played episode -> a replay episode
+        weight_feature = _weight_feature(f, self.scenario.own_features(section))
+        self.episode = functools.partial(make_episode, self.model, critic_view=critic_view,
+                                         weight_feature=weight_feature)
         torch.manual_seed(f.seed)  # critic initialization
         self.tuner = FineTuner(self.model, config)
         self.replay = ReplayBuffer(self.model.config.context, f.replay_episodes, f.anchor_fraction,
                                    f.return_weighted, f.return_temperature)
         if source.dataset is not None:
-            for episode in _anchors(source.dataset, self.model, f.anchor_episodes, self.critic_view):
+            for episode in _anchors(source.dataset, f.anchor_episodes, self.episode):
                 self.replay.add_anchor(episode)
         self.generator = torch.Generator().manual_seed(stream_seed("exploration", f.seed, 0, "actions"))
         self.state = LoopState(source.initial_target)
@@ -201,7 +206,7 @@ class OnlineRun:
             )
             self.replay_checked = True
         self.folder.save_episode(iteration, arrays)
-        self.replay.add(make_episode(self.model, **arrays, critic_view=self.critic_view))
+        self.replay.add(self.episode(**arrays))
         # summed over the recorded slots, not accumulated during the rollout: the order of the sum
         # is part of what makes a run reproduce exactly
         return Collected(played.rewards.sum(0), played.delays, policy.explored / arrays["actions"].numel())
@@ -348,15 +353,13 @@ class OnlineRun:
         """A new run: from scratch, its first (uniform-random) episode is online data."""
         if self.source.first_episode is not None:
             self.folder.save_episode(0, self.source.first_episode)
-            self.replay.add(
-                make_episode(self.model, **self.source.first_episode, critic_view=self.critic_view)
-            )
+            self.replay.add(self.episode(**self.source.first_episode))
 
     def resume(self, saved: dict) -> None:
         """A resumed run: the checkpoint's state and the online episodes its buffer held."""
         self.load_state_dict(saved)
         for arrays in self.folder.buffered_episodes(self.state.iteration):
-            self.replay.add(make_episode(self.model, **arrays, critic_view=self.critic_view))
+            self.replay.add(self.episode(**arrays))
 
     def state_dict(self) -> dict:
         return {
@@ -412,20 +415,28 @@ def lambda_rl_at(f, iteration: int) -> float:
     return f.lambda_rl * min(1.0, (iteration - f.critic_warmup_iterations) / f.lambda_rl_ramp_iterations)
 
 
-def _anchors(dataset: Dataset, model, count: int, critic_view) -> list[Episode]:
-    """The dataset's ``count`` best episodes as played; a perturbed teacher's random actions count
-    as exploratory (the critics learn from them, the actor does not imitate them)."""
+def _weight_feature(f, own_features) -> int | None:
+    """The entry of O_k that weighs each agent-slot in the actor's cross-entropy (``loss_weighting``)."""
+    if f.loss_weighting == "uniform":
+        return None
+    if "backlog_bits" not in own_features:
+        raise UserError("finetune.loss_weighting=backlog: this scenario's agents observe no backlog_bits")
+    return list(own_features).index("backlog_bits")
+
+
+def _anchors(dataset: Dataset, count: int, episode) -> list[Episode]:
+    """The dataset's ``count`` best episodes as played (``episode``: arrays -> replay episode); a
+    perturbed teacher's random actions count as exploratory (the critics learn from them, the actor
+    does not imitate them)."""
     order = np.argsort(-dataset.episode_returns.mean(axis=1), kind="stable")[:count]
     return [
-        make_episode(
-            model,
-            dataset.own[n],
-            dataset.neighbors[n],
-            dataset.neighbor_mask[n],
-            dataset.neighbor_index[n],
-            dataset.actions[n].astype(np.int64),
-            dataset.rewards[n],
-            critic_view,
+        episode(
+            own=dataset.own[n],
+            neighbors=dataset.neighbors[n],
+            neighbor_mask=dataset.neighbor_mask[n],
+            neighbor_index=dataset.neighbor_index[n],
+            actions=dataset.actions[n].astype(np.int64),
+            rewards=dataset.rewards[n],
             explored=None if dataset.labels is None else dataset.actions[n] != dataset.labels[n],
         )
         for n in sorted(order.tolist())

@@ -31,6 +31,7 @@ def hybrid_actor_loss(
     imitate: torch.Tensor | None = None,
     reference_logits: torch.Tensor | None = None,
     lambda_kl: float = 0.0,
+    weights: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, dict]:
     """L_online = L_CE + lambda_RL L_RL - lambda_ent H (Eq. online loss), plus lambda_KL times
     KL(pi_ref || pi) when ``reference_logits`` (..., A) of a frozen reference policy are given.
@@ -43,12 +44,17 @@ def hybrid_actor_loss(
     under the same policy, L_RL's *value* is zero by construction (its gradient is not), so the info
     also reports ``max_advantage``: the mean over samples of max_a A(a) / sigma_A, the improvement
     the critic still sees over the current policy. ``imitate`` (...) bool restricts L_CE to the
-    marked samples (the others still enter L_RL and the entropy).
+    marked samples (the others still enter L_RL and the entropy); ``weights`` (...) >= 0 makes L_CE
+    the weighted mean over them (``imitation_loss``'s).
     """
     log_probs = F.log_softmax(logits, dim=-1)
     probs = log_probs.exp()
     nll = F.nll_loss(log_probs.reshape(-1, log_probs.shape[-1]), actions.reshape(-1), reduction="none")
-    if imitate is None:
+    if weights is not None:
+        keep = weights.reshape(-1).to(nll.dtype)
+        keep = keep if imitate is None else keep * imitate.reshape(-1).to(nll.dtype)
+        ce = (nll * keep).sum() / keep.sum().clamp(min=torch.finfo(nll.dtype).tiny)
+    elif imitate is None:
         ce = nll.mean()
     else:
         keep = imitate.reshape(-1).to(nll.dtype)

@@ -49,7 +49,8 @@ class FineTuner:
 
     def _to(self, batch: Batch) -> Batch:
         device = next(self.actor.parameters()).device
-        return Batch(**{k: v.to(device) for k, v in dataclasses.asdict(batch).items()})
+        moved = {f.name: getattr(batch, f.name) for f in dataclasses.fields(batch)}
+        return Batch(**{name: None if value is None else value.to(device) for name, value in moved.items()})
 
     def critic_step(self, batch: Batch) -> float:
         batch = self._to(batch)
@@ -107,6 +108,7 @@ class FineTuner:
             imitate,
             reference_logits,
             self.f.lambda_kl,
+            batch.weights,
         )
         self.actor_optimizer.zero_grad(set_to_none=True)
         loss.backward()

@@ -179,6 +179,8 @@ BAD_INPUTS = [
     (["pretrain", "--dataset", "{w}/d.h5", "--out", "{w}/r", "--set", "pretrain.seed=2e70"], "pretrain.seed"),
     (["reproduce", "power", "--seed", "0", "--out", "{w}/x"], "--seed"),
     (["reproduce", "radar", "--out", "{w}/x"], "radar"),
+    (["reproduce", "power", "--reuse", "{w}/folder", "--out", "{w}/x"], "no stages/ there"),
+    (["sweep", "power", "--reuse", "{w}/folder", "--out", "{w}/x"], "no seed_<s>/stages/ there"),
     (["config", "show", "--scenario", "radar"], "radar"),
     (["config", "show", "--set", "nope.x=1"], "unknown config field nope;"),
     (["config", "show", "--preset", "huge"], "huge"),

@@ -365,6 +365,23 @@ def test_interval_is_the_student_t_half_width():
     assert interval([None, None])["mean"] is None
 
 
+@pytest.mark.slow
+def test_a_reproduction_links_the_finished_stages_of_another_of_the_same_keys(power_run, tmp_path, tiny):
+    out, _ = power_run
+    config = tiny(**{"finetune.lambda_rl": 0.0})  # another fine-tuning of the same datasets and pretraining
+    other = tmp_path / "other"
+    results = reproduce("power", config, 0, other, "cpu", preset="tiny", show_progress=False, reuse=out)
+    lent = ["baselines", "collect-expert", "collect-medium", "pretrain-expert", "pretrain-medium"]
+    assert results["reused_stages"] == {"from": str(out), "stages": lent}
+    assert set(lent) <= set(results["cached_stages"]) and "finetune-medium" not in results["cached_stages"]
+    mine, theirs = (pipeline.plan(pipeline.seeded(c, 0), "power", 0, root) for c, root in ((config, other),
+                                                                                          (tiny(), out)))
+    for name in lent:
+        for path in theirs[name].folder.iterdir():
+            assert file_sha256(mine[name].folder / path.name) == file_sha256(path), (name, path.name)
+    assert mine["finetune-medium"].key != theirs["finetune-medium"].key
+
+
 def test_a_sweep_reports_each_unfinished_seeds_last_progress_line(tmp_path):
     from hodt.reproduce.sweep import _status, progress_log
 

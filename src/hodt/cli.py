@@ -86,6 +86,10 @@ Force = Annotated[bool, typer.Option(help="replace the results already in --out"
 Ledger = Annotated[Path | None, typer.Option(
     help="the test ledger every scoring of sealed test episodes appends its line to first (default: "
     "docs/results/test-ledger.jsonl for an --out inside docs/results, else OUT/test-ledger.jsonl)")]
+Reuse = Annotated[Path | None, typer.Option(
+    help="another reproduction's --out (a sweep's, for hodt sweep) whose finished baselines, datasets, "
+    "pretraining and fine-tuning of the same stage keys this one links instead of recomputing "
+    "(--algorithm paper's run from hodt's datasets and pretraining)")]
 AllowThreadChange = Annotated[bool, typer.Option(
     help="let --resume continue a training run on another thread count (pretrain.threads, finetune.threads) "
     "than it computed with: its weights then differ from an uninterrupted run's")]
@@ -597,6 +601,7 @@ def reproduce(
     ] = True,
     allow_thread_change: AllowThreadChange = False,
     ledger: Ledger = None,
+    reuse: Reuse = None,
     set_: Sets = None,
 ) -> None:
     """The whole pipeline: baselines, datasets, pretraining, fine-tuning, evaluation, report."""
@@ -607,6 +612,7 @@ def reproduce(
     spec = get_scenario(scenario)
     config = load_config(preset, configuration.parse_assignments(set_ or []), scenario, algorithm)
     torch_device = resolve_device(device)
+    reuse = _reused_folder(reuse)
     suffix = "" if algorithm == "hodt" else f"-{algorithm}"
     out = out or Path("results") / f"reproduce-{scenario}-{preset}{suffix}-seed{train_seed}"
     files.check_output_folder(out)
@@ -615,7 +621,8 @@ def reproduce(
                             tensorboard=tensorboard, algorithm=algorithm,
                             parallel=parallel and (os.cpu_count() or 1) > 1,
                             allow_thread_change=allow_thread_change,
-                            ledger=ledger or default_ledger(out), command=current_command())
+                            ledger=ledger or default_ledger(out), command=current_command(),
+                            reuse=reuse)
     if only is not None:
         Console(stderr=True).print(f"{only} chain done in {out}: {results['wall_seconds']}", markup=False)
         return
@@ -634,6 +641,18 @@ def reproduce(
     )
     _print_claims(results["claims"])
     Console(stderr=True).print(f"wrote {out / 'report.md'} and {out / 'results.json'}")
+
+
+def _reused_folder(reuse: Path | None) -> Path | None:
+    if reuse is not None and not (reuse / "stages").is_dir():
+        raise UserError(f"--reuse {reuse}: no stages/ there; give a hodt reproduce --out folder")
+    return reuse
+
+
+def _reused_sweep(reuse: Path | None) -> Path | None:
+    if reuse is not None and not any(reuse.glob("seed_*/stages")):
+        raise UserError(f"--reuse {reuse}: no seed_<s>/stages/ there; give a hodt sweep --out folder")
+    return reuse
 
 
 def _lock_reproduction(out: Path, config, only: str | None) -> None:
@@ -689,6 +708,7 @@ def sweep(
     device: Device = "cpu",
     algorithm: Algorithm = "hodt",
     ledger: Ledger = None,
+    reuse: Reuse = None,
     set_: Sets = None,
 ) -> None:
     """Many reproductions as Ray tasks; every claim with a two-stage interval over seeds and episodes."""
@@ -697,6 +717,7 @@ def sweep(
     get_scenario(scenario)
     overrides = configuration.parse_assignments(set_ or [])
     resolve_device(device)
+    reuse = _reused_sweep(reuse)
     suffix = "" if algorithm == "hodt" else f"-{algorithm}"
     out = out or Path("results") / f"sweep-{scenario}-{preset}{suffix}"
     files.check_output_folder(out)
@@ -715,6 +736,7 @@ def sweep(
         algorithm=algorithm,
         ledger=ledger or default_ledger(out),
         command=current_command(),
+        reuse=reuse,
     )
     Console().print((out / "sweep.md").read_text())
     console.print(f"wrote {out / 'sweep.md'} and {out / 'results.json'} ({summary['seeds']} seeds)")

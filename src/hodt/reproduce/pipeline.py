@@ -18,6 +18,7 @@ import contextlib
 import dataclasses
 import hashlib
 import json
+import os
 import shutil
 import time
 from dataclasses import dataclass, field
@@ -206,6 +207,38 @@ def plan(config: Config, scenario_name: str, seed: int, root: Path) -> dict[str,
     return stages
 
 
+# stages another reproduction may lend: what they compute depends on their key's inputs alone; the
+# scorings of held-out and test episodes are never lent (a test scoring is this reproduction's own)
+REUSABLE = ("baselines", "collect-", "pretrain-", "finetune-")
+
+
+def reuse_stages(stages: dict[str, Stage], other: Path) -> list[str]:
+    """Link into this reproduction the finished stages of ``other`` (another reproduction's OUT)
+    whose keys equal this one's unfinished ones: the same inputs, so the same outputs. Hard links
+    where the file system allows, copies elsewhere; returns the names reused."""
+    reused = []
+    for name, stage in stages.items():
+        source = Path(other) / "stages" / stage.folder.name
+        if stage.done or not name.startswith(REUSABLE) or not (source / "stage.json").is_file():
+            continue
+        if stage.folder.exists():  # an unfinished run of it here: the finished one replaces it
+            shutil.rmtree(stage.folder)
+        stage.folder.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            shutil.copytree(source, stage.folder, copy_function=_link_or_copy)
+        except OSError as error:
+            raise UserError(f"cannot reuse {source}: {error.strerror or error}") from None
+        reused.append(name)
+    return reused
+
+
+def _link_or_copy(source: str, target: str) -> None:
+    try:
+        os.link(source, target)
+    except OSError:
+        shutil.copy2(source, target)
+
+
 def evaluate_run(run_dir: Path, config: Config, device) -> tuple[dict, list]:
     """A trained DT on the common evaluation episode: delay statistics, per-packet delays (ms)."""
     evaluation = config.evaluation
@@ -301,6 +334,7 @@ def reproduce(
     allow_thread_change: bool = False,
     ledger: Path | None = None,
     command: str | None = None,
+    reuse: Path | None = None,
 ) -> dict:
     """Run (or resume) every stage and write OUT/report.md and OUT/results.json.
 
@@ -312,6 +346,8 @@ def reproduce(
     config's thread count (``pretrain.threads``, ``finetune.threads``) wherever it runs;
     ``allow_thread_change`` lets one resume on another count. The test stage appends its line
     (``command``) to ``ledger`` (default ``hodt.evaluate.ledger.default_ledger``) before it scores.
+    ``reuse`` (another reproduction's OUT) lends its finished stages of the same keys
+    (``reuse_stages``), for example the datasets and pretraining of ``--algorithm paper``'s run.
     """
     _check_request(scenario_name, config, only)
     held_out = config.reproduce.held_out_episodes > 0 and only is None
@@ -321,6 +357,9 @@ def reproduce(
     out = Path(out)
     stages = plan(config, scenario_name, seed, out)
     order = _stage_order(chains(config), only, held_out, test)
+    reused = reuse_stages({name: stages[name] for name in order}, reuse) if reuse is not None else []
+    if reused:
+        console.print(f"reused from {reuse}: {', '.join(reused)}", markup=False, soft_wrap=True)
     progress = new_progress(console) if show_progress else Progress(disable=True)  # silent: a sweep task
     runner = _Runner(stages, config, SCENARIOS[scenario_name], seed, device, console, progress, tensorboard,
                      allow_thread_change, ledger=ledger, command=command)
@@ -346,6 +385,8 @@ def reproduce(
     results = _results(scenario_name, preset, seed, config, stages, methods, runner, held_out)
     if test:
         _add_test(results, stages["test"].folder, config, scenario_name)
+    if reuse is not None:
+        results["reused_stages"] = {"from": str(reuse), "stages": reused}
     results = {"algorithm": algorithm, **results, "command": command or current_command(),
                "config": configuration.to_dict(config), "cpu_capability": cpu_capability(),
                "policies": ship_policies(stages, chains(config), out)}

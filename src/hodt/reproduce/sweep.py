@@ -187,7 +187,8 @@ def _finite(node):
 
 
 def _task(scenario: str, preset: str, overrides: dict, seed: int, out: str, device: str,
-          algorithm: str = "hodt", ledger: str | None = None, command: str | None = None) -> dict:
+          algorithm: str = "hodt", ledger: str | None = None, command: str | None = None,
+          reuse: str | None = None) -> dict:
     import torch
     from rich.console import Console
 
@@ -202,7 +203,8 @@ def _task(scenario: str, preset: str, overrides: dict, seed: int, out: str, devi
     with log.open("a", encoding="utf-8") as handle:
         console = Console(file=handle, width=160, force_terminal=False)
         return reproduce(scenario, config, seed, Path(out), device, preset=preset, console=console,
-                         algorithm=algorithm, ledger=Path(ledger) if ledger else None, command=command)
+                         algorithm=algorithm, ledger=Path(ledger) if ledger else None, command=command,
+                         reuse=Path(reuse) if reuse else None)
 
 
 def progress_log(seed_folder: Path) -> Path:
@@ -278,10 +280,12 @@ def sweep(
     command: str | None = None,
     on_progress=None,
     poll_seconds: float = 60.0,
+    reuse: Path | None = None,
 ) -> dict:
     """``seeds`` reproductions as Ray tasks, each scoring the test set after a line in ``ledger``
     (default: the sweep folder's, ``hodt.evaluate.ledger.default_ledger``). Every ``poll_seconds``
-    while seeds run, ``on_progress`` gets one line: each unfinished seed's last progress line."""
+    while seeds run, ``on_progress`` gets one line: each unfinished seed's last progress line.
+    ``reuse`` (another sweep's OUT) lends each seed the finished stages of its ``seed_<s>``."""
     import ray
 
     if seeds < 1:
@@ -299,7 +303,8 @@ def sweep(
         task = ray.remote(**task_options(device))(_task)
         pending = {
             task.remote(scenario, preset, overrides, s, str(out / f"seed_{s}"), device, algorithm,
-                        str(ledger or default_ledger(out)), command): s
+                        str(ledger or default_ledger(out)), command,
+                        None if reuse is None else str(Path(reuse).resolve() / f"seed_{s}")): s
             for s in seed_list if s not in results
         }
         while pending:

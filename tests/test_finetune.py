@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import shutil
@@ -25,6 +26,7 @@ from hodt.models.critic import Critic, TwinCritics, polyak_update
 from hodt.models.decision_transformer import DecisionTransformer, DTConfig
 from hodt.models.io import load_policy
 from hodt.scenarios import SCENARIOS
+from hodt.train.episodes import make_episode
 from hodt.train.finetune import FineTuner, finetune, lambda_rl_at
 from hodt.train.losses import critic_regression, hybrid_actor_loss, td_target
 from hodt.train.pretrain import build_model, pretrain
@@ -1102,7 +1104,8 @@ def test_fine_tuning_at_moved_conditions_plays_the_moved_network(pretrained, tmp
 def test_a_perturbed_teachers_random_actions_are_exploratory_in_the_anchors(tiny_config):
     config = tiny_config()
     dataset = collect(config, SCENARIOS["power"], "itlinq", 3, 0, "cpu", action_noise=0.5)
-    anchors = finetune_module._anchors(dataset, build_model(config, dataset), 2, lambda r, *_: r.float())
+    episode = functools.partial(make_episode, build_model(config, dataset), critic_view=lambda r: r.float())
+    anchors = finetune_module._anchors(dataset, 2, episode)
     best = sorted(np.argsort(-dataset.episode_returns.mean(axis=1), kind="stable")[:2].tolist())
     for n, episode in zip(best, anchors, strict=True):
         replaced = torch.from_numpy(dataset.actions[n] != dataset.labels[n])
